@@ -1,0 +1,1 @@
+"""One UAV: geometry, primitives, rewards, planner, alignment, MAVLink client, runtime."""

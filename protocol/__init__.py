@@ -1,0 +1,1 @@
+"""covis wire protocol: key expressions, messages, codec, validation and Zenoh transport."""
