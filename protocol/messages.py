@@ -189,7 +189,10 @@ def _check_rigid(T: np.ndarray, name: str) -> None:
 def _check_covariance(C: np.ndarray, name: str) -> None:
     if C.size == 0:
         return
-    asym = np.abs(C - np.swapaxes(C, -1, -2)).max()
+    # Compare only the off-diagonal pairs: a gather of n(n-1)/2 entries per matrix is several
+    # times faster than subtracting the whole transposed stack (10,000-feature maps).
+    upper = np.triu_indices(C.shape[-1], 1)
+    asym = np.abs(C[..., upper[0], upper[1]] - C[..., upper[1], upper[0]]).max(initial=0.0)
     scale = 1.0 + np.abs(C).max()
     if asym > 1e-6 * scale:
         raise ValidationError(name, f"covariance is not symmetric (asymmetry {asym:.2e})")

@@ -1,0 +1,286 @@
+"""The covis wire format: a msgpack envelope around one message, and a strict decoder.
+
+Envelope (one msgpack array of four items)::
+
+    ["covis", SCHEMA_VERSION, "<kind>", {<field name>: <value>, ...}]
+
+Every field of the message type is present, by name, and nothing else. Values on the wire:
+
+========== =========================================================================
+field kind wire value
+========== =========================================================================
+ident      str
+int        int (never bool)
+float      float (64-bit; an int is not accepted where a float is due)
+enum       str, the enum's value
+counters   map of str -> int
+idents     array of str
+array      ``[dtype, shape, data]``: numpy dtype string (``"<f8"``, ``"|u1"``...),
+           array of non-negative ints, bin of exactly prod(shape) * itemsize bytes,
+           C order, little endian. An absent optional array is nil.
+========== =========================================================================
+
+:func:`decode` trusts nothing. In order it checks: the byte size, msgpack well-formedness
+(with msgpack's own length limits, so a hostile length prefix cannot allocate more than the
+input), the envelope and header, the type and schema version, the exact field set, each
+field's wire type, each array's dtype (equal to the spec, never cast), shape and byte length,
+the size limits (features, pixels, agents, counters), and finally constructs the message,
+which validates shapes, the shared feature count, finiteness, rigid transforms and
+covariances. Arrays are zero-copy, read-only views on the received bytes. Any failure raises
+one :class:`~protocol.errors.ProtocolError` subclass naming the field; nothing else escapes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from protocol.config import require
+from protocol.errors import DecodeError, LimitError, ProtocolError, SchemaError, ValidationError
+from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, MessageKind, Spec
+
+MAGIC = "covis"
+MiB = 1024 * 1024
+
+# Wire types each scalar field kind accepts (bool is excluded from int explicitly).
+_WIRE_TYPES: dict[str, tuple[type, ...]] = {
+    "ident": (str,),
+    "int": (int,),
+    "float": (float,),
+    "enum": (str,),
+    "counters": (dict,),
+    "idents": (list,),
+}
+_WIRE_NAMES = {"ident": "a string", "int": "an integer", "float": "a float", "enum": "a string",
+               "counters": "a map", "idents": "an array of strings"}
+
+
+@dataclass(frozen=True)
+class DecodeLimits:
+    """Upper bounds that :func:`decode` enforces before a message is built.
+
+    ``max_bytes``: size of one encoded message (16 MiB, room for 50,000 features with their
+    covariances, or a 2048 x 2048 float32 depth image). ``max_features``: features ``m`` of a
+    map. ``max_pixels``: ``h * w`` of a depth image. ``max_agents``: entries of a ground-truth
+    message. ``max_counters``: entries of an AgentStatus counter map. ``max_str_len``: any
+    string on the wire (ids are at most 64 characters, counter names 128).
+    """
+
+    max_bytes: int = 16 * MiB
+    max_features: int = 50_000
+    max_pixels: int = 2048 * 2048
+    max_agents: int = 1024
+    max_counters: int = 1024
+    max_str_len: int = 1024
+
+    def __post_init__(self) -> None:
+        for name in ("max_bytes", "max_features", "max_pixels", "max_agents", "max_counters", "max_str_len"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and not isinstance(value, bool) and value > 0, name,
+                    f"must be a positive integer, got {value!r}")
+        require(self.max_bytes <= 1024 * MiB, "max_bytes", "must be at most 1 GiB")
+
+
+DEFAULT_LIMITS = DecodeLimits()
+
+# The symbolic array dimensions of the message specs, and the limit each is held to.
+_DIM_LIMITS = {"m": "max_features", "n": "max_agents"}
+_PIXEL_DIMS = ("h", "w")
+
+
+def wire_dtype(dtype: np.dtype) -> str:
+    """The dtype string on the wire: little endian (``"<f8"``) or byte-order free (``"|u1"``)."""
+    return np.dtype(dtype).newbyteorder("<").str
+
+
+# --- encoding ---------------------------------------------------------------------------
+
+
+def encode(msg: Message) -> bytes:
+    """Encode a covis message into one msgpack envelope (see the module docstring).
+
+    Raises ``TypeError`` for an object that is not a covis message: that is a programming error
+    of the caller, not bad wire input.
+    """
+    cls = type(msg)
+    if MESSAGE_TYPES.get(getattr(cls, "KIND", None)) is not cls:
+        raise TypeError(f"not a covis message: {cls.__name__}")
+    fields: dict[str, Any] = {}
+    for name, spec in cls.specs().items():
+        fields[name] = _encode_value(getattr(msg, name), spec)
+    return msgpack.packb([MAGIC, SCHEMA_VERSION, cls.KIND.value, fields], use_bin_type=True)
+
+
+def _encode_value(value: Any, spec: Spec) -> Any:
+    if spec.kind == "array":
+        if value is None:
+            return None
+        arr = np.ascontiguousarray(value, dtype=spec.dtype.newbyteorder("<"))
+        # A memoryview is packed as one msgpack bin without an intermediate bytes copy.
+        return [wire_dtype(spec.dtype), list(arr.shape), memoryview(arr)]
+    if spec.kind == "enum":
+        return value.value
+    if spec.kind == "idents":
+        return list(value)
+    return value
+
+
+# --- decoding ---------------------------------------------------------------------------
+
+
+def decode(data: bytes | bytearray | memoryview, limits: DecodeLimits = DEFAULT_LIMITS) -> Message:
+    """Decode and validate one envelope; raise a :class:`ProtocolError` subclass on any flaw.
+
+    The returned message's arrays are read-only views on ``data`` when it is immutable
+    ``bytes`` (msgpack hands out each bin as its own ``bytes`` object otherwise).
+    """
+    try:
+        return _decode(data, limits)
+    except ProtocolError:
+        raise
+    except Exception as err:  # the contract: nothing but ProtocolError leaves decode()
+        raise DecodeError("message", f"internal decoder error ({type(err).__name__}: {err})") from err
+
+
+def _decode(data: Any, limits: DecodeLimits) -> Message:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise DecodeError("payload", f"expected bytes, got {type(data).__name__}")
+    size = data.nbytes if isinstance(data, memoryview) else len(data)
+    if size > limits.max_bytes:
+        raise LimitError("payload", f"{size} bytes exceed the limit of {limits.max_bytes}")
+    envelope = _unpack(data, limits)
+    cls = _check_header(envelope)
+    raw_fields = envelope[3]
+    specs = cls.specs()
+    missing = [name for name in specs if name not in raw_fields]
+    if missing:
+        raise SchemaError(missing[0], f"missing from {cls.__name__}")
+    unknown = [name for name in raw_fields if name not in specs]
+    if unknown:
+        raise SchemaError(_printable(unknown[0]), f"unknown field of {cls.__name__}")
+    dims: dict[str, tuple[int, str]] = {}
+    kwargs = {name: _decode_value(raw_fields[name], spec, name, dims) for name, spec in specs.items()}
+    _check_limits(kwargs, specs, dims, limits)
+    # Hostile but finite values (1e308) may overflow inside the validators' products; that
+    # must end in a ValidationError, not a floating-point warning turned exception.
+    with np.errstate(all="ignore"):
+        return cls(**kwargs)
+
+
+def _unpack(data: Any, limits: DecodeLimits) -> Any:
+    try:
+        return msgpack.unpackb(
+            data,
+            raw=False,
+            use_list=True,
+            strict_map_key=True,
+            max_bin_len=limits.max_bytes,
+            max_str_len=limits.max_str_len,
+            max_array_len=max(limits.max_agents, 64),
+            max_map_len=max(limits.max_counters, 64),
+            max_ext_len=0,  # no extension types at all (this also refuses msgpack timestamps)
+        )
+    except msgpack.ExtraData:
+        raise DecodeError("payload", "trailing bytes after the envelope") from None
+    except msgpack.StackError:
+        raise DecodeError("payload", "msgpack nesting too deep") from None
+    except UnicodeDecodeError:
+        raise DecodeError("payload", "a msgpack string is not valid UTF-8") from None
+    except (ValueError, TypeError, OverflowError, MemoryError) as err:
+        raise DecodeError("payload", f"not valid msgpack ({_short(err)})") from None
+
+
+def _check_header(envelope: Any) -> type[Message]:
+    if not isinstance(envelope, list) or len(envelope) != 4:
+        raise DecodeError("envelope", "expected a 4-item msgpack array [magic, schema, type, fields]")
+    magic, version, kind, fields = envelope
+    if magic != MAGIC:
+        raise DecodeError("envelope", f"magic is {_printable(magic)}, not {MAGIC!r}")
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise SchemaError("schema", f"version must be an integer, got {type(version).__name__}")
+    if version != SCHEMA_VERSION:
+        raise SchemaError("schema", f"version {version} is not supported (this build speaks {SCHEMA_VERSION})")
+    if not isinstance(kind, str):
+        raise SchemaError("type", f"message type must be a string, got {type(kind).__name__}")
+    try:
+        cls = MESSAGE_TYPES[MessageKind(kind)]
+    except ValueError:
+        raise SchemaError("type", f"unknown message type {_printable(kind)}") from None
+    if not isinstance(fields, dict):
+        raise DecodeError("fields", f"expected a map of fields, got {type(fields).__name__}")
+    return cls
+
+
+def _decode_value(value: Any, spec: Spec, name: str, dims: dict[str, tuple[int, str]]) -> Any:
+    if spec.kind == "array":
+        if value is None:
+            if spec.optional:
+                return None
+            raise ValidationError(name, "is required but nil on the wire")
+        return _decode_array(value, spec, name, dims)
+    wire = _WIRE_TYPES[spec.kind]
+    if isinstance(value, bool) or not isinstance(value, wire):
+        raise ValidationError(name, f"expected {_WIRE_NAMES[spec.kind]} on the wire, got {type(value).__name__}")
+    return value
+
+
+def _decode_array(value: Any, spec: Spec, name: str, dims: dict[str, tuple[int, str]]) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != 3:
+        raise DecodeError(name, "an array must be [dtype, shape, data]")
+    dtype_str, shape, data = value
+    want = wire_dtype(spec.dtype)
+    if dtype_str != want:
+        raise ValidationError(name, f"dtype {_printable(dtype_str)} where {want!r} is expected")
+    if not isinstance(shape, list) or len(shape) != len(spec.shape):
+        raise ValidationError(name, f"shape must be a list of {len(spec.shape)} sizes")
+    for axis, (got, expected) in enumerate(zip(shape, spec.shape, strict=True)):
+        if isinstance(got, bool) or not isinstance(got, int) or got < 0:
+            raise ValidationError(name, f"shape[{axis}] is not a non-negative integer")
+        if isinstance(expected, str):
+            bound = dims.setdefault(expected, (got, name))
+            if bound[0] != got:
+                raise ValidationError(
+                    name, f"axis {axis} has {got} entries but {expected}={bound[0]} in {bound[1]}"
+                )
+        elif got != expected:
+            raise ValidationError(name, f"shape {tuple(shape)} where axis {axis} must be {expected}")
+    if not isinstance(data, bytes):
+        raise DecodeError(name, f"array data must be msgpack bin, got {type(data).__name__}")
+    itemsize = spec.dtype.itemsize
+    expected_len = math.prod(shape) * itemsize
+    if len(data) != expected_len:
+        raise DecodeError(name, f"{len(data)} data bytes for shape {tuple(shape)} (expected {expected_len})")
+    return np.frombuffer(data, dtype=want).reshape(shape)
+
+
+def _check_limits(kwargs: Mapping[str, Any], specs: Mapping[str, Spec], dims: dict[str, tuple[int, str]],
+                  limits: DecodeLimits) -> None:
+    for dim, limit_name in _DIM_LIMITS.items():
+        if dim in dims:
+            got, field = dims[dim]
+            if got > getattr(limits, limit_name):
+                raise LimitError(field, f"{got} entries exceed {limit_name}={getattr(limits, limit_name)}")
+    if all(d in dims for d in _PIXEL_DIMS):
+        pixels = dims["h"][0] * dims["w"][0]
+        if pixels > limits.max_pixels:
+            raise LimitError(dims["h"][1], f"{pixels} pixels exceed max_pixels={limits.max_pixels}")
+    for name, spec in specs.items():
+        if spec.kind == "counters" and len(kwargs[name]) > limits.max_counters:
+            raise LimitError(name, f"{len(kwargs[name])} counters exceed max_counters={limits.max_counters}")
+        if spec.kind == "idents" and len(kwargs[name]) > limits.max_agents:
+            raise LimitError(name, f"{len(kwargs[name])} ids exceed max_agents={limits.max_agents}")
+
+
+def _printable(value: Any, width: int = 40) -> str:
+    """A bounded repr of hostile input, safe to put into an error message or a log."""
+    text = repr(value)
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
+def _short(err: Exception) -> str:
+    return _printable(str(err), 80).strip("'\"")

@@ -1,0 +1,388 @@
+"""The typed covis transport: one Zenoh session, covis messages in and out, presence.
+
+``Transport(swarm, config)`` opens a Zenoh session (:mod:`protocol.zenoh_config`) and offers:
+
+- ``publish(msg)``: the key follows from the message (``covis/<swarm>/agent/<msg.agent>/<kind>``,
+  ground truth on ``covis/<swarm>/sim/truth``); one Zenoh publisher per key, declared on first
+  use with the QoS of :mod:`protocol.qos`; a token bucket per key drops (and counts) publishes
+  that come faster than the configured rate.
+- ``subscribe(kind, callback, agent=None)``: every valid message of ``kind`` (from one agent,
+  or every agent through a wildcard) is passed to ``callback``. Samples are decoded and
+  validated first; a bad one is dropped, counted under its reason and logged once per
+  reason. A message whose agent id differs from the id in its key is dropped as
+  ``agent_mismatch`` (no agent may speak for another, whatever the access control does).
+- ``declare_alive(agent)`` / ``watch_presence(on_join, on_leave)``: Zenoh liveliness tokens.
+- ``stats()`` / ``counters()``: what was published, rate limited, received and dropped.
+
+Threading. Zenoh hands each subscription's samples to a bounded ring buffer
+(``TransportConfig.subscriber_queue``) that drops the oldest when full, so Zenoh's own
+threads never wait for Python. One covis worker thread per subscription drains the ring,
+decodes, validates and calls the callback; the callback must not block (hand the message to
+the owner's loop, e.g. with :class:`protocol.inbox.LatestInbox`). An exception in the
+callback is caught, counted and logged once; it never reaches Zenoh or stops the worker.
+Presence callbacks run on one Zenoh-managed Python thread per watch, under the same rules.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import logging
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from protocol.codec import decode, encode
+from protocol.errors import InputError, KeyExprError, ProtocolError
+from protocol.keys import (
+    agent_key,
+    agent_topic_wildcard,
+    alive_key,
+    alive_wildcard,
+    parse_key,
+    truth_key,
+    validate_ident,
+)
+from protocol.messages import Message, MessageKind
+from protocol.qos import KIND_QOS, ZENOH_CONGESTION, TokenBucket, bucket_for
+from protocol.zenoh_config import TransportConfig, build_zenoh_config
+
+log = logging.getLogger("covis.transport")
+
+MAX_REASONS_PER_KIND = 32  # distinct drop reasons kept per kind; hostile input cannot grow the table
+
+
+class PublishOutcome(enum.Enum):
+    """What :meth:`Transport.publish` did with a message."""
+
+    SENT = "sent"  # handed to Zenoh (which may still drop it on a full link: congestion DROP)
+    RATE_LIMITED = "rate_limited"  # faster than the key's rate limit: dropped and counted
+    FAILED = "failed"  # Zenoh refused it (e.g. the session is closing): counted and logged once
+
+
+class Subscription:
+    """One covis subscription: a Zenoh subscriber with a ring buffer and a worker thread.
+
+    The worker drains the ring and calls ``handle(sample)``; it ends when the subscriber is
+    undeclared (``close()``, or closing the transport).
+    """
+
+    def __init__(self, key: str, kind: MessageKind, zsub: zenoh.Subscriber, handle: Callable[[zenoh.Sample], None]):
+        self.key = key
+        self.kind = kind
+        self._zsub = zsub
+        self._handle = handle
+        self._thread = threading.Thread(target=self._run, name=f"covis-sub-{kind.value}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        handler = self._zsub.handler
+        while True:
+            try:
+                sample = handler.recv()
+            except zenoh.ZError:  # the channel is closed: the subscriber was undeclared
+                return
+            try:
+                self._handle(sample)
+            except Exception:  # never let one sample end the subscription
+                log.exception("internal error while handling a %s sample", self.kind.value)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Undeclare the subscriber and wait (up to ``timeout_s``) for the worker to finish."""
+        try:
+            self._zsub.undeclare()
+        except zenoh.ZError:
+            pass
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+
+    def __enter__(self) -> Subscription:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class Transport:
+    """A covis swarm member's Zenoh session (see the module docstring)."""
+
+    def __init__(self, swarm: str, config: TransportConfig | None = None, *,
+                 clock: Callable[[], int] = time.monotonic_ns):
+        self.swarm = validate_ident(swarm, "swarm")
+        self.config = config or TransportConfig()
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._buckets: dict[str, TokenBucket] = {}
+        self._subscriptions: list[Subscription] = []
+        self._tokens: list[zenoh.LivelinessToken] = []
+        self._counts: dict[str, defaultdict[str, int]] = {
+            name: defaultdict(int) for name in ("published", "rate_limited", "publish_failed", "received",
+                                                 "callback_errors")}
+        self._dropped: defaultdict[str, defaultdict[str, int]] = defaultdict(lambda: defaultdict(int))
+        self._logged: set[tuple[str, str]] = set()
+        self._closed = False
+        self.session = zenoh.open(build_zenoh_config(self.config))
+        """The underlying Zenoh session, for tools that need raw Zenoh (covis code uses this class)."""
+
+    # --- lifecycle -------------------------------------------------------------------------
+
+    def __enter__(self) -> Transport:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Undeclare everything, stop the worker threads and close the session. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            subscriptions, self._subscriptions = self._subscriptions, []
+            publishers, self._publishers = list(self._publishers.values()), {}
+            tokens, self._tokens = self._tokens, []
+        for sub in subscriptions:
+            sub.close()
+        for entity in (*publishers, *tokens):
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass
+        self.session.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def zid(self) -> str:
+        return str(self.session.zid())
+
+    def locators(self, timeout_s: float = 2.0) -> list[str]:
+        """The endpoints this session actually listens on (needs ``admin_space``; else [])."""
+        if not self.config.admin_space:
+            return []
+        role = "router" if self.config.mode.value == "router" else "peer"
+        key = f"@/{self.zid}/{role}"
+        try:
+            for reply in self.session.get(key, timeout=timeout_s):
+                if reply.ok is not None:
+                    return list(json.loads(reply.ok.payload.to_string()).get("locators", []))
+        except (zenoh.ZError, ValueError):
+            pass
+        return []
+
+    # --- publishing ------------------------------------------------------------------------
+
+    def key_of(self, msg: Message) -> str:
+        """The key ``msg`` is published on."""
+        if msg.KIND is MessageKind.TRUTH:
+            return truth_key(self.swarm)
+        return agent_key(self.swarm, msg.agent, msg.KIND.value)
+
+    def publish(self, msg: Message) -> PublishOutcome:
+        """Encode and publish ``msg``; never blocks on receivers (congestion control DROP)."""
+        key = self.key_of(msg)
+        kind = msg.KIND.value
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("publish() on a closed Transport")
+            bucket = self._buckets.get(key)
+            if bucket is None:
+                bucket = self._buckets[key] = bucket_for(msg.KIND, self.config.rate_limits)
+            if not bucket.allow(self._clock()):
+                self._counts["rate_limited"][kind] += 1
+                return PublishOutcome.RATE_LIMITED
+            publisher = self._publishers.get(key) or self._declare_publisher(key, msg.KIND)
+        payload = encode(msg)
+        try:
+            publisher.put(payload)
+        except zenoh.ZError as err:  # e.g. the session is closing; a flying agent carries on
+            self._count_once("publish_failed", kind, f"publish on {key} failed: {err}")
+            return PublishOutcome.FAILED
+        with self._lock:
+            self._counts["published"][kind] += 1
+        return PublishOutcome.SENT
+
+    def _declare_publisher(self, key: str, kind: MessageKind) -> zenoh.Publisher:
+        qos = KIND_QOS[kind]
+        publisher = self.session.declare_publisher(
+            key, congestion_control=ZENOH_CONGESTION[self.config.congestion], priority=qos.priority,
+            express=qos.express, reliability=qos.reliability)
+        self._publishers[key] = publisher
+        return publisher
+
+    # --- subscribing -----------------------------------------------------------------------
+
+    def subscribe(self, kind: MessageKind, callback: Callable[[Message], Any], *,
+                  agent: str | None = None) -> Subscription:
+        """Call ``callback(msg)`` for every valid ``kind`` message (of ``agent``, or of all).
+
+        Returns a :class:`Subscription`; closing the transport closes it too.
+        """
+        kind = MessageKind(kind)
+        if kind is MessageKind.TRUTH:
+            if agent is not None:
+                raise ValueError("ground truth has no sending agent; subscribe with agent=None")
+            key = truth_key(self.swarm)
+        elif agent is None:
+            key = agent_topic_wildcard(self.swarm, kind.value)
+        else:
+            key = agent_key(self.swarm, agent, kind.value)
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("subscribe() on a closed Transport")
+            zsub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(self.config.subscriber_queue))
+            sub = Subscription(key, kind, zsub, lambda sample: self._on_sample(kind, sample, callback))
+            self._subscriptions.append(sub)
+        sub.start()
+        return sub
+
+    def _on_sample(self, kind: MessageKind, sample: zenoh.Sample, callback: Callable[[Message], Any]) -> None:
+        """Validate one sample on the worker thread; drop and count anything wrong."""
+        msg = self._admit(kind, sample)
+        if msg is None:
+            return
+        try:
+            callback(msg)
+        except Exception:  # a subscriber's bug must not kill the worker or reach Zenoh
+            self._count_once("callback_errors", kind.value, f"callback for {kind.value} raised", exc_info=True)
+
+    def _admit(self, kind: MessageKind, sample: zenoh.Sample) -> Message | None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            self._drop(kind, "delete", "a DELETE sample on a covis data key")
+            return None
+        key = str(sample.key_expr)
+        try:
+            parsed = parse_key(key)
+            if len(sample.payload) > self.config.decode_limits.max_bytes:  # refuse before copying
+                return self._drop(kind, "LimitError:payload", f"{len(sample.payload)} bytes on {key}")
+            msg = decode(sample.payload.to_bytes(), self.config.decode_limits)
+        except ProtocolError as err:
+            return self._drop(kind, err.reason, f"on {key}: {err}")
+        if msg.KIND is not kind:
+            return self._drop(kind, "kind_mismatch", f"a {msg.KIND.value} message on {key}")
+        if parsed.swarm != self.swarm:  # cannot happen through our own key expressions
+            return self._drop(kind, "swarm_mismatch", f"swarm {parsed.swarm!r} on {key}")
+        if kind is not MessageKind.TRUTH and msg.agent != parsed.agent:
+            return self._drop(kind, "agent_mismatch", f"agent {msg.agent!r} published on {key}")
+        with self._lock:
+            self._counts["received"][kind.value] += 1
+        return msg
+
+    def _drop(self, kind: MessageKind, reason: str, detail: str) -> None:
+        with self._lock:
+            reasons = self._dropped[kind.value]
+            if reason not in reasons and len(reasons) >= MAX_REASONS_PER_KIND:
+                reason = "other"
+            reasons[reason] += 1
+            first = (kind.value, reason) not in self._logged
+            self._logged.add((kind.value, reason))
+        if first:
+            log.warning("dropped a %s sample (%s) %s; further drops for this reason are only counted",
+                        kind.value, reason, detail)
+
+    def _count_once(self, table: str, kind: str, text: str, *, exc_info: bool = False) -> None:
+        with self._lock:
+            self._counts[table][kind] += 1
+            first = (table, kind) not in self._logged
+            self._logged.add((table, kind))
+        if first:
+            log.error("%s; further occurrences are only counted", text, exc_info=exc_info)
+
+    # --- presence --------------------------------------------------------------------------
+
+    def declare_alive(self, agent: str) -> zenoh.LivelinessToken:
+        """Announce ``agent`` on ``covis/<swarm>/alive/<agent>`` until closed or the process dies."""
+        token = self.session.liveliness().declare_token(alive_key(self.swarm, agent))
+        with self._lock:
+            self._tokens.append(token)
+        return token
+
+    def watch_presence(self, on_join: Callable[[str], Any], on_leave: Callable[[str], Any]) -> PresenceWatch:
+        """Call ``on_join(agent)`` / ``on_leave(agent)`` as agents appear and disappear.
+
+        Agents already present are reported as joins right away (liveliness history). A joined
+        agent is reported to leave once: when it closes its transport, or when Zenoh loses its
+        session (link closed, or no keep-alive within ``lease_ms``). This session's own tokens
+        are reported too.
+        """
+        watch = PresenceWatch(self, on_join, on_leave)
+        zsub = self.session.liveliness().declare_subscriber(
+            alive_wildcard(self.swarm), zenoh.handlers.Callback(watch.on_sample), history=True)
+        watch.attach(zsub)
+        with self._lock:
+            self._subscriptions.append(watch)
+        return watch
+
+    # --- statistics ------------------------------------------------------------------------
+
+    def stats(self) -> dict[str, Any]:
+        """Plain-dict counters: ``published``, ``rate_limited``, ``publish_failed``,
+        ``received`` and ``callback_errors`` by kind, ``dropped`` by kind and reason."""
+        with self._lock:
+            out: dict[str, Any] = {name: dict(table) for name, table in self._counts.items()}
+            out["dropped"] = {kind: dict(reasons) for kind, reasons in self._dropped.items()}
+        return out
+
+    def counters(self) -> dict[str, int]:
+        """The same counters flattened for :class:`~protocol.messages.AgentStatus`:
+        ``tx.features``, ``rx.trajectory``, ``drop.features.agent_mismatch``..."""
+        s = self.stats()
+        names = {"published": "tx", "rate_limited": "rate_limited", "publish_failed": "tx_failed",
+                 "received": "rx", "callback_errors": "callback_errors"}
+        flat = {f"{short}.{kind}": n for table, short in names.items() for kind, n in s[table].items()}
+        for kind, reasons in s["dropped"].items():
+            flat.update({f"drop.{kind}.{reason}"[:128]: n for reason, n in reasons.items()})
+        return flat
+
+
+class PresenceWatch:
+    """A liveliness subscription reporting joins and leaves of swarm agents (thread-safe)."""
+
+    def __init__(self, transport: Transport, on_join: Callable[[str], Any], on_leave: Callable[[str], Any]):
+        self._transport = transport
+        self._on_join, self._on_leave = on_join, on_leave
+        self._present: set[str] = set()
+        self._lock = threading.Lock()
+        self._zsub: zenoh.Subscriber | None = None
+
+    def attach(self, zsub: zenoh.Subscriber) -> None:
+        self._zsub = zsub
+
+    def present(self) -> set[str]:
+        with self._lock:
+            return set(self._present)
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            parsed = parse_key(str(sample.key_expr))
+            if parsed.kind != "alive" or parsed.agent is None:
+                raise KeyExprError("key", f"{sample.key_expr} is not a liveliness key")
+        except InputError as err:
+            self._transport._drop(MessageKind.STATUS, "presence_key", str(err))
+            return
+        agent, joined = parsed.agent, sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            if joined == (agent in self._present):
+                return  # a duplicate report (history and live declaration overlap)
+            (self._present.add if joined else self._present.discard)(agent)
+        try:
+            (self._on_join if joined else self._on_leave)(agent)
+        except Exception:
+            self._transport._count_once("callback_errors", "presence", "presence callback raised", exc_info=True)
+
+    def close(self) -> None:
+        if self._zsub is not None:
+            try:
+                self._zsub.undeclare()
+            except zenoh.ZError:
+                pass
+            self._zsub = None
