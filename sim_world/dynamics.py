@@ -1,0 +1,565 @@
+"""Quadrotor dynamics driven by a PX4-like multicopter cascade, batched over vehicles.
+
+The vehicle is a rigid body with mass-normalised collective thrust ``f`` (m/s^2) along its body
+z axis and body rates ``omega_B`` that follow their setpoint with a first-order lag (an ideal
+inner rate loop). Around it runs the cascade of PX4's multicopter position controller:
+
+1. position P: ``v_sp = K_p (p_sp - p) + v_ff``, limited to the horizontal / up / down speeds;
+2. velocity PID: ``a_sp = K_v e_v + K_i int(e_v) - K_d a + a_ff``, integrator clamped and frozen
+   while landed;
+3. thrust vector ``a_sp + g e_z`` with the tilt limited to ``tilt_max_rad`` and the horizontal
+   part cut first when the thrust saturates (vertical priority), plus the yaw setpoint;
+4. attitude P, tilt first as in PX4 (the shortest arc from body z to the desired z, plus the
+   heading error about world z), giving a body-rate setpoint (with yaw-rate feed-forward)
+   clipped to the rate limits;
+5. first-order rate response and first-order thrust response, within ``[f_min, f_max]``.
+
+One design choice differs from PX4 on purpose: the attitude setpoint tilts along the full
+thrust vector ``a_sp + g e_z`` (a geometric controller), where PX4 tilts by the horizontal
+acceleration over g to stay robust to a mis-estimated hover thrust. The simulator knows its
+hover thrust exactly, so the full vector tracks aggressive feed-forward better.
+
+Setpoints follow PX4's offboard semantics per axis: a NaN entry (or ``None`` for the whole
+vector) means "not commanded". An axis with a position is position-controlled (velocity and
+acceleration then act as feed-forward); an axis with only a velocity is velocity-controlled;
+an axis with only an acceleration is driven open loop; an axis with nothing is held at zero
+velocity. ``setpoint=None`` while armed holds the position latched when the setpoint went away
+(on the ground it idles). Disarmed, the motors are off: the vehicle falls and rests.
+
+Ground contact: the body origin rests ``landing_gear_height_m`` above the ground height (a flat
+floor at z = 0 unless a ``ground`` function is given). On touchdown the vehicle stops, levels
+(keeping its yaw) and stays until the thrust lifts it. Wind is a mean plus Ornstein-Uhlenbeck
+gusts acting through linear rotor drag. Integration is semi-implicit Euler at
+``physics_rate_hz`` (>= 200 Hz) with exact exponential updates for the first-order lags and the
+rotation.
+
+Frames: W is ENU (z up), B is FLU. Units SI.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.geometry import project_to_so3, rot_z, yaw_of
+from protocol.config import require
+from protocol.errors import InputError
+
+GroundFn = Callable[[np.ndarray], np.ndarray]
+"""Ground height (m) under horizontal positions ``(n, 2)`` -> ``(n,)``."""
+
+_E_Z = np.array([0.0, 0.0, 1.0])
+
+
+def _vector_or_none(value, name: str) -> np.ndarray | None:
+    if value is None:
+        return None
+    arr = np.array(value, dtype=float).reshape(-1)
+    if arr.shape != (3,):
+        raise InputError(f"Setpoint.{name}", f"expected 3 values, got shape {np.shape(value)}")
+    if np.isinf(arr).any():
+        raise InputError(f"Setpoint.{name}", "must be finite or NaN (NaN = axis not commanded)")
+    arr.flags.writeable = False
+    return arr
+
+
+def _scalar_or_none(value, name: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise InputError(f"Setpoint.{name}", f"expected a number, got {type(value).__name__}")
+    if not math.isfinite(value):
+        raise InputError(f"Setpoint.{name}", "must be finite")
+    return float(value)
+
+
+@dataclass(frozen=True, eq=False)
+class Setpoint:
+    """What the position controller is asked to track, in W (ENU).
+
+    Each field may be ``None`` (not commanded); vector entries may be NaN (that axis not
+    commanded), as in PX4's trajectory setpoint. ``p_W`` (m), ``v_W`` (m/s), ``a_W`` (m/s^2):
+    position, velocity, acceleration; with a position, velocity and acceleration are
+    feed-forward. ``yaw_rad`` (ENU heading) and ``yaw_rate_radps``: with both, the rate is
+    feed-forward; with only the rate, the yaw setpoint integrates it.
+    """
+
+    p_W: np.ndarray | None = None
+    v_W: np.ndarray | None = None
+    a_W: np.ndarray | None = None
+    yaw_rad: float | None = None
+    yaw_rate_radps: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("p_W", "v_W", "a_W"):
+            object.__setattr__(self, name, _vector_or_none(getattr(self, name), name))
+        for name in ("yaw_rad", "yaw_rate_radps"):
+            object.__setattr__(self, name, _scalar_or_none(getattr(self, name), name))
+
+    @classmethod
+    def hold(cls, p_W, yaw_rad: float | None = None) -> Setpoint:
+        """Hold a position (and a heading, if given)."""
+        return cls(p_W=p_W, yaw_rad=yaw_rad)
+
+
+@dataclass(frozen=True)
+class QuadrotorParams:
+    """Quadrotor and controller parameters. Gains and limits default to PX4's multicopter defaults.
+
+    Vehicle: thrust between ``thrust_min_mps2`` (armed idle) and ``thrust_max_mps2`` (a
+    thrust-to-weight ratio of about 2.5), body-rate limits 220/220/200 deg/s, rate and thrust
+    lags of 30 ms and 20 ms, linear rotor drag 0.3 /s. Controller: MPC_XY_P 0.95, MPC_Z_P 1.0,
+    MPC_XY_VEL_P/I/D_ACC 1.8/0.4/0.2, MPC_Z_VEL_P/I/D_ACC 4.0/2.0/0.0, speeds 12 (horizontal),
+    3 (up), 1.5 (down) m/s, 45 deg tilt, MC_ROLL_P/MC_PITCH_P 6.5, MC_YAW_P 2.8.
+    Wind: none by default (``gust_sigma_mps`` 0).
+    """
+
+    gravity_mps2: float = 9.81
+    thrust_min_mps2: float = 1.0
+    thrust_max_mps2: float = 25.0
+    rate_max_radps: tuple[float, float, float] = (3.84, 3.84, 3.49)
+    rate_time_constant_s: float = 0.03
+    thrust_time_constant_s: float = 0.02
+    drag_per_s: float = 0.3
+    landing_gear_height_m: float = 0.05
+    pos_gain_xy: float = 0.95
+    pos_gain_z: float = 1.0
+    vel_p_xy: float = 1.8
+    vel_i_xy: float = 0.4
+    vel_d_xy: float = 0.2
+    vel_p_z: float = 4.0
+    vel_i_z: float = 2.0
+    vel_d_z: float = 0.0
+    vel_integral_max_mps2: float = 5.0
+    vel_max_xy_mps: float = 12.0
+    vel_max_up_mps: float = 3.0
+    vel_max_down_mps: float = 1.5
+    tilt_max_rad: float = math.radians(45.0)
+    att_gain_roll_pitch: float = 6.5
+    att_gain_yaw: float = 2.8
+    physics_rate_hz: float = 250.0
+    wind_mean_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_sigma_mps: float = 0.0
+    gust_time_constant_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        require(self.gravity_mps2 > 0, "gravity_mps2", "must be positive")
+        require(0 <= self.thrust_min_mps2 < self.gravity_mps2, "thrust_min_mps2", "must be in [0, g)")
+        require(self.thrust_max_mps2 > self.gravity_mps2, "thrust_max_mps2", "must exceed g to fly")
+        require(all(r > 0 for r in self.rate_max_radps), "rate_max_radps", "must be positive")
+        require(self.rate_time_constant_s > 0, "rate_time_constant_s", "must be positive")
+        require(self.thrust_time_constant_s > 0, "thrust_time_constant_s", "must be positive")
+        require(self.drag_per_s >= 0, "drag_per_s", "must be non-negative")
+        require(self.landing_gear_height_m >= 0, "landing_gear_height_m", "must be non-negative")
+        for name in ("pos_gain_xy", "pos_gain_z", "vel_p_xy", "vel_p_z", "att_gain_roll_pitch", "att_gain_yaw"):
+            require(getattr(self, name) > 0, name, "must be positive")
+        for name in ("vel_i_xy", "vel_d_xy", "vel_i_z", "vel_d_z", "vel_integral_max_mps2"):
+            require(getattr(self, name) >= 0, name, "must be non-negative")
+        for name in ("vel_max_xy_mps", "vel_max_up_mps", "vel_max_down_mps"):
+            require(getattr(self, name) > 0, name, "must be positive")
+        require(0 < self.tilt_max_rad < math.pi / 2, "tilt_max_rad", "must be in (0, pi/2)")
+        require(self.physics_rate_hz >= 200, "physics_rate_hz", "must be at least 200 Hz")
+        require(self.gust_sigma_mps >= 0, "gust_sigma_mps", "must be non-negative")
+        require(self.gust_time_constant_s > 0, "gust_time_constant_s", "must be positive")
+
+
+@dataclass(frozen=True, eq=False)
+class QuadrotorState:
+    """Kinematic state: ``p_W`` (m), ``v_W`` (m/s), attitude ``R_W_B``, ``omega_B`` (rad/s), thrust (m/s^2)."""
+
+    p_W: np.ndarray
+    v_W: np.ndarray
+    R_W_B: np.ndarray
+    omega_B: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    thrust_mps2: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name, shape in (("p_W", (3,)), ("v_W", (3,)), ("R_W_B", (3, 3)), ("omega_B", (3,))):
+            arr = np.array(getattr(self, name), dtype=float)
+            if arr.shape != shape or not np.isfinite(arr).all():
+                raise InputError(f"QuadrotorState.{name}", f"expected finite values of shape {shape}")
+            arr.flags.writeable = False
+            object.__setattr__(self, name, arr)
+        object.__setattr__(self, "thrust_mps2", float(self.thrust_mps2))
+
+    @property
+    def T_W_B(self) -> np.ndarray:
+        """The pose as a ``(4, 4)`` transform."""
+        T = np.eye(4)
+        T[:3, :3] = self.R_W_B
+        T[:3, 3] = self.p_W
+        return T
+
+    @property
+    def yaw_rad(self) -> float:
+        return float(yaw_of(self.R_W_B))
+
+    @classmethod
+    def at_rest(cls, p_W, yaw_rad: float = 0.0) -> QuadrotorState:
+        """Level, still, motors off, at ``p_W`` (put it on the ground: see :meth:`Quadrotor.resting`)."""
+        return cls(p_W=p_W, v_W=np.zeros(3), R_W_B=rot_z(yaw_rad), thrust_mps2=0.0)
+
+    @classmethod
+    def hovering(cls, p_W, yaw_rad: float = 0.0, gravity_mps2: float = 9.81) -> QuadrotorState:
+        """Level and still in the air with hover thrust."""
+        return cls(p_W=p_W, v_W=np.zeros(3), R_W_B=rot_z(yaw_rad), thrust_mps2=gravity_mps2)
+
+
+def flat_ground(xy: np.ndarray) -> np.ndarray:
+    """The default ground: a floor at z = 0."""
+    return np.zeros(np.shape(xy)[0])
+
+
+class QuadrotorFleet:
+    """``n`` quadrotors stepped together (one vectorised cascade for all of them).
+
+    ``rng`` drives the wind gusts only; without gusts the fleet is deterministic. Each vehicle's
+    command is a :class:`Setpoint` (or ``None``) and an armed flag, given per step.
+    """
+
+    def __init__(
+        self,
+        params: QuadrotorParams,
+        states: Sequence[QuadrotorState],
+        rng: np.random.Generator | None = None,
+        *,
+        ground: GroundFn | None = None,
+    ):
+        self.params = params
+        self.n = len(states)
+        self._rng = rng if rng is not None else np.random.default_rng(0)
+        self._ground = ground or flat_ground
+        self.p = np.array([s.p_W for s in states], dtype=float).reshape(self.n, 3)
+        self.v = np.array([s.v_W for s in states], dtype=float).reshape(self.n, 3)
+        self.R = np.array([s.R_W_B for s in states], dtype=float).reshape(self.n, 3, 3)
+        self.w = np.array([s.omega_B for s in states], dtype=float).reshape(self.n, 3)
+        self.f = np.array([s.thrust_mps2 for s in states], dtype=float).reshape(self.n)
+        self.a = np.zeros((self.n, 3))  # last acceleration, for the velocity loop's D term
+        self.integ = np.zeros((self.n, 3))
+        self.gust = np.zeros((self.n, 3))
+        self.hold_p = self.p.copy()
+        self.hold_yaw = yaw_of(self.R)
+        self.yaw_sp = self.hold_yaw.copy()
+        self.had_setpoint = np.zeros(self.n, dtype=bool)
+        self.on_ground = np.zeros(self.n, dtype=bool)
+        self._steps = 0
+        self._settle_on_ground()
+        self._kp = np.array([params.pos_gain_xy, params.pos_gain_xy, params.pos_gain_z])
+        self._kv = np.array([params.vel_p_xy, params.vel_p_xy, params.vel_p_z])
+        self._ki = np.array([params.vel_i_xy, params.vel_i_xy, params.vel_i_z])
+        self._kd = np.array([params.vel_d_xy, params.vel_d_xy, params.vel_d_z])
+        self._katt_rp = params.att_gain_roll_pitch
+        self._katt_yaw = params.att_gain_yaw
+        self._rate_max = np.array(params.rate_max_radps)
+        self._tan_tilt = math.tan(params.tilt_max_rad)
+        self._wind_mean = np.asarray(params.wind_mean_mps, dtype=float)
+
+    # --- state access -----------------------------------------------------------------
+
+    def state(self, i: int) -> QuadrotorState:
+        return QuadrotorState(self.p[i], self.v[i], self.R[i], self.w[i], self.f[i])
+
+    def set_state(self, i: int, state: QuadrotorState) -> None:
+        """Teleport vehicle ``i`` (controller memory is reset; ground contact re-evaluated)."""
+        self.p[i], self.v[i], self.R[i], self.w[i], self.f[i] = (
+            state.p_W, state.v_W, state.R_W_B, state.omega_B, state.thrust_mps2)
+        self.integ[i] = 0.0
+        self.a[i] = 0.0
+        self.hold_p[i] = state.p_W
+        self.hold_yaw[i] = self.yaw_sp[i] = yaw_of(state.R_W_B)
+        self.had_setpoint[i] = False
+        self.on_ground[i] = False
+        self._settle_on_ground(np.arange(self.n) == i)
+
+    def ground_height(self, xy: np.ndarray) -> np.ndarray:
+        return np.asarray(self._ground(np.asarray(xy, dtype=float).reshape(-1, 2)), dtype=float)
+
+    # --- stepping ---------------------------------------------------------------------
+
+    def step(self, dt_s: float, setpoints: Sequence[Setpoint | None], armed) -> None:
+        """Advance all vehicles by ``dt_s`` under constant commands (sub-stepped at the physics rate)."""
+        if not dt_s > 0:
+            return
+        cmd = self._command(setpoints, np.broadcast_to(np.asarray(armed, dtype=bool), (self.n,)))
+        n_sub = max(1, math.ceil(dt_s * self.params.physics_rate_hz - 1e-9))
+        h = dt_s / n_sub
+        for _ in range(n_sub):
+            self._substep(h, cmd)
+
+    def _command(self, setpoints: Sequence[Setpoint | None], armed: np.ndarray) -> _Command:
+        """Pack the setpoints into per-axis arrays and the masks the cascade needs (once per step)."""
+        if len(setpoints) != self.n:
+            raise ValueError(f"{len(setpoints)} setpoints for {self.n} vehicles")
+        sp_p = np.full((self.n, 3), np.nan)
+        sp_v = np.full((self.n, 3), np.nan)
+        sp_a = np.full((self.n, 3), np.nan)
+        sp_yaw = np.full(self.n, np.nan)
+        sp_rate = np.full(self.n, np.nan)
+        present = np.zeros(self.n, dtype=bool)
+        for i, sp in enumerate(setpoints):
+            if sp is None:
+                continue
+            present[i] = True
+            if sp.p_W is not None:
+                sp_p[i] = sp.p_W
+            if sp.v_W is not None:
+                sp_v[i] = sp.v_W
+            if sp.a_W is not None:
+                sp_a[i] = sp.a_W
+            if sp.yaw_rad is not None:
+                sp_yaw[i] = sp.yaw_rad
+            if sp.yaw_rate_radps is not None:
+                sp_rate[i] = sp.yaw_rate_radps
+        # Latch the hold position/heading when a vehicle's setpoint goes away, and hold them.
+        lost = ~present & self.had_setpoint
+        self.hold_p[lost] = self.p[lost]
+        self.hold_yaw[lost] = yaw_of(self.R[lost])
+        self.had_setpoint = present
+        sp_p[~present] = self.hold_p[~present]
+        sp_yaw[~present] = self.hold_yaw[~present]
+        has_p = np.isfinite(sp_p)
+        has_v = np.isfinite(sp_v)
+        acc_only = ~has_p & ~has_v & np.isfinite(sp_a)
+        return _Command(
+            has_p=has_p,
+            p=np.nan_to_num(sp_p),
+            # Velocity term: feed-forward with a position, the setpoint without, zero with nothing.
+            v=np.nan_to_num(sp_v),
+            a=np.nan_to_num(sp_a),
+            acc_only=acc_only,
+            closed=~acc_only,
+            has_yaw=np.isfinite(sp_yaw),
+            yaw=np.nan_to_num(sp_yaw),
+            has_rate=np.isfinite(sp_rate),
+            rate=np.nan_to_num(sp_rate),
+            armed=armed.copy(),
+        )
+
+    def _substep(self, h: float, cmd: _Command) -> None:
+        P = self.params
+        f_cmd, w_cmd = self._cascade(h, cmd)
+        f_cmd[~cmd.armed] = 0.0
+        w_cmd[~cmd.armed] = 0.0
+        # Actuators: first-order lags, discretised exactly.
+        self.f += (f_cmd - self.f) * (1.0 - math.exp(-h / P.thrust_time_constant_s))
+        self.w += (w_cmd - self.w) * (1.0 - math.exp(-h / P.rate_time_constant_s))
+        # Wind: Ornstein-Uhlenbeck gusts around the mean, acting through rotor drag.
+        if P.gust_sigma_mps > 0:
+            decay = math.exp(-h / P.gust_time_constant_s)
+            self.gust = decay * self.gust + (P.gust_sigma_mps * math.sqrt(1 - decay * decay)) * \
+                self._rng.standard_normal((self.n, 3))
+        wind = self._wind_mean + self.gust
+        # Rigid body (semi-implicit Euler; exact rotation update).
+        acc = self.f[:, None] * self.R[:, :, 2] - P.drag_per_s * (self.v - wind)
+        acc[:, 2] -= P.gravity_mps2
+        p_prev_xy = self.p[:, :2].copy()
+        was_on_ground = self.on_ground.copy()
+        self.v += acc * h
+        self.p += self.v * h
+        self.R = self.R @ _exp_so3(self.w * h)
+        self.a = acc
+        self._steps += 1
+        if self._steps % 256 == 0:  # rounding slowly un-orthonormalises products of rotations
+            self.R = project_to_so3(self.R)
+        self._ground_contact(p_prev_xy, was_on_ground)
+
+    def _cascade(self, h: float, cmd: _Command) -> tuple[np.ndarray, np.ndarray]:
+        """One evaluation of the position-velocity-attitude cascade: thrust and body-rate commands."""
+        P = self.params
+        g = P.gravity_mps2
+        # 1. position P (+ velocity feed-forward); velocity-only axes take the velocity setpoint.
+        v_sp = np.where(cmd.has_p, self._kp * (cmd.p - self.p) + cmd.v, cmd.v)
+        v_sp[cmd.acc_only] = 0.0
+        vxy2 = v_sp[:, 0] ** 2 + v_sp[:, 1] ** 2
+        too_fast = vxy2 > P.vel_max_xy_mps**2
+        if too_fast.any():
+            v_sp[too_fast, :2] *= (P.vel_max_xy_mps / np.sqrt(vxy2[too_fast]))[:, None]
+        np.clip(v_sp[:, 2], -P.vel_max_down_mps, P.vel_max_up_mps, out=v_sp[:, 2])
+        # 2. velocity PID (+ acceleration feed-forward). The integrator is frozen while landed
+        #    (PX4 resets it in the landed state) and unused on open-loop axes.
+        e_v = v_sp - self.v
+        self.integ += self._ki * e_v * h
+        self.integ[self.on_ground] = 0.0
+        self.integ[cmd.acc_only] = 0.0
+        np.clip(self.integ, -P.vel_integral_max_mps2, P.vel_integral_max_mps2, out=self.integ)
+        a_sp = np.where(cmd.closed, self._kv * e_v + self.integ - self._kd * self.a, 0.0) + cmd.a
+        # 3. thrust vector: tilt limit, then cut the horizontal part first when saturated.
+        thrust = a_sp
+        thrust[:, 2] = np.clip(thrust[:, 2] + g, 0.1 * g, P.thrust_max_mps2)  # cannot pull down
+        horiz = np.sqrt(thrust[:, 0] ** 2 + thrust[:, 1] ** 2)
+        max_h = np.minimum(thrust[:, 2] * self._tan_tilt,
+                           np.sqrt(np.maximum(P.thrust_max_mps2**2 - thrust[:, 2] ** 2, 0.0)))
+        cut = horiz > max_h
+        if cut.any():
+            thrust[cut, :2] *= (max_h[cut] / horiz[cut])[:, None]
+        z_d = thrust / np.sqrt(np.einsum("ij,ij->i", thrust, thrust))[:, None]
+        # Collective thrust: the desired vector projected on the current body z (as PX4 does).
+        z_b = self.R[:, :, 2]
+        f_cmd = np.clip(np.einsum("ij,ij->i", thrust, z_b), P.thrust_min_mps2, P.thrust_max_mps2)
+        # Landed without a climb demand: idle thrust (PX4's land detector keeps the motors at idle).
+        idle = self.on_ground & (thrust[:, 2] <= g)
+        f_cmd[idle] = P.thrust_min_mps2
+        # Heading: commanded, else integrate the commanded rate, else keep; on the ground with no
+        # heading command it follows the vehicle.
+        yaw_now = np.arctan2(self.R[:, 1, 0], self.R[:, 0, 0])
+        self.yaw_sp = np.where(cmd.has_yaw, cmd.yaw,
+                               np.where(cmd.has_rate, self.yaw_sp + cmd.rate * h, self.yaw_sp))
+        follow = self.on_ground & ~cmd.has_yaw
+        self.yaw_sp[follow] = yaw_now[follow]
+        # 4. attitude P, tilt first (PX4 AttitudeControl): the shortest arc from the body z to the
+        #    desired z, and the heading error about the body z. With PX4's yaw weight w the yaw part
+        #    of its mixed setpoint is w * e_yaw at gain K_yaw / w, i.e. K_yaw * e_yaw for small
+        #    errors, which is what is applied here.
+        axis_W = _cross(z_b, z_d)
+        sin_a = np.sqrt(np.einsum("ij,ij->i", axis_W, axis_W))
+        angle = np.arctan2(sin_a, np.einsum("ij,ij->i", z_b, z_d))
+        tilt_W = axis_W * (angle / np.maximum(sin_a, 1e-12))[:, None]
+        yaw_err = (self.yaw_sp - yaw_now + math.pi) % (2 * math.pi) - math.pi
+        # Heading is measured about the world z; its body-frame axis is R^T e_z (third row of R).
+        e_z_B = self.R[:, 2, :]
+        w_cmd = self._katt_rp * np.einsum("nji,nj->ni", self.R, tilt_W)
+        w_cmd += (self._katt_yaw * yaw_err + cmd.rate)[:, None] * e_z_B
+        np.clip(w_cmd, -self._rate_max, self._rate_max, out=w_cmd)
+        return f_cmd, w_cmd
+
+    def _ground_contact(self, p_prev_xy: np.ndarray, was_on_ground: np.ndarray) -> None:
+        """Vehicles at or below the ground rest on it; one already resting does not slide."""
+        z_ground = self.ground_height(self.p[:, :2]) + self.params.landing_gear_height_m
+        touch = self.p[:, 2] <= z_ground
+        if touch.any():
+            keep = touch & was_on_ground
+            self.p[keep, :2] = p_prev_xy[keep]
+            self._settle(touch, z_ground)
+        self.on_ground = touch
+
+    def _settle_on_ground(self, mask: np.ndarray | None = None) -> None:
+        """Put vehicles at or below the ground (all, or those in ``mask``) onto it."""
+        z_ground = self.ground_height(self.p[:, :2]) + self.params.landing_gear_height_m
+        below = self.p[:, 2] <= z_ground + 1e-9
+        mask = below if mask is None else (mask & below)
+        self._settle(mask, z_ground)
+        self.on_ground = self.on_ground | mask
+
+    def _settle(self, mask: np.ndarray, z_ground: np.ndarray) -> None:
+        """Still and level (heading kept) at the ground height."""
+        if not mask.any():
+            return
+        self.p[mask, 2] = z_ground[mask]
+        self.v[mask] = 0.0
+        self.w[mask] = 0.0
+        self.a[mask] = 0.0
+        self.R[mask] = rot_z(yaw_of(self.R[mask]))
+
+
+@dataclass(frozen=True)
+class _Command:
+    """Per-axis setpoint arrays of one fleet step (NaN replaced by 0 and masks)."""
+
+    has_p: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    acc_only: np.ndarray
+    closed: np.ndarray
+    has_yaw: np.ndarray
+    yaw: np.ndarray
+    has_rate: np.ndarray
+    rate: np.ndarray
+    armed: np.ndarray
+
+
+_I1, _I2 = [1, 2, 0], [2, 0, 1]
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of ``(n, 3)`` arrays (np.cross is slow for small batches)."""
+    return a[:, _I1] * b[:, _I2] - a[:, _I2] * b[:, _I1]
+
+
+def _exp_so3(phi: np.ndarray) -> np.ndarray:
+    """Rodrigues for ``(n, 3)`` rotation vectors (a lean version of agent.geometry.so3_exp)."""
+    theta2 = np.einsum("ij,ij->i", phi, phi)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    A = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+    B = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    S = np.zeros((phi.shape[0], 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    return np.eye(3) + A[:, None, None] * S + B[:, None, None] * (S @ S)
+
+
+class Quadrotor:
+    """One simulated quadrotor: the API a MAVLink endpoint (or a test) drives.
+
+    ``step(dt_s, setpoint, armed)`` advances it; ``state`` is a snapshot; ``on_ground`` tells
+    whether it rests on the ground. ``rng`` drives wind gusts (if enabled); ``ground`` gives
+    the terrain height (default: a floor at z = 0).
+    """
+
+    def __init__(
+        self,
+        params: QuadrotorParams,
+        state: QuadrotorState,
+        rng: np.random.Generator | None = None,
+        *,
+        ground: GroundFn | None = None,
+    ):
+        self._fleet = QuadrotorFleet(params, [state], rng, ground=ground)
+
+    @classmethod
+    def resting(
+        cls,
+        params: QuadrotorParams,
+        p_xy_m,
+        yaw_rad: float = 0.0,
+        rng: np.random.Generator | None = None,
+        *,
+        ground: GroundFn | None = None,
+    ) -> Quadrotor:
+        """A vehicle standing on the ground at horizontal position ``p_xy_m``, motors off."""
+        xy = np.asarray(p_xy_m, dtype=float).reshape(-1)[:2]
+        ground_fn = ground or flat_ground
+        z = float(np.asarray(ground_fn(xy[None, :]))[0]) + params.landing_gear_height_m
+        return cls(params, QuadrotorState.at_rest([xy[0], xy[1], z], yaw_rad), rng, ground=ground)
+
+    @property
+    def params(self) -> QuadrotorParams:
+        return self._fleet.params
+
+    @property
+    def state(self) -> QuadrotorState:
+        return self._fleet.state(0)
+
+    @state.setter
+    def state(self, value: QuadrotorState) -> None:
+        self._fleet.set_state(0, value)
+
+    @property
+    def on_ground(self) -> bool:
+        return bool(self._fleet.on_ground[0])
+
+    @property
+    def a_W(self) -> np.ndarray:
+        """Acceleration of the last physics step, m/s^2 in W (gravity included)."""
+        return self._fleet.a[0].copy()
+
+    def step(self, dt_s: float, setpoint: Setpoint | None, armed: bool) -> QuadrotorState:
+        """Advance by ``dt_s`` seconds. Not armed: motors off. Returns the new state."""
+        self._fleet.step(dt_s, [setpoint], np.array([bool(armed)]))
+        return self.state
+
+
+__all__ = [
+    "GroundFn",
+    "Quadrotor",
+    "QuadrotorFleet",
+    "QuadrotorParams",
+    "QuadrotorState",
+    "Setpoint",
+    "flat_ground",
+]
