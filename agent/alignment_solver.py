@@ -1,0 +1,481 @@
+"""The joint alignment solve (paper eq. 4-8): pose corrections and shared landmarks.
+
+Variables: one twist ``xi_i = [rho, phi]`` per agent (the correction, applied on the left:
+``T_W_B_i = exp(xi_i) @ T~_W_B_i``) and one position ``p_k`` in W per landmark. Cost::
+
+    sum_i xi_i^T Lp_i xi_i  +  sum_obs rho( r^T Lm r ),   r = R_i^T (p_k - t_i) - p~_B   (in B_i)
+
+with ``Lp_i = Sigma_p,i^-1`` and ``Lm = Sigma_m^-1`` (the per-feature covariance in the body
+frame, so its weight does not change with the pose), ``rho`` the identity or a robust loss on
+the squared whitened norm of each 3-vector residual. (This is twice scipy's ``cost``.)
+
+Jacobians, at the current estimate (``J`` is the SE(3) left Jacobian of ``xi_i``, because the
+variable is the twist itself and the prior residual ``r_p = xi_i`` is then exactly linear)::
+
+    dr/dxi_i = -R_i^T [I, -S(p_k)] J(xi_i)          dr/dp_k = R_i^T
+
+Gauss-Newton with Levenberg-Marquardt damping (Marquardt's diagonal scaling, Nielsen's
+update of lambda), robust losses by iteratively reweighting. Each landmark's 3x3 block is
+eliminated by the Schur complement, so one iteration solves a 6N x 6N system; all
+accumulation is vectorised over observations (``np.add.reduceat`` over landmark-sorted
+observations, ``np.bincount`` into agent blocks). Marginal covariances come from the
+inverse of the undamped reduced system at the solution.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.geometry import skew
+from protocol.config import require
+
+
+class RobustLoss(enum.Enum):
+    """Loss on the squared whitened norm ``s`` of a measurement residual (scale ``c``)."""
+
+    NONE = "none"  # rho(s) = s
+    HUBER = "huber"  # s for sqrt(s) <= c, else 2 c sqrt(s) - c^2
+    CAUCHY = "cauchy"  # c^2 log(1 + s / c^2)
+
+
+class SolverStatus(enum.Enum):
+    """Why the iteration stopped."""
+
+    CONVERGED = "converged"  # step norm below the tolerance
+    MAX_ITERATIONS = "max_iterations"  # iteration cap reached (the result is still the best so far)
+    STALLED = "stalled"  # lambda grew past its cap without an improving step
+    NUMERICAL_FAILURE = "numerical_failure"  # singular or non-finite system: nothing solved
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Gauss-Newton / Levenberg-Marquardt settings.
+
+    ``loss`` and ``loss_scale`` (in standard deviations of the whitened 3-vector residual):
+    the robust loss, quadratic up to ``loss_scale``. ``max_iterations``: cap on linear solves.
+    ``step_tolerance``: stop when ``|step| <= tol (|x| + tol)`` over all variables (metres,
+    radians). ``initial_lambda``, ``max_lambda``: the damping, relative to the diagonal.
+    """
+
+    loss: RobustLoss = RobustLoss.HUBER
+    loss_scale: float = 3.0
+    max_iterations: int = 30
+    step_tolerance: float = 1e-10
+    initial_lambda: float = 1e-6
+    max_lambda: float = 1e10
+
+    def __post_init__(self) -> None:
+        require(self.loss_scale > 0.0, "loss_scale", "must be positive")
+        require(self.max_iterations >= 1, "max_iterations", "must be at least 1")
+        require(self.step_tolerance > 0.0, "step_tolerance", "must be positive")
+        require(self.initial_lambda >= 0.0, "initial_lambda", "must be non-negative")
+        require(self.max_lambda > self.initial_lambda, "max_lambda", "must exceed initial_lambda")
+
+
+@dataclass(frozen=True)
+class AlignmentProblem:
+    """One solve. N agents, K landmarks, M observations (each of one landmark by one agent).
+
+    ``T_W_B (N, 4, 4)``: prior pose estimates. ``prior_info (N, 6, 6)``: inverse prior
+    covariances over ``[rho (m), phi (rad)]``. ``obs_agent, obs_landmark (M,)``: indices;
+    one agent observes a landmark at most once. ``obs_p_B (M, 3)`` (m): measured position in
+    the observer's body frame. ``obs_info (M, 3, 3)`` (1/m^2): inverse covariance of that.
+    """
+
+    T_W_B: np.ndarray
+    prior_info: np.ndarray
+    obs_agent: np.ndarray
+    obs_landmark: np.ndarray
+    obs_p_B: np.ndarray
+    obs_info: np.ndarray
+    n_landmarks: int
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.T_W_B.shape[0])
+
+
+@dataclass(frozen=True)
+class SolverResult:
+    """Solution and diagnostics. Shapes as in :class:`AlignmentProblem`.
+
+    ``xi (N, 6)``: corrections; ``T_W_B``: corrected poses; ``landmarks_W (K, 3)``.
+    ``xi_cov (N, 6, 6)``: marginal covariance of each ``xi``; ``pose_cov (N, 6, 6)``: the same
+    as a left perturbation of the corrected pose (``J xi_cov J^T``); ``xi_cov_joint (6N, 6N)``;
+    ``landmark_cov (K, 3, 3)``. ``chi2 (M,)``: squared whitened residual norms at the
+    solution, ``weights (M,)`` the robust weights. Costs as in the module docstring.
+    """
+
+    xi: np.ndarray
+    T_W_B: np.ndarray
+    landmarks_W: np.ndarray
+    xi_cov: np.ndarray
+    pose_cov: np.ndarray
+    xi_cov_joint: np.ndarray
+    landmark_cov: np.ndarray
+    residuals_B: np.ndarray
+    chi2: np.ndarray
+    weights: np.ndarray
+    iterations: int
+    initial_cost: float
+    final_cost: float
+    status: SolverStatus
+
+    @property
+    def converged(self) -> bool:
+        return self.status is SolverStatus.CONVERGED
+
+
+# --- SE(3) exponential and left Jacobian --------------------------------------------------
+
+_MEASURABLE = 1e-12  # relative cost change below which accept/reject is decided by the model
+_SERIES_ANGLE = 0.1  # below this all coefficients use their Taylor series (no cancellation)
+
+
+def _coefficients(theta: np.ndarray):
+    """sin(t)/t, (1-cos t)/t^2, (t-sin t)/t^3 and Barfoot's two Q coefficients, stable for all t."""
+    small = theta < _SERIES_ANGLE
+    t = np.where(small, 1.0, theta)
+    s2 = theta * theta
+    s4, s6, s8 = s2 * s2, s2 * s2 * s2, s2 * s2 * s2 * s2
+    sin, cos = np.sin(t), np.cos(t)
+    a = np.where(small, 1 - s2 / 6 + s4 / 120 - s6 / 5040 + s8 / 362880, sin / t)
+    b = np.where(small, 0.5 - s2 / 24 + s4 / 720 - s6 / 40320 + s8 / 3628800, (1 - cos) / t**2)
+    c = np.where(small, 1 / 6 - s2 / 120 + s4 / 5040 - s6 / 362880, (t - sin) / t**3)
+    d = np.where(small, 1 / 24 - s2 / 720 + s4 / 40320 - s6 / 3628800, (t * t + 2 * cos - 2) / (2 * t**4))
+    e = np.where(small, 1 / 120 - s2 / 2520 + s4 / 120960 - s6 / 9979200, (2 * t - 3 * sin + t * cos) / (2 * t**5))
+    return a, b, c, d, e
+
+
+def se3_exp_and_left_jacobian(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``exp(xi)`` as ``R (..., 3, 3)``, ``t (..., 3)``, and the left Jacobian ``J (..., 6, 6)``.
+
+    ``exp(xi + d) ~ exp(J d) exp(xi)``; ``J = [[J_l(phi), Q(rho, phi)], [0, J_l(phi)]]`` with
+    Barfoot's ``Q``. Equal to :func:`agent.geometry.se3_exp` (tested); one shared set of
+    coefficients makes it cheap enough for every solver iteration.
+    """
+    xi = np.asarray(xi, dtype=float)
+    rho, phi = xi[..., :3], xi[..., 3:]
+    th = np.linalg.norm(phi, axis=-1)[..., None, None]
+    a, b, c, d, e = _coefficients(th)
+    P, Rh = skew(phi), skew(rho)
+    PP = P @ P
+    eye = np.eye(3)
+    R = eye + a * P + b * PP
+    Jl = eye + b * P + c * PP
+    t = np.einsum("...ij,...j->...i", Jl, rho)
+    PR, RP = P @ Rh, Rh @ P
+    PRP = PR @ P
+    Q = 0.5 * Rh + c * (PR + RP + PRP) + d * (P @ PR + RP @ P - 3 * PRP) + e * (PRP @ P + P @ PRP)
+    J = np.zeros((*xi.shape[:-1], 6, 6))
+    J[..., :3, :3] = Jl
+    J[..., 3:, 3:] = Jl
+    J[..., :3, 3:] = Q
+    return R, t, J
+
+
+def se3_left_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Left Jacobian of SE(3) for ``xi = [rho, phi]``. ``(..., 6) -> (..., 6, 6)``."""
+    return se3_exp_and_left_jacobian(xi)[2]
+
+
+# --- the solver ----------------------------------------------------------------------------
+
+
+def robust_rho_and_weight(s: np.ndarray, loss: RobustLoss, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """Loss ``rho(s)`` and IRLS weight ``rho'(s)`` of squared whitened norms ``s``."""
+    if loss is RobustLoss.NONE:
+        return s, np.ones_like(s)
+    if loss is RobustLoss.HUBER:
+        r = np.sqrt(s)
+        inside = r <= c
+        return np.where(inside, s, 2 * c * r - c * c), np.where(inside, 1.0, c / np.maximum(r, 1e-300))
+    c2 = c * c
+    return c2 * np.log1p(s / c2), 1.0 / (1.0 + s / c2)
+
+
+def _sym3_inverse(H: np.ndarray) -> np.ndarray:
+    """Inverse of symmetric ``(K, 3, 3)`` matrices by cofactors (several times faster than LAPACK here).
+
+    Raises ``LinAlgError`` if any is singular or not positive definite.
+    """
+    a, b, c = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
+    d, e, f = H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A + b * B + c * C
+    if det.size and not (np.all(det > 0) and np.all(np.isfinite(det))):
+        raise np.linalg.LinAlgError("landmark block is singular")
+    out = np.stack([A, B, C, B, D, E, C, E, F], axis=-1).reshape(-1, 3, 3)
+    return out / det[:, None, None]
+
+
+class _Structure:
+    """Index bookkeeping of a problem that stays fixed across iterations.
+
+    Observations are sorted by landmark. Besides each observation with itself, the Schur
+    complement couples every unordered pair of observations of one landmark; those pairs are
+    listed once (their mirror image is added as a block transpose).
+    """
+
+    def __init__(self, prob: AlignmentProblem):
+        order = np.argsort(prob.obs_landmark, kind="stable")
+        self.order = order
+        self.agent = np.asarray(prob.obs_agent, dtype=np.int64)[order]
+        self.landmark = np.asarray(prob.obs_landmark, dtype=np.int64)[order]
+        self.z = np.asarray(prob.obs_p_B, dtype=float)[order]
+        self.info = np.ascontiguousarray(np.asarray(prob.obs_info, dtype=float)[order])
+        self.N, self.K, self.M = prob.n_agents, int(prob.n_landmarks), int(self.agent.shape[0])
+        counts = np.bincount(self.landmark, minlength=self.K)
+        if self.K and counts.min() == 0:
+            raise ValueError("obs_landmark: every landmark needs at least one observation")
+        self.starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        # Unordered pairs within each landmark, built per distinct track size: a loop over at
+        # most N sizes, not over landmarks.
+        o1s, o2s = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)]
+        for cnt in np.unique(counts):
+            iu, ju = np.triu_indices(int(cnt), k=1)
+            if iu.size == 0:
+                continue
+            base = self.starts[np.flatnonzero(counts == cnt)][:, None]
+            o1s.append((base + iu).ravel())
+            o2s.append((base + ju).ravel())
+        o1, o2 = np.concatenate(o1s), np.concatenate(o2s)
+        porder = np.argsort(self.landmark[o1], kind="stable")
+        self.o1, self.o2 = o1[porder], o2[porder]
+        self.pair_landmark = self.landmark[self.o1]
+        pair_block = self.agent[self.o1] * self.N + self.agent[self.o2]
+        R0 = np.asarray(prob.T_W_B, dtype=float)
+        self.prior_R, self.prior_t = np.ascontiguousarray(R0[:, :3, :3]), np.ascontiguousarray(R0[:, :3, 3])
+        self.prior_info = np.asarray(prob.prior_info, dtype=float)
+        e36, e6 = np.arange(36), np.arange(6)
+        self.agent_idx36 = (self.agent[:, None] * 36 + e36).ravel()
+        self.pair_idx36 = (pair_block[:, None] * 36 + e36).ravel()
+        self.agent_idx6 = (self.agent[:, None] * 6 + e6).ravel()
+
+
+def _sum_by_agent(st: _Structure, X: np.ndarray) -> np.ndarray:
+    """Sum per-observation ``(M, 6, 6)`` or ``(M, 6)`` arrays into agent blocks."""
+    if X.ndim == 3:
+        return np.bincount(st.agent_idx36, weights=X.reshape(-1), minlength=st.N * 36).reshape(st.N, 6, 6)
+    return np.bincount(st.agent_idx6, weights=X.reshape(-1), minlength=st.N * 6).reshape(st.N, 6)
+
+
+def _sum_by_landmark(st: _Structure, X: np.ndarray) -> np.ndarray:
+    if st.M == 0:
+        return np.zeros((st.K, *X.shape[1:]))
+    return np.add.reduceat(X, st.starts, axis=0)
+
+
+def _block_diag(blocks: np.ndarray) -> np.ndarray:
+    """``(N, 6, 6) -> (6N, 6N)`` block-diagonal matrix."""
+    N = blocks.shape[0]
+    out = np.zeros((N, 6, N, 6))
+    out[np.arange(N), :, np.arange(N), :] = blocks
+    return out.reshape(6 * N, 6 * N)
+
+
+class _Evaluation:
+    """Residuals and cost at one point (kept to linearise there if the step is accepted)."""
+
+    def __init__(self, st: _Structure, cfg: SolverConfig, xi: np.ndarray, p: np.ndarray):
+        self.xi, self.p = xi, p
+        Re, te, self.J = se3_exp_and_left_jacobian(xi)
+        self.R = Re @ st.prior_R  # (N, 3, 3): T = exp(xi) T~
+        self.t = np.einsum("nij,nj->ni", Re, st.prior_t) + te
+        self.Ra = self.R[st.agent]
+        self.pl = p[st.landmark]
+        self.r = np.einsum("mji,mj->mi", self.Ra, self.pl - self.t[st.agent]) - st.z
+        self.Lr = np.einsum("mij,mj->mi", st.info, self.r)
+        self.s = np.sum(self.r * self.Lr, axis=1)
+        rho, self.w = robust_rho_and_weight(self.s, cfg.loss, cfg.loss_scale)
+        prior = np.sum(xi * np.einsum("nij,nj->ni", st.prior_info, xi))
+        self.cost = float(prior + rho.sum())
+
+
+class _Linearization:
+    """Normal-equation blocks at one point, with pose blocks over the left increment delta.
+
+    A landmark observation moves by ``[I, -S(p)] delta`` under ``T <- exp(delta) T``; the
+    variable ``xi`` relates to delta by ``delta = J(xi) dxi``, applied on the reduced system.
+    """
+
+    def __init__(self, st: _Structure, ev: _Evaluation):
+        w = ev.w
+        Ra = ev.Ra
+        RaT = np.ascontiguousarray(np.swapaxes(Ra, 1, 2))
+        Cw = st.info if np.all(w == 1.0) else w[:, None, None] * st.info
+        CW = Ra @ Cw @ RaT  # observation information in W (= landmark block)
+        eps = np.einsum("mij,mj->mi", Ra, w[:, None] * ev.Lr)  # weighted residual in W
+        Sp = skew(ev.pl)
+        SCW = Sp @ CW
+        # H_delta,p = -G^T CW with G = [I, -S(p)]  ->  -[CW; S CW]
+        self.Hxp = -np.concatenate([CW, SCW], axis=1)  # (M, 6, 3)
+        self.HxpT = np.ascontiguousarray(np.swapaxes(self.Hxp, 1, 2))  # (M, 3, 6)
+        Hxx_o = np.empty((st.M, 6, 6))
+        Hxx_o[:, :3, :3] = CW
+        Hxx_o[:, 3:, :3] = SCW
+        Hxx_o[:, :3, 3:] = np.swapaxes(SCW, 1, 2)
+        Hxx_o[:, 3:, 3:] = -(SCW @ Sp)
+        self.Hxx = _sum_by_agent(st, Hxx_o)  # (N, 6, 6), delta coordinates
+        self.Dx = np.maximum(np.diagonal(self.Hxx, axis1=1, axis2=2), 1e-12)
+        self.gx = -np.concatenate([eps, np.einsum("mij,mj->mi", Sp, eps)], axis=1)  # (M, 6), summed later
+        self.Hpp = _sum_by_landmark(st, CW)
+        self.gp = _sum_by_landmark(st, eps)
+        self.J = ev.J
+        self.xi = ev.xi
+
+
+def _reduced_system(st: _Structure, lin: _Linearization, lam: float):
+    """Damped Schur complement on the landmarks, in xi coordinates.
+
+    Returns ``S (6N, 6N)``, ``b (6N,)``, ``Hpp_inv (K, 3, 3)``, ``Y (M, 6, 3)`` and the
+    damping diagonals. Damping ``lam diag(.)`` is applied to the delta pose blocks and to the
+    landmark blocks before elimination.
+    """
+    N = st.N
+    Dp = np.maximum(np.diagonal(lin.Hpp, axis1=1, axis2=2), 1e-12)
+    Hpp = lin.Hpp.copy()
+    if lam:
+        Hpp[:, [0, 1, 2], [0, 1, 2]] += lam * Dp
+    Hpp_inv = _sym3_inverse(Hpp)
+    Y = lin.Hxp @ Hpp_inv[st.landmark]  # (M, 6, 3)
+    Sd_blocks = lin.Hxx - _sum_by_agent(st, Y @ lin.HxpT)  # each observation with itself
+    if lam:
+        Sd_blocks[:, np.arange(6), np.arange(6)] += lam * lin.Dx
+    Sd = np.zeros((N, N, 6, 6))
+    Sd[np.arange(N), np.arange(N)] = Sd_blocks
+    if st.o1.size:
+        fill = Y[st.o1] @ lin.HxpT[st.o2]  # (P, 6, 6), block (a1, a2) with a1 != a2
+        acc = np.bincount(st.pair_idx36, weights=fill.reshape(-1), minlength=N * N * 36).reshape(N, N, 6, 6)
+        Sd -= acc + acc.transpose(1, 0, 3, 2)
+    Sd = Sd.transpose(0, 2, 1, 3).reshape(6 * N, 6 * N)
+    bd = _sum_by_agent(st, lin.gx - np.einsum("mij,mj->mi", Y, lin.gp[st.landmark])).reshape(-1)
+    Jb = _block_diag(lin.J)
+    S = Jb.T @ Sd @ Jb + _block_diag(st.prior_info)
+    b = Jb.T @ bd + np.einsum("nij,nj->ni", st.prior_info, lin.xi).reshape(-1)
+    return S, b, Hpp_inv, Y, Dp
+
+
+def _back_substitute(st: _Structure, lin: _Linearization, Hpp_inv: np.ndarray, ddelta: np.ndarray) -> np.ndarray:
+    """Landmark steps ``dp = -Hpp^-1 (gp + H_p,delta ddelta)`` for pose increments ``ddelta (N, 6)``."""
+    rhs = lin.gp + _sum_by_landmark(st, np.einsum("mij,mj->mi", lin.HxpT, ddelta[st.agent]))
+    return -np.einsum("kij,kj->ki", Hpp_inv, rhs)
+
+
+def initial_landmarks(prob: AlignmentProblem) -> np.ndarray:
+    """Each landmark at the mean of its observations mapped through the prior poses. ``(K, 3)``."""
+    T = np.asarray(prob.T_W_B, dtype=float)[prob.obs_agent]
+    pw = np.einsum("mij,mj->mi", T[:, :3, :3], prob.obs_p_B) + T[:, :3, 3]
+    out = np.zeros((int(prob.n_landmarks), 3))
+    np.add.at(out, prob.obs_landmark, pw)
+    counts = np.bincount(prob.obs_landmark, minlength=int(prob.n_landmarks))
+    return out / np.maximum(counts, 1)[:, None]
+
+
+def solve_alignment(
+    prob: AlignmentProblem, config: SolverConfig, landmarks0: np.ndarray | None = None
+) -> SolverResult:
+    """Solve ``prob`` from ``xi = 0`` and ``landmarks0`` (default :func:`initial_landmarks`)."""
+    st = _Structure(prob)
+    N = st.N
+    p0 = initial_landmarks(prob) if landmarks0 is None else np.array(landmarks0, dtype=float)
+    ev = _Evaluation(st, config, np.zeros((N, 6)), p0)
+    initial_cost = ev.cost
+    lam, nu = config.initial_lambda, 2.0
+    status = SolverStatus.MAX_ITERATIONS
+    iterations = 0
+    lin = None
+    try:
+        while iterations < config.max_iterations:
+            if lin is None:
+                lin = _Linearization(st, ev)
+            iterations += 1
+            S, b, Hpp_inv, _, Dp = _reduced_system(st, lin, lam)
+            dxi = np.linalg.solve(S, -b).reshape(N, 6)
+            ddelta = np.einsum("nij,nj->ni", lin.J, dxi)
+            dp = _back_substitute(st, lin, Hpp_inv, ddelta)
+            if not (np.all(np.isfinite(dxi)) and np.all(np.isfinite(dp))):
+                raise np.linalg.LinAlgError("non-finite step")
+            step = np.sqrt(np.sum(dxi * dxi) + np.sum(dp * dp))
+            size = np.sqrt(np.sum(ev.xi * ev.xi) + np.sum(ev.p * ev.p))
+            small = step <= config.step_tolerance * (size + config.step_tolerance)
+            trial = _Evaluation(st, config, ev.xi + dxi, ev.p + dp)
+            # Decrease predicted by the damped quadratic model (cost = 2 x scipy's, gradient 2 g).
+            g_xi = np.einsum("nji,nj->ni", lin.J, _sum_by_agent(st, lin.gx)) + np.einsum(
+                "nij,nj->ni", st.prior_info, ev.xi
+            )
+            pred = -(np.sum(g_xi * dxi) + np.sum(lin.gp * dp)) + lam * (
+                np.sum(lin.Dx * ddelta * ddelta) + np.sum(Dp * dp * dp)
+            )
+            actual = ev.cost - trial.cost
+            # Below ~1e-12 of the cost, the change is lost in rounding: the ratio cannot judge
+            # such a step, and the model (exact Jacobians) can be trusted for it.
+            unmeasurable = pred <= _MEASURABLE * max(ev.cost, 1e-300)
+            if np.isfinite(trial.cost) and (actual > 0 or unmeasurable or (small and actual >= 0)):
+                ratio = actual / pred if pred > 0 and not unmeasurable else 1.0
+                ev, lin = trial, None
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+                nu = 2.0
+            else:
+                lam = max(lam, 1e-12) * nu
+                nu *= 2.0
+            if small:
+                status = SolverStatus.CONVERGED
+                break
+            if lam > config.max_lambda:
+                status = SolverStatus.STALLED
+                break
+        return _finish(st, ev, initial_cost, iterations, status)
+    except np.linalg.LinAlgError:
+        return _failure(st, prob, p0, initial_cost, iterations)
+
+
+def _finish(st: _Structure, ev: _Evaluation, initial_cost: float, iterations: int, status: SolverStatus):
+    """Marginal covariances from the undamped reduced system at the solution."""
+    N = st.N
+    lin = _Linearization(st, ev)
+    S, _, Hpp_inv, Y, _ = _reduced_system(st, lin, 0.0)
+    L = np.linalg.cholesky(S)  # raises LinAlgError if S is not positive definite
+    Linv = np.linalg.solve(L, np.eye(6 * N))
+    cov = Linv.T @ Linv
+    cov = 0.5 * (cov + cov.T)
+    # In delta coordinates (left perturbation of the corrected pose): J cov J^T.
+    Jb = _block_diag(ev.J)
+    cov_d = Jb @ cov @ Jb.T
+    blocks = cov.reshape(N, 6, N, 6).transpose(0, 2, 1, 3)
+    blocks_d = cov_d.reshape(N, 6, N, 6).transpose(0, 2, 1, 3)
+    xi_cov = blocks[np.arange(N), np.arange(N)].copy()
+    pose_cov = blocks_d[np.arange(N), np.arange(N)].copy()
+    # Landmark marginals: Hpp^-1 + sum over observer pairs of Y1^T cov_delta(a1, a2) Y2.
+    YT = np.swapaxes(Y, 1, 2)
+    lm_cov = Hpp_inv + _sum_by_landmark(st, YT @ blocks_d[st.agent, st.agent] @ Y)
+    if st.o1.size:
+        cross = YT[st.o1] @ blocks_d[st.agent[st.o1], st.agent[st.o2]] @ Y[st.o2]
+        acc = np.zeros((st.K, 3, 3))
+        np.add.at(acc, st.pair_landmark, cross + np.swapaxes(cross, 1, 2))
+        lm_cov += acc
+    inv_order = np.argsort(st.order)
+    T = np.zeros((N, 4, 4))
+    T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = ev.R, ev.t, 1.0
+    return SolverResult(
+        xi=ev.xi, T_W_B=T, landmarks_W=ev.p, xi_cov=xi_cov, pose_cov=0.5 * (pose_cov + np.swapaxes(pose_cov, 1, 2)),
+        xi_cov_joint=cov, landmark_cov=0.5 * (lm_cov + np.swapaxes(lm_cov, 1, 2)),
+        residuals_B=ev.r[inv_order], chi2=ev.s[inv_order], weights=ev.w[inv_order],
+        iterations=iterations, initial_cost=initial_cost, final_cost=ev.cost, status=status,
+    )
+
+
+def _failure(st: _Structure, prob: AlignmentProblem, p0: np.ndarray, initial_cost: float, iterations: int):
+    N, K = st.N, st.K
+    nan6 = np.full((N, 6, 6), np.nan)
+    return SolverResult(
+        xi=np.zeros((N, 6)), T_W_B=np.array(prob.T_W_B, dtype=float), landmarks_W=p0, xi_cov=nan6, pose_cov=nan6.copy(),
+        xi_cov_joint=np.full((6 * N, 6 * N), np.nan), landmark_cov=np.full((K, 3, 3), np.nan),
+        residuals_B=np.full((st.M, 3), np.nan), chi2=np.full(st.M, np.nan), weights=np.ones(st.M),
+        iterations=iterations, initial_cost=initial_cost, final_cost=float("nan"),
+        status=SolverStatus.NUMERICAL_FAILURE,
+    )

@@ -1,0 +1,244 @@
+"""Pairwise feature matching: descriptor matches, then geometric verification by RANSAC.
+
+Two stages, each pure and batched:
+
+1. :func:`match_descriptors`: mutual nearest neighbours in Hamming distance, a ratio test
+   (in both directions, so ``match(a, b)`` is ``match(b, a)`` with the roles swapped) and a
+   maximum distance. Ties are never matches: the ratio test is strict.
+2. :func:`verify_rigid`: the matched points of the two agents, each mapped into W through
+   its owner's current pose estimate, must agree up to one rigid transform ``D`` (the
+   relative drift of the two estimates): ``p_a^W ~ D p_b^W``. RANSAC draws 3-point samples,
+   fits each by Kabsch, scores all hypotheses at once (MSAC) and refines the best on its
+   inliers. The inliers are the covisible set of the pair. See :mod:`agent.rigid_fit`.
+
+Randomness comes only through the injected generator; the caller seeds it deterministically
+(see :mod:`agent.alignment`).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.descriptors import DESCRIPTOR_BITS, hamming_distances
+from agent.rigid_fit import (
+    fit_information,
+    kabsch,
+    mahalanobis_sq,
+    sample_triples,
+    spread_about_line,
+    triangle_heights,
+)
+from protocol.config import require
+
+# chi-square quantiles with 3 degrees of freedom, for reference: 95 % 7.81, 99 % 11.34,
+# 99.9 % 16.27.
+_CHI2_3_99 = 11.345
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Descriptor matching thresholds.
+
+    ``max_hamming``: largest accepted distance in bits (of 256); ORB-style descriptors of one
+    landmark seen by two cameras typically differ in 20-50 bits, unrelated ones in ~128.
+    ``ratio``: best distance must be strictly below ``ratio`` x the second best (both ways).
+    ``mutual``: require the match to be the nearest neighbour in both directions.
+    """
+
+    max_hamming: int = 64
+    ratio: float = 0.8
+    mutual: bool = True
+
+    def __post_init__(self) -> None:
+        require(0 <= self.max_hamming <= DESCRIPTOR_BITS, "max_hamming", f"must be within [0, {DESCRIPTOR_BITS}]")
+        require(0.0 < self.ratio <= 1.0, "ratio", "must be within (0, 1]")
+
+
+@dataclass(frozen=True)
+class VerificationConfig:
+    """RANSAC verification of a pair's matches.
+
+    ``ransac_iterations``: 3-point hypotheses drawn (all scored at once). With 30 % wrong
+    matches a sample is clean with probability 0.34, so 200 draws miss a clean one with
+    probability 1e-36. ``inlier_chi2``: Mahalanobis bound (3 dof, default 99 %) on
+    ``p_a - D p_b`` under the two points' covariances in W. ``min_inliers`` and
+    ``min_inlier_fraction`` (of the matches): below either, the pair forms no edge.
+    ``min_spread_m``: the inliers' RMS distance from their best-fit line (and a sample
+    triangle's smallest height) must reach this, else the rotation about that line is not
+    observable and the pair is degenerate. ``refine_rounds``: refit-and-reclassify rounds
+    after the best hypothesis.
+    """
+
+    ransac_iterations: int = 200
+    inlier_chi2: float = _CHI2_3_99
+    min_inliers: int = 8
+    min_inlier_fraction: float = 0.2
+    min_spread_m: float = 0.05
+    refine_rounds: int = 3
+
+    def __post_init__(self) -> None:
+        require(self.ransac_iterations >= 1, "ransac_iterations", "must be at least 1")
+        require(self.inlier_chi2 > 0.0, "inlier_chi2", "must be positive")
+        require(self.min_inliers >= 3, "min_inliers", "must be at least 3 (a rigid fit needs three points)")
+        require(0.0 <= self.min_inlier_fraction <= 1.0, "min_inlier_fraction", "must be within [0, 1]")
+        require(self.min_spread_m >= 0.0, "min_spread_m", "must be non-negative")
+        require(self.refine_rounds >= 0, "refine_rounds", "must be non-negative")
+
+
+@dataclass(frozen=True)
+class DescriptorMatches:
+    """Matches between feature sets a and b: ``idx_a[k]`` <-> ``idx_b[k]`` at ``distance[k]`` bits.
+
+    Sorted by ``idx_a``; each index appears at most once on each side.
+    """
+
+    idx_a: np.ndarray  # (k,) int64
+    idx_b: np.ndarray  # (k,) int64
+    distance: np.ndarray  # (k,) int64
+
+    def __len__(self) -> int:
+        return int(self.idx_a.shape[0])
+
+
+def _second_smallest(d: np.ndarray, axis: int) -> np.ndarray:
+    """Second smallest value along ``axis`` (inf where the axis has one entry)."""
+    if d.shape[axis] < 2:
+        return np.full(d.shape[1 - axis], np.inf)
+    return np.partition(d, 1, axis=axis).take(1, axis=axis).astype(float)
+
+
+def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, config: MatchingConfig) -> DescriptorMatches:
+    """Match ``desc_a (m, 32)`` against ``desc_b (n, 32)`` (uint8, 256-bit).
+
+    A pair (i, j) is a match when j is i's nearest neighbour (and, with ``mutual``, i is j's),
+    the distance is at most ``max_hamming`` and strictly below ``ratio`` times the second
+    best distance of i's row and of j's column.
+    """
+    d = hamming_distances(desc_a, desc_b)
+    empty = np.zeros(0, dtype=np.int64)
+    if d.size == 0:
+        return DescriptorMatches(empty, empty.copy(), empty.copy())
+    m = d.shape[0]
+    best_b = d.argmin(axis=1)  # (m,)
+    best_d = d[np.arange(m), best_b].astype(float)
+    ok = best_d <= config.max_hamming
+    ok &= best_d < config.ratio * _second_smallest(d, axis=1)
+    col_second = _second_smallest(d, axis=0)  # (n,)
+    ok &= best_d < config.ratio * col_second[best_b]
+    if config.mutual:
+        best_a = d.argmin(axis=0)  # (n,)
+        ok &= best_a[best_b] == np.arange(m)
+    idx_a = np.flatnonzero(ok)
+    idx_b = best_b[idx_a]
+    if not config.mutual and idx_b.size:
+        # Without the mutual check two rows may pick one column; keep only unique columns.
+        uniq, counts = np.unique(idx_b, return_counts=True)
+        keep = np.isin(idx_b, uniq[counts == 1])
+        idx_a, idx_b = idx_a[keep], idx_b[keep]
+    return DescriptorMatches(idx_a.astype(np.int64), idx_b.astype(np.int64), d[idx_a, idx_b].astype(np.int64))
+
+
+class VerificationStatus(enum.Enum):
+    """Outcome of :func:`verify_rigid`."""
+
+    OK = "ok"
+    TOO_FEW_MATCHES = "too_few_matches"  # fewer matches than min_inliers
+    TOO_FEW_INLIERS = "too_few_inliers"  # no rigid transform explains enough of them
+    DEGENERATE = "degenerate"  # matches (or inliers) nearly collinear: rotation not observable
+
+
+@dataclass(frozen=True)
+class RigidVerification:
+    """Result of :func:`verify_rigid`.
+
+    ``inliers (n,) bool`` over the input matches; ``R_ab (3, 3)``, ``t_ab (3,)``: the fitted
+    ``D`` with ``p_a ~ R_ab p_b + t_ab`` (identity when no fit); ``fit_cov (6, 6)``:
+    covariance of the fit as a left perturbation of D in W (``inf`` diagonal when no fit);
+    ``rms_m``: RMS of ``|p_a - D p_b|`` over the inliers.
+    """
+
+    status: VerificationStatus
+    inliers: np.ndarray
+    R_ab: np.ndarray
+    t_ab: np.ndarray
+    fit_cov: np.ndarray
+    rms_m: float
+
+    @property
+    def n_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+
+def _failed(status: VerificationStatus, n: int) -> RigidVerification:
+    return RigidVerification(status, np.zeros(n, dtype=bool), np.eye(3), np.zeros(3),
+                             np.diag(np.full(6, np.inf)), float("nan"))
+
+
+def verify_rigid(
+    p_a: np.ndarray,
+    p_b: np.ndarray,
+    cov_a: np.ndarray,
+    cov_b: np.ndarray,
+    config: VerificationConfig,
+    rng: np.random.Generator,
+) -> RigidVerification:
+    """RANSAC over 3-point rigid fits between matched points of two agents, both in W.
+
+    ``p_a, p_b (n, 3)`` (m): matched points mapped into W through each agent's pose estimate;
+    ``cov_a, cov_b (n, 3, 3)`` (m^2): their covariances in W. Returns the inlier set of the
+    best hypothesis after refinement (see :class:`RigidVerification`).
+
+    Hypotheses are scored by a rotation-invariant isotropic bound
+    ``|r|^2 / (lmax(cov_a) + lmax(cov_b))``, which never exceeds the true Mahalanobis distance,
+    so no true inlier is lost while scoring; the final classification uses the full
+    ``cov_a + R cov_b R^T`` under the refined fit.
+    """
+    n = p_a.shape[0]
+    if n < max(3, config.min_inliers):
+        return _failed(VerificationStatus.TOO_FEW_MATCHES, n)
+    lam = np.linalg.eigvalsh(cov_a)[:, -1] + np.linalg.eigvalsh(cov_b)[:, -1]
+    lam = np.maximum(lam, 1e-300)
+    thr = config.inlier_chi2
+
+    idx = sample_triples(n, config.ransac_iterations, rng)  # (H, 3)
+    sample_b = p_b[idx]
+    valid = triangle_heights(sample_b).min(axis=1) >= config.min_spread_m
+    if not np.any(valid):
+        return _failed(VerificationStatus.DEGENERATE, n)
+    idx = idx[valid]
+    R, t = kabsch(sample_b[valid], p_a[idx])  # (H', 3, 3), (H', 3)
+    pred = np.einsum("hij,nj->hni", R, p_b) + t[:, None, :]
+    s = np.sum((p_a[None] - pred) ** 2, axis=-1) / lam[None]  # (H', n)
+    score = np.minimum(s, thr).sum(axis=1)  # MSAC: truncated quadratic cost, lower is better
+    best = int(np.argmin(score))  # first minimum: deterministic
+    inliers = s[best] <= thr
+    R_ab, t_ab = R[best], t[best]
+
+    for _ in range(config.refine_rounds):
+        if np.count_nonzero(inliers) < 3:
+            break
+        R_ab, t_ab = kabsch(p_b[inliers], p_a[inliers], weights=1.0 / lam[inliers])
+        C = cov_a + R_ab @ cov_b @ R_ab.T
+        r = p_a - (p_b @ R_ab.T + t_ab)
+        new = mahalanobis_sq(r, C) <= thr
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+
+    n_in = int(np.count_nonzero(inliers))
+    if n_in < config.min_inliers or n_in < config.min_inlier_fraction * n:
+        return _failed(VerificationStatus.TOO_FEW_INLIERS, n)
+    if spread_about_line(p_b[inliers]) < config.min_spread_m:
+        return _failed(VerificationStatus.DEGENERATE, n)
+    C = cov_a[inliers] + R_ab @ cov_b[inliers] @ R_ab.T
+    info = fit_information(p_b[inliers] @ R_ab.T + t_ab, C)
+    try:
+        fit_cov = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return _failed(VerificationStatus.DEGENERATE, n)
+    r = p_a[inliers] - (p_b[inliers] @ R_ab.T + t_ab)
+    rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+    return RigidVerification(VerificationStatus.OK, inliers, R_ab, t_ab, 0.5 * (fit_cov + fit_cov.T), rms)
