@@ -219,22 +219,22 @@ class MinJerkTrajectory:
             return t, False
         raise InputError("t", f"times must be a scalar, (n_t,) or ({self.n}, n_t); got {t.shape}")
 
+    def _coefficients(self, order: int) -> np.ndarray:
+        """Power-basis coefficients ``(n, 6 - order, 3)`` of derivative ``order`` (ascending powers)."""
+        cols = [self.p0, self.v0, self.a0, self.gamma, self.beta, self.alpha]  # k-th derivative at 0
+        fact = [1.0, 1.0, 2.0, 6.0, 24.0, 120.0]
+        return np.stack([cols[k] / fact[k - order] for k in range(order, 6)], axis=1)
+
     def _poly(self, t, order: int) -> np.ndarray:
-        """Derivative ``order`` (0 = position ... 4 = snap) at times ``t``, ``(n, n_t, 3)``."""
+        """Derivative ``order`` (0 = position ... 4 = snap) at times ``t``, ``(n, n_t, 3)``.
+
+        Evaluated as one batched matrix product of the time powers with the coefficients.
+        """
         tt, scalar = self._times(t)
-        t1 = tt[..., None]
-        al, be, ga = self.alpha[:, None], self.beta[:, None], self.gamma[:, None]
-        a0, v0, p0 = self.a0[:, None], self.v0[:, None], self.p0[:, None]
-        if order == 0:
-            out = p0 + t1 * (v0 + t1 * (a0 / 2 + t1 * (ga / 6 + t1 * (be / 24 + t1 * al / 120))))
-        elif order == 1:
-            out = v0 + t1 * (a0 + t1 * (ga / 2 + t1 * (be / 6 + t1 * al / 24)))
-        elif order == 2:
-            out = a0 + t1 * (ga + t1 * (be / 2 + t1 * al / 6))
-        elif order == 3:
-            out = ga + t1 * (be + t1 * al / 2)
-        else:
-            out = be + t1 * al
+        C = self._coefficients(order)
+        powers = np.cumprod(np.concatenate([np.ones((*tt.shape, 1)), np.repeat(tt[..., None], C.shape[1] - 1, -1)],
+                                           axis=-1), axis=-1)
+        out = powers @ C
         return out[:, 0] if scalar else out
 
     def position(self, t) -> np.ndarray:
@@ -272,6 +272,12 @@ class MinJerkTrajectory:
         if scalar:
             return p[:, 0], v[:, 0], a[:, 0]
         return p, v, a
+
+    def position_clamped(self, t) -> np.ndarray:
+        """Positions only, with :meth:`sample_clamped` semantics (cheaper when rates are not needed)."""
+        tt, scalar = self._times(t)
+        p = self.position(np.clip(tt, 0.0, self.duration_s[:, None]))
+        return p[:, 0] if scalar else p
 
     def final_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p, v, a) at T, each ``(n, 3)``."""

@@ -1,0 +1,199 @@
+"""Collision checks of candidate trajectories: against the depth image, and against neighbours.
+
+Static (depth image). Points of each candidate, spaced at most ``spacing_m`` apart along the
+path (the count comes from a bound on the peak speed), are projected into the depth camera
+*as it was at capture* (``T_W_C`` of the image). A point is free only if it projects inside the
+image and lies nearer than the measured depth minus the vehicle radius and a margin,
+conservatively over the vehicle's footprint: the minimum depth over the pixel window of
+half-width ``(radius + margin) f / z`` around its projection (clipped to the image). Pixels
+without a return carry the sensor's maximum range ("at least this far"). Points outside the
+image, behind the camera, or with no depth image at all are not free. Points within
+``start_free_radius_m`` of the vehicle's current position are free by definition: the vehicle
+occupies them (and the camera, mounted ahead of the centre, cannot see them).
+
+Window minima use a 2-D sparse table (min over power-of-two blocks, four look-ups per query).
+Images wider than ``MAX_TABLE_WIDTH_PX`` are first min-pooled, which is conservative.
+
+Inter-agent. The candidate (time 0 = now) and each neighbour's shared trajectory (starting
+``start_rel_s`` from now; before its start it is at its initial state, after its end held at
+its final position) are sampled together on ``[0, H]``, ``H`` the later of the two ends (after
+both ends both are held, so the distance no longer changes). The sample step keeps the
+relative displacement between samples below ``spacing_m``, so the true minimum distance is at
+least the sampled minimum less half a step's displacement; that bound must be ``>= d_safe_m``.
+Holding the candidate after its own end matches what its receivers assume
+(``protocol.messages.TrajectoryPlan``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.information import camera_point
+from agent.primitives import MinJerkTrajectory
+from protocol.errors import InputError
+from protocol.messages import DepthImage
+
+MAX_TABLE_WIDTH_PX = 160
+_SPEED_SAMPLES = 33  # samples used to bound each trajectory's peak speed
+
+
+@dataclass(frozen=True, eq=False)
+class DepthView:
+    """A depth image with its intrinsics and the camera pose ``T_W_C`` at capture (W)."""
+
+    depth_m: np.ndarray  # (h, w), distance along the camera z axis (m)
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    T_W_C: np.ndarray  # (4, 4)
+    max_range_m: float = np.inf
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.depth_m, dtype=float)
+        if d.ndim != 2 or d.size == 0:
+            raise InputError("depth_m", f"expected a non-empty (h, w) image, got shape {d.shape}")
+        d = np.where(np.isfinite(d), d, 0.0)  # unknown pixels count as obstacles at the camera
+        object.__setattr__(self, "depth_m", d)
+        object.__setattr__(self, "T_W_C", np.asarray(self.T_W_C, dtype=float))
+
+    @classmethod
+    def from_message(cls, msg: DepthImage, T_W_B: np.ndarray) -> DepthView:
+        """From a :class:`DepthImage` and the body pose estimate in W at its ``stamp_ns``."""
+        return cls(msg.depth_m.astype(float), msg.fx_px, msg.fy_px, msg.cx_px, msg.cy_px,
+                   np.asarray(T_W_B, dtype=float) @ msg.T_B_C, msg.max_range_m)
+
+
+class _MinTable:
+    """2-D sparse table for minima over axis-aligned pixel rectangles."""
+
+    def __init__(self, img: np.ndarray):
+        h, w = img.shape
+        self.ky, self.kx = int(np.floor(np.log2(h))) + 1, int(np.floor(np.log2(w))) + 1
+        table = np.full((self.ky, self.kx, h, w), np.inf)
+        table[0, 0] = img
+        for j in range(1, self.kx):
+            s = 1 << (j - 1)
+            table[0, j, :, : w - s] = np.minimum(table[0, j - 1, :, : w - s], table[0, j - 1, :, s:])
+        for i in range(1, self.ky):
+            s = 1 << (i - 1)
+            table[i, :, : h - s, :] = np.minimum(table[i - 1, :, : h - s, :], table[i - 1, :, s:, :])
+        self.table = table
+
+    def query(self, u0, u1, v0, v1) -> np.ndarray:
+        """Minimum over the inclusive integer rectangles ``[u0, u1] x [v0, v1]`` (arrays)."""
+        kx = np.floor(np.log2(u1 - u0 + 1)).astype(int)
+        ky = np.floor(np.log2(v1 - v0 + 1)).astype(int)
+        ue, ve = u1 - (1 << kx) + 1, v1 - (1 << ky) + 1
+        t = self.table
+        return np.minimum(np.minimum(t[ky, kx, v0, u0], t[ky, kx, v0, ue]),
+                          np.minimum(t[ky, kx, ve, u0], t[ky, kx, ve, ue]))
+
+
+def _pooled(depth: DepthView):
+    """Depth and intrinsics after conservative min-pooling to at most ``MAX_TABLE_WIDTH_PX`` wide."""
+    d = depth.depth_m
+    f = int(np.ceil(d.shape[1] / MAX_TABLE_WIDTH_PX))
+    if f <= 1:
+        return d, depth.fx_px, depth.fy_px, depth.cx_px, depth.cy_px
+    h, w = (d.shape[0] // f) * f, (d.shape[1] // f) * f
+    pooled = d[:h, :w].reshape(h // f, f, w // f, f).min(axis=(1, 3))
+    return pooled, depth.fx_px / f, depth.fy_px / f, depth.cx_px / f, depth.cy_px / f
+
+
+def peak_speed(traj: MinJerkTrajectory) -> np.ndarray:
+    """An estimate of each trajectory's peak speed (m/s), ``(n,)``, with 10 % headroom."""
+    t = traj.duration_s[:, None] * np.linspace(0.0, 1.0, _SPEED_SAMPLES)[None, :]
+    return 1.1 * np.linalg.norm(traj.velocity(t), axis=-1).max(axis=1) + 1e-3
+
+
+def path_samples(traj: MinJerkTrajectory, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points along each trajectory at most ~``spacing_m`` apart: ``(positions (M, 3), owner (M,))``.
+
+    Each trajectory gets its own count (from its peak-speed bound), so the samples form one
+    ragged list; ``owner`` names the trajectory of each point.
+    """
+    counts = np.maximum(np.ceil(peak_speed(traj) * traj.duration_s / spacing_m).astype(np.int64) + 1, 2)
+    owner = np.repeat(np.arange(traj.n), counts)
+    first = np.cumsum(counts) - counts
+    frac = (np.arange(owner.size) - first[owner]) / (counts[owner] - 1)
+    t = frac * traj.duration_s[owner]
+    C = traj._coefficients(0)[owner]  # (M, 6, 3)
+    p = C[:, 5]
+    for k in range(4, -1, -1):  # Horner in the power basis
+        p = p * t[:, None] + C[:, k]
+    return p, owner
+
+
+def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, vehicle_radius_m: float,
+                depth_margin_m: float, start_free_radius_m: float, spacing_m: float) -> np.ndarray:
+    """True where every sampled point of a trajectory is known free in the depth image, ``(n,)``."""
+    if depth is None:
+        return np.zeros(traj.n, dtype=bool)
+    img, fx, fy, cx, cy = _pooled(depth)
+    h, w = img.shape
+    pts, owner = path_samples(traj, spacing_m)
+    near_start = np.linalg.norm(pts - np.asarray(p_start_W, dtype=float), axis=-1) <= start_free_radius_m
+    p_C = camera_point(pts, depth.T_W_C)
+    z = p_C[..., 2]
+    pos = z > 1e-6
+    zs = np.where(pos, z, 1.0)
+    u = fx * p_C[..., 0] / zs + cx
+    v = fy * p_C[..., 1] / zs + cy
+    inside = pos & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    clearance = vehicle_radius_m + depth_margin_m
+    ru = np.where(inside, np.ceil(clearance * fx / zs), 0)
+    rv = np.where(inside, np.ceil(clearance * fy / zs), 0)
+    ui = np.clip(np.where(inside, u, 0).astype(int), 0, w - 1)
+    vi = np.clip(np.where(inside, v, 0).astype(int), 0, h - 1)
+    u0 = np.clip(ui - ru, 0, w - 1).astype(int)
+    u1 = np.clip(ui + ru, 0, w - 1).astype(int)
+    v0 = np.clip(vi - rv, 0, h - 1).astype(int)
+    v1 = np.clip(vi + rv, 0, h - 1).astype(int)
+    dmin = _MinTable(img).query(u0, u1, v0, v1)
+    free = near_start | (inside & (z < dmin - clearance))
+    return np.bincount(owner, weights=~free, minlength=traj.n) == 0
+
+
+def neighbour_distance_bound(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, start_rel_s: float,
+                             spacing_m: float) -> np.ndarray:
+    """A lower bound on each candidate's minimum distance to one neighbour (m), ``(n,)``.
+
+    ``nb_traj`` holds one trajectory that starts ``start_rel_s`` from now (negative: it started
+    earlier). See the module docstring for the time window and the bound.
+    """
+    if nb_traj.n != 1:
+        raise InputError("neighbour.trajectory", "expected a single trajectory")
+    nb_end = start_rel_s + float(nb_traj.duration_s[0])
+    horizon = np.maximum(traj.duration_s, nb_end)  # (n,)
+    v_rel = peak_speed(traj) + float(peak_speed(nb_traj)[0])
+    n_s = max(int(np.ceil(np.max(v_rel * horizon) / spacing_m)) + 1, 2)
+    t = horizon[:, None] * np.linspace(0.0, 1.0, n_s)[None, :]  # (n, n_s), time from now
+    p = traj.position_clamped(t)
+    q = nb_traj.position_clamped((t - start_rel_s).reshape(1, -1))
+    d = np.linalg.norm(p - q.reshape(p.shape), axis=-1).min(axis=1)
+    step = v_rel * horizon / (n_s - 1)
+    return d - 0.5 * step
+
+
+def _coarse_clear(traj, nb_traj, start_rel_s, d_safe_m, spacing_m):
+    """Candidates proven clear on a coarse grid (step up to 1 m, bound by half a step)."""
+    coarse = max(spacing_m, 1.0)
+    return neighbour_distance_bound(traj, nb_traj, start_rel_s, coarse) >= d_safe_m
+
+
+def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spacing_m: float) -> np.ndarray:
+    """True where a trajectory keeps ``>= d_safe_m`` from every neighbour, ``(n,)``.
+
+    ``neighbours``: a sequence of ``(trajectory, start_rel_s)`` pairs.
+    """
+    ok = np.ones(traj.n, dtype=bool)
+    for nb_traj, start_rel_s in neighbours:
+        # Most candidates are far from a neighbour: a coarse bound proves them clear; the rest
+        # get the fine bound. Either is a lower bound on the true distance, so a pass is sound.
+        todo = np.flatnonzero(ok & ~_coarse_clear(traj, nb_traj, start_rel_s, d_safe_m, spacing_m))
+        if todo.size:
+            ok[todo] = neighbour_distance_bound(traj.take(todo), nb_traj, start_rel_s, spacing_m) >= d_safe_m
+    return ok
