@@ -1,11 +1,16 @@
 """Planner configuration: frozen dataclasses, loadable from TOML with ``protocol.config``.
 
-Weights. ``R_goal`` is in m/s (candidates here make roughly -2 to +3 m/s) and ``R_perc`` in nats
+Weights. ``R_goal`` is in m/s (candidates here make roughly -2 to +6 m/s) and ``R_perc`` in nats
 (mean log det of a 6x6 information matrix: ~50-60 for a pose seeing ~100 features, +4.2 per
-doubling of the features, 6 ln eps = -27.6 for a blind pose). ``k_goal = 1``, ``k_perc = 0.05``
-trades a doubling of the visible features (4.2 nats, 0.21 after weighting) against about
-0.2 m/s of goal progress, and a fully blind pose (of ten) against about 0.4 m/s: enough for the
-paper's Fig. 4 effect while the agent still heads for its goal. ``k_perc = 0`` is the
+doubling of the features, ``6 ln eps = -27.6`` for a blind pose). ``k_goal = 1``,
+``k_perc = 0.02`` values a doubling of the visible features (4.2 nats) like 0.08 m/s of goal
+progress and a fully blind pose (of ten) like ~0.16 m/s. Measured in the floor-and-wall scene
+(features on the wall only, ``tests/test_planner.py``, 10 seeds): single steps see ~2.7x the
+features of the perception-agnostic choice (62 vs 23 per pose) for ~7 % less progress (4.65 vs
+5.0 m/s); a receding-horizon flight to a goal 3 m from the wall reaches it (0.08 m). Known
+trade-off: for a goal 4-6 m away from the only features the agent settles 1-1.6 m short (the
+perception term wins once little progress is left), where k_perc = 0 gets within 0.3 m; with
+k_perc = 0.05 single steps see ~6x the features for ~27 % less progress. ``k_perc = 0`` is the
 perception-agnostic baseline. The evaluation issue tunes these with full runs.
 """
 
@@ -53,7 +58,7 @@ class PlannerConfig:
     """All planner parameters (see the module docstring for the weights)."""
 
     k_goal: float = 1.0
-    k_perc: float = 0.05
+    k_perc: float = 0.02
     yaw_policy: YawPolicy = YawPolicy.VELOCITY
     min_yaw_speed_mps: float = 0.3
     sampling: CandidateConfig = field(default_factory=CandidateConfig)

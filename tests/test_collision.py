@@ -1,0 +1,92 @@
+"""Collision checks: depth image (a box in view), start ball, image bounds; inter-agent distances."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.camera import CameraConfig
+from agent.collision import DepthView, inter_agent_clear, neighbour_distance_bound, path_samples, static_free
+from agent.geometry import make_transform, rot_z
+from agent.primitives import MinJerkTrajectory
+from launch_scripts.bench_planner import render_depth
+from protocol.messages import DepthImage
+
+CAM = CameraConfig()
+KW = dict(vehicle_radius_m=0.25, depth_margin_m=0.15, start_free_radius_m=0.4, spacing_m=0.1)
+P0 = np.array([0.0, 0.0, 1.5])
+
+
+def _line_to(ends, T=2.0):
+    ends = np.atleast_2d(ends)
+    return MinJerkTrajectory.from_boundary(P0, [0, 0, 0], [0, 0, 0], ends, T, vf=np.zeros_like(ends),
+                                           af=np.zeros_like(ends))
+
+
+def _view(boxes=()):
+    T_W_B = make_transform(rot_z(0.0), P0)
+    return render_depth([((0, 0, 0), (0, 0, 1))], list(boxes), T_W_B @ CAM.T_B_C, CAM)
+
+
+def test_box_in_view_rejects_a_path_through_it_but_not_one_beside_it():
+    box = ((3.0, -0.5, 0.0), (4.0, 0.5, 3.0))  # 1 m wide pillar straight ahead, 3-4 m away
+    view = _view([box])
+    through = _line_to([[6.0, 0.0, 1.5]])
+    short = _line_to([[2.0, 0.0, 1.5]])  # stops 1 m before the box
+    beside = _line_to([[5.0, 2.0, 1.5]])  # passes 1.5 m to its left
+    grazing = _line_to([[5.0, 0.85, 1.5]])  # only 0.35 m from its side: inside radius + margin
+    got = static_free(MinJerkTrajectory(*[np.concatenate([getattr(t, k) for t in (through, short, beside, grazing)])
+                                          for k in ("p0", "v0", "a0", "alpha", "beta", "gamma", "duration_s")]),
+                      view, P0, **KW)
+    assert got.tolist() == [False, True, True, False]
+    # Without the box everything in view is free.
+    assert static_free(through, _view(), P0, **KW)[0]
+
+
+def test_no_depth_outside_image_and_start_ball():
+    traj = _line_to([[3.0, 0.0, 1.5]])
+    assert not static_free(traj, None, P0, **KW)[0]
+    behind = _line_to([[-3.0, 0.0, 1.5]])  # leaves the image at once
+    assert not static_free(behind, _view(), P0, **KW)[0]
+    tiny = _line_to([[-0.2, 0.0, 1.5]])  # stays inside the start ball, behind the camera
+    assert static_free(tiny, _view(), P0, **KW)[0]
+    assert not static_free(tiny, _view(), P0, **{**KW, "start_free_radius_m": 0.0})[0]
+
+
+def test_depth_view_from_message_and_pooling():
+    cam = CAM.scaled(320, 240)  # wider than the table limit: pooled conservatively
+    depth = np.full((240, 320), 5.0, dtype=np.float32)
+    depth[100:140, 150:170] = 1.0  # a small obstacle straight ahead at 1 m
+    msg = DepthImage(agent="a", seq=0, stamp_ns=0, fx_px=cam.fx_px, fy_px=cam.fy_px, cx_px=cam.cx_px,
+                     cy_px=cam.cy_px, max_range_m=5.0, T_B_C=CAM.T_B_C, depth_m=depth)
+    view = DepthView.from_message(msg, make_transform(np.eye(3), P0))
+    np.testing.assert_allclose(view.T_W_C, make_transform(np.eye(3), P0) @ CAM.T_B_C)
+    assert not static_free(_line_to([[3.0, 0.0, 1.5]]), view, P0, **KW)[0]
+    assert static_free(_line_to([[3.0, 0.0, 1.5]]), DepthView(np.full((240, 320), 5.0), cam.fx_px, cam.fy_px,
+                                                            cam.cx_px, cam.cy_px, view.T_W_C), P0, **KW)[0]
+
+
+def test_path_samples_spacing():
+    traj = _line_to([[6.0, 0.0, 1.5], [1.0, 1.0, 1.5]], T=1.5)
+    pts, owner = path_samples(traj, 0.1)
+    for i in range(2):
+        gaps = np.linalg.norm(np.diff(pts[owner == i], axis=0), axis=1)
+        assert gaps.max() <= 0.1 + 1e-9
+
+
+def test_inter_agent_distances():
+    # Neighbour hovering 1.0 m to the side of a straight path: passes at 0.6, fails at 1.1.
+    nb = MinJerkTrajectory([3.0, 1.0, 1.5], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [1.0])
+    traj = _line_to([[6.0, 0.0, 1.5]])
+    bound = neighbour_distance_bound(traj, nb, -0.5, 0.05)[0]
+    assert 0.95 <= bound <= 1.0
+    assert inter_agent_clear(traj, [(nb, -0.5)], 0.6, 0.1)[0]
+    assert not inter_agent_clear(traj, [(nb, -0.5)], 1.1, 0.1)[0]
+    # A neighbour that will arrive at our end point after we stop there (held after our end).
+    late = MinJerkTrajectory.from_boundary([6.0, 5.0, 1.5], [0, 0, 0], [0, 0, 0], [[6.0, 0.2, 1.5]], 2.0,
+                                           vf=[[0, 0, 0]], af=[[0, 0, 0]])
+    assert not inter_agent_clear(traj, [(late, 1.0)], 0.6, 0.1)[0]
+    # The neighbour's trajectory starts later: before its start it waits at its initial state.
+    crossing_early = MinJerkTrajectory.from_boundary([3.0, 3.0, 1.5], [0, 0, 0], [0, 0, 0], [[3.0, -3.0, 1.5]],
+                                                     1.0, vf=[[0, 0, 0]], af=[[0, 0, 0]])
+    assert inter_agent_clear(traj, [(crossing_early, 5.0)], 0.6, 0.1)[0]  # we are long gone
+    assert not inter_agent_clear(traj, [(crossing_early, 0.5)], 0.6, 0.1)[0]
