@@ -175,7 +175,7 @@ def test_config_round_trips_through_dicts_and_validates():
     cfg = config_from_dict(PlannerConfig, {"k_perc": 0.0, "sampling": {"n_traj": 20, "end_velocity": "zero"},
                                            "safety": {"half_spaces": [{"point_W": [0, 0, 0.2]}]}})
     assert cfg.k_perc == 0.0 and cfg.sampling.n_traj == 20 and cfg.safety.half_spaces[0].point_W == (0, 0, 0.2)
-    with pytest.raises(ConfigError, match="sampling.range_max_m"):
+    with pytest.raises(ConfigError, match=r"sampling\.range_max_m"):
         config_from_dict(PlannerConfig, {"sampling": {"range_min_m": 3.0, "range_max_m": 2.0}})
-    with pytest.raises(ConfigError, match="perception.epsilon"):
+    with pytest.raises(ConfigError, match=r"perception\.epsilon"):
         config_from_dict(PlannerConfig, {"perception": {"epsilon": 0.0}})
