@@ -25,6 +25,7 @@ inverse of the undamped reduced system at the solution.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,14 +58,19 @@ class SolverConfig:
     ``loss`` and ``loss_scale`` (in standard deviations of the whitened 3-vector residual):
     the robust loss, quadratic up to ``loss_scale``. ``max_iterations``: cap on linear solves.
     ``step_tolerance``: stop when ``|step| <= tol (|x| + tol)`` over all variables (metres,
-    radians). ``initial_lambda``, ``max_lambda``: the damping, relative to the diagonal.
+    radians). Damping is relative to the diagonal: ``initial_lambda`` (0: start with pure
+    Gauss-Newton steps), ``restart_lambda`` (the damping after the first rejected step),
+    ``max_lambda`` (give up). Pure GN first matters here: the consensus frame's own motion is
+    constrained only by the priors, ~1e-6 of the diagonal, so even slight Marquardt damping
+    stalls it.
     """
 
     loss: RobustLoss = RobustLoss.HUBER
     loss_scale: float = 3.0
     max_iterations: int = 30
-    step_tolerance: float = 1e-10
-    initial_lambda: float = 1e-6
+    step_tolerance: float = 1e-9
+    initial_lambda: float = 0.0
+    restart_lambda: float = 1e-4
     max_lambda: float = 1e10
 
     def __post_init__(self) -> None:
@@ -72,6 +78,7 @@ class SolverConfig:
         require(self.max_iterations >= 1, "max_iterations", "must be at least 1")
         require(self.step_tolerance > 0.0, "step_tolerance", "must be positive")
         require(self.initial_lambda >= 0.0, "initial_lambda", "must be non-negative")
+        require(self.restart_lambda > 0.0, "restart_lambda", "must be positive")
         require(self.max_lambda > self.initial_lambda, "max_lambda", "must exceed initial_lambda")
 
 
@@ -131,6 +138,7 @@ class SolverResult:
 
 # --- SE(3) exponential and left Jacobian --------------------------------------------------
 
+_NEGLIGIBLE_LAMBDA = 1e-9  # below this, damping is dropped (back to pure Gauss-Newton)
 _MEASURABLE = 1e-12  # relative cost change below which accept/reject is decided by the model
 _SERIES_ANGLE = 0.1  # below this all coefficients use their Taylor series (no cancellation)
 
@@ -150,23 +158,51 @@ def _coefficients(theta: np.ndarray):
     return a, b, c, d, e
 
 
-def se3_exp_and_left_jacobian(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _coefficients_small(theta: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:func:`_coefficients` for a handful of angles (one per agent), with Python's math.
+
+    The solver evaluates this every iteration for N angles; scalar math is several times
+    faster than ~40 numpy calls on length-N arrays and gives the same values.
+    """
+    rows = []
+    for th in np.asarray(theta, dtype=float).ravel().tolist():
+        if th < _SERIES_ANGLE:
+            s2 = th * th
+            s4, s6, s8 = s2 * s2, s2 * s2 * s2, s2 * s2 * s2 * s2
+            rows.append((1 - s2 / 6 + s4 / 120 - s6 / 5040 + s8 / 362880,
+                         0.5 - s2 / 24 + s4 / 720 - s6 / 40320 + s8 / 3628800,
+                         1 / 6 - s2 / 120 + s4 / 5040 - s6 / 362880,
+                         1 / 24 - s2 / 720 + s4 / 40320 - s6 / 3628800,
+                         1 / 120 - s2 / 2520 + s4 / 120960 - s6 / 9979200))
+        else:
+            sn, cs = math.sin(th), math.cos(th)
+            rows.append((sn / th, (1 - cs) / th**2, (th - sn) / th**3, (th * th + 2 * cs - 2) / (2 * th**4),
+                         (2 * th - 3 * sn + th * cs) / (2 * th**5)))
+    arr = np.array(rows, dtype=float).reshape(-1, 5)
+    return tuple(arr[:, i].reshape(np.shape(theta)) for i in range(5))
+
+
+def se3_exp_and_left_jacobian(xi: np.ndarray, *, jacobian: bool = True):
     """``exp(xi)`` as ``R (..., 3, 3)``, ``t (..., 3)``, and the left Jacobian ``J (..., 6, 6)``.
 
     ``exp(xi + d) ~ exp(J d) exp(xi)``; ``J = [[J_l(phi), Q(rho, phi)], [0, J_l(phi)]]`` with
     Barfoot's ``Q``. Equal to :func:`agent.geometry.se3_exp` (tested); one shared set of
-    coefficients makes it cheap enough for every solver iteration.
+    coefficients makes it cheap enough for every solver iteration. ``jacobian=False`` skips J
+    (returns None for it).
     """
     xi = np.asarray(xi, dtype=float)
     rho, phi = xi[..., :3], xi[..., 3:]
-    th = np.linalg.norm(phi, axis=-1)[..., None, None]
-    a, b, c, d, e = _coefficients(th)
+    th = np.linalg.norm(phi, axis=-1)
+    coef = _coefficients_small(th) if th.size <= 64 else _coefficients(th)
+    a, b, c, d, e = (k[..., None, None] for k in coef)
     P, Rh = skew(phi), skew(rho)
     PP = P @ P
     eye = np.eye(3)
     R = eye + a * P + b * PP
     Jl = eye + b * P + c * PP
     t = np.einsum("...ij,...j->...i", Jl, rho)
+    if not jacobian:
+        return R, t, None
     PR, RP = P @ Rh, Rh @ P
     PRP = PR @ P
     Q = 0.5 * Rh + c * (PR + RP + PRP) + d * (P @ PR + RP @ P - 3 * PRP) + e * (PRP @ P + P @ PRP)
@@ -216,9 +252,10 @@ def _sym3_inverse(H: np.ndarray) -> np.ndarray:
 class _Structure:
     """Index bookkeeping of a problem that stays fixed across iterations.
 
-    Observations are sorted by landmark. Besides each observation with itself, the Schur
-    complement couples every unordered pair of observations of one landmark; those pairs are
-    listed once (their mirror image is added as a block transpose).
+    Observations are sorted by landmark (segment sums with ``np.add.reduceat``). The
+    landmark-pose coupling blocks are kept densely per landmark, ``Z (K, 6N, 3)`` with zeros
+    for agents that do not observe it, so that eliminating all landmarks is one batched 3x3
+    product and one matrix product over ``3K`` (BLAS), instead of many small scattered ones.
     """
 
     def __init__(self, prob: AlignmentProblem):
@@ -233,28 +270,15 @@ class _Structure:
         if self.K and counts.min() == 0:
             raise ValueError("obs_landmark: every landmark needs at least one observation")
         self.starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-        # Unordered pairs within each landmark, built per distinct track size: a loop over at
-        # most N sizes, not over landmarks.
-        o1s, o2s = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)]
-        for cnt in np.unique(counts):
-            iu, ju = np.triu_indices(int(cnt), k=1)
-            if iu.size == 0:
-                continue
-            base = self.starts[np.flatnonzero(counts == cnt)][:, None]
-            o1s.append((base + iu).ravel())
-            o2s.append((base + ju).ravel())
-        o1, o2 = np.concatenate(o1s), np.concatenate(o2s)
-        porder = np.argsort(self.landmark[o1], kind="stable")
-        self.o1, self.o2 = o1[porder], o2[porder]
-        self.pair_landmark = self.landmark[self.o1]
-        pair_block = self.agent[self.o1] * self.N + self.agent[self.o2]
-        R0 = np.asarray(prob.T_W_B, dtype=float)
-        self.prior_R, self.prior_t = np.ascontiguousarray(R0[:, :3, :3]), np.ascontiguousarray(R0[:, :3, 3])
+        self.slot = self.landmark * self.N + self.agent  # row of Z's (K*N, 6, 3) view
+        T0 = np.asarray(prob.T_W_B, dtype=float)
+        self.prior_R, self.prior_t = np.ascontiguousarray(T0[:, :3, :3]), np.ascontiguousarray(T0[:, :3, 3])
         self.prior_info = np.asarray(prob.prior_info, dtype=float)
+        self.prior_block = _block_diag(self.prior_info)
         e36, e6 = np.arange(36), np.arange(6)
         self.agent_idx36 = (self.agent[:, None] * 36 + e36).ravel()
-        self.pair_idx36 = (pair_block[:, None] * 36 + e36).ravel()
         self.agent_idx6 = (self.agent[:, None] * 6 + e6).ravel()
+        self.eye_m = np.broadcast_to(np.eye(3), (self.M, 3, 3))
 
 
 def _sum_by_agent(st: _Structure, X: np.ndarray) -> np.ndarray:
@@ -283,86 +307,85 @@ class _Evaluation:
 
     def __init__(self, st: _Structure, cfg: SolverConfig, xi: np.ndarray, p: np.ndarray):
         self.xi, self.p = xi, p
-        Re, te, self.J = se3_exp_and_left_jacobian(xi)
+        Re, te, _ = se3_exp_and_left_jacobian(xi, jacobian=False)
         self.R = Re @ st.prior_R  # (N, 3, 3): T = exp(xi) T~
         self.t = np.einsum("nij,nj->ni", Re, st.prior_t) + te
         self.Ra = self.R[st.agent]
         self.pl = p[st.landmark]
         self.r = np.einsum("mji,mj->mi", self.Ra, self.pl - self.t[st.agent]) - st.z
         self.Lr = np.einsum("mij,mj->mi", st.info, self.r)
-        self.s = np.sum(self.r * self.Lr, axis=1)
+        self.s = np.einsum("mi,mi->m", self.r, self.Lr)
         rho, self.w = robust_rho_and_weight(self.s, cfg.loss, cfg.loss_scale)
-        prior = np.sum(xi * np.einsum("nij,nj->ni", st.prior_info, xi))
-        self.cost = float(prior + rho.sum())
+        self.unit_weights = cfg.loss is RobustLoss.NONE
+        self.cost = float(np.einsum("ni,nij,nj->", xi, st.prior_info, xi) + rho.sum())
 
 
 class _Linearization:
-    """Normal-equation blocks at one point, with pose blocks over the left increment delta.
+    """Normal-equation blocks at one point, pose blocks over the left increment delta.
 
     A landmark observation moves by ``[I, -S(p)] delta`` under ``T <- exp(delta) T``; the
     variable ``xi`` relates to delta by ``delta = J(xi) dxi``, applied on the reduced system.
     """
 
     def __init__(self, st: _Structure, ev: _Evaluation):
-        w = ev.w
         Ra = ev.Ra
         RaT = np.ascontiguousarray(np.swapaxes(Ra, 1, 2))
-        Cw = st.info if np.all(w == 1.0) else w[:, None, None] * st.info
-        CW = Ra @ Cw @ RaT  # observation information in W (= landmark block)
-        eps = np.einsum("mij,mj->mi", Ra, w[:, None] * ev.Lr)  # weighted residual in W
+        Cw = st.info if ev.unit_weights else ev.w[:, None, None] * st.info
+        CW = Ra @ Cw @ RaT  # observation information in W (= its landmark block)
+        wLr = ev.Lr if ev.unit_weights else ev.w[:, None] * ev.Lr
+        eps = np.einsum("mij,mj->mi", Ra, wLr)  # weighted residual in W
         Sp = skew(ev.pl)
-        SCW = Sp @ CW
-        # H_delta,p = -G^T CW with G = [I, -S(p)]  ->  -[CW; S CW]
-        self.Hxp = -np.concatenate([CW, SCW], axis=1)  # (M, 6, 3)
-        self.HxpT = np.ascontiguousarray(np.swapaxes(self.Hxp, 1, 2))  # (M, 3, 6)
-        Hxx_o = np.empty((st.M, 6, 6))
-        Hxx_o[:, :3, :3] = CW
-        Hxx_o[:, 3:, :3] = SCW
-        Hxx_o[:, :3, 3:] = np.swapaxes(SCW, 1, 2)
-        Hxx_o[:, 3:, 3:] = -(SCW @ Sp)
-        self.Hxx = _sum_by_agent(st, Hxx_o)  # (N, 6, 6), delta coordinates
+        Hxp = np.empty((st.M, 6, 3))  # H_delta,p = -G^T CW with G = [I, -S(p)]: -[CW; S CW]
+        np.negative(CW, out=Hxp[:, :3])
+        np.matmul(Sp, Hxp[:, :3], out=Hxp[:, 3:])
+        G = np.concatenate([st.eye_m, -Sp], axis=2)  # (M, 3, 6)
+        self.Hxx = _sum_by_agent(st, -(Hxp @ G))  # (N, 6, 6): sum of G^T CW G
         self.Dx = np.maximum(np.diagonal(self.Hxx, axis1=1, axis2=2), 1e-12)
-        self.gx = -np.concatenate([eps, np.einsum("mij,mj->mi", Sp, eps)], axis=1)  # (M, 6), summed later
+        gx_o = np.empty((st.M, 6))  # -G^T eps = -[eps; S eps]
+        np.negative(eps, out=gx_o[:, :3])
+        gx_o[:, 3:] = np.einsum("mij,mj->mi", Sp, gx_o[:, :3])
+        self.gx = _sum_by_agent(st, gx_o)
         self.Hpp = _sum_by_landmark(st, CW)
         self.gp = _sum_by_landmark(st, eps)
-        self.J = ev.J
+        Z = np.zeros((st.K * st.N, 6, 3))
+        Z[st.slot] = Hxp
+        self.Z = Z.reshape(st.K, st.N * 6, 3)
+        self.Zr = np.ascontiguousarray(self.Z.transpose(1, 0, 2)).reshape(st.N * 6, st.K * 3)
+        _, _, self.J = se3_exp_and_left_jacobian(ev.xi)
+        self.Jb = _block_diag(self.J)
         self.xi = ev.xi
 
 
 def _reduced_system(st: _Structure, lin: _Linearization, lam: float):
     """Damped Schur complement on the landmarks, in xi coordinates.
 
-    Returns ``S (6N, 6N)``, ``b (6N,)``, ``Hpp_inv (K, 3, 3)``, ``Y (M, 6, 3)`` and the
-    damping diagonals. Damping ``lam diag(.)`` is applied to the delta pose blocks and to the
-    landmark blocks before elimination.
+    ``S = J^T (Hxx + lam D - sum_k Z_k Hpp_k^-1 Z_k^T) J + Lp`` and the matching ``b``;
+    damping ``lam diag(.)`` is applied to the delta pose blocks and to the landmark blocks
+    before elimination. Returns ``S, b, Hpp_inv, Y`` (``Y_k = Z_k Hpp_k^-1``) and the landmark
+    damping diagonal.
     """
     N = st.N
     Dp = np.maximum(np.diagonal(lin.Hpp, axis1=1, axis2=2), 1e-12)
-    Hpp = lin.Hpp.copy()
+    Hpp = lin.Hpp
+    Hxx = lin.Hxx
     if lam:
+        Hpp = Hpp.copy()
         Hpp[:, [0, 1, 2], [0, 1, 2]] += lam * Dp
+        Hxx = Hxx.copy()
+        Hxx[:, np.arange(6), np.arange(6)] += lam * lin.Dx
     Hpp_inv = _sym3_inverse(Hpp)
-    Y = lin.Hxp @ Hpp_inv[st.landmark]  # (M, 6, 3)
-    Sd_blocks = lin.Hxx - _sum_by_agent(st, Y @ lin.HxpT)  # each observation with itself
-    if lam:
-        Sd_blocks[:, np.arange(6), np.arange(6)] += lam * lin.Dx
-    Sd = np.zeros((N, N, 6, 6))
-    Sd[np.arange(N), np.arange(N)] = Sd_blocks
-    if st.o1.size:
-        fill = Y[st.o1] @ lin.HxpT[st.o2]  # (P, 6, 6), block (a1, a2) with a1 != a2
-        acc = np.bincount(st.pair_idx36, weights=fill.reshape(-1), minlength=N * N * 36).reshape(N, N, 6, 6)
-        Sd -= acc + acc.transpose(1, 0, 3, 2)
-    Sd = Sd.transpose(0, 2, 1, 3).reshape(6 * N, 6 * N)
-    bd = _sum_by_agent(st, lin.gx - np.einsum("mij,mj->mi", Y, lin.gp[st.landmark])).reshape(-1)
-    Jb = _block_diag(lin.J)
-    S = Jb.T @ Sd @ Jb + _block_diag(st.prior_info)
-    b = Jb.T @ bd + np.einsum("nij,nj->ni", st.prior_info, lin.xi).reshape(-1)
+    Y = lin.Z @ Hpp_inv  # (K, 6N, 3)
+    Yr = np.ascontiguousarray(Y.transpose(1, 0, 2)).reshape(6 * N, 3 * st.K)
+    Sd = _block_diag(Hxx) - Yr @ lin.Zr.T
+    bd = lin.gx.reshape(-1) - Yr @ lin.gp.reshape(-1)
+    S = lin.Jb.T @ Sd @ lin.Jb + st.prior_block
+    b = lin.Jb.T @ bd + (st.prior_block @ lin.xi.reshape(-1))
     return S, b, Hpp_inv, Y, Dp
 
 
 def _back_substitute(st: _Structure, lin: _Linearization, Hpp_inv: np.ndarray, ddelta: np.ndarray) -> np.ndarray:
-    """Landmark steps ``dp = -Hpp^-1 (gp + H_p,delta ddelta)`` for pose increments ``ddelta (N, 6)``."""
-    rhs = lin.gp + _sum_by_landmark(st, np.einsum("mij,mj->mi", lin.HxpT, ddelta[st.agent]))
+    """Landmark steps ``dp = -Hpp^-1 (gp + Z^T ddelta)`` for pose increments ``ddelta (N, 6)``."""
+    rhs = lin.gp + (ddelta.reshape(-1) @ lin.Zr).reshape(st.K, 3)
     return -np.einsum("kij,kj->ki", Hpp_inv, rhs)
 
 
@@ -405,9 +428,7 @@ def solve_alignment(
             small = step <= config.step_tolerance * (size + config.step_tolerance)
             trial = _Evaluation(st, config, ev.xi + dxi, ev.p + dp)
             # Decrease predicted by the damped quadratic model (cost = 2 x scipy's, gradient 2 g).
-            g_xi = np.einsum("nji,nj->ni", lin.J, _sum_by_agent(st, lin.gx)) + np.einsum(
-                "nij,nj->ni", st.prior_info, ev.xi
-            )
+            g_xi = np.einsum("nji,nj->ni", lin.J, lin.gx) + np.einsum("nij,nj->ni", st.prior_info, ev.xi)
             pred = -(np.sum(g_xi * dxi) + np.sum(lin.gp * dp)) + lam * (
                 np.sum(lin.Dx * ddelta * ddelta) + np.sum(Dp * dp * dp)
             )
@@ -419,9 +440,10 @@ def solve_alignment(
                 ratio = actual / pred if pred > 0 and not unmeasurable else 1.0
                 ev, lin = trial, None
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+                lam = 0.0 if lam < _NEGLIGIBLE_LAMBDA else lam
                 nu = 2.0
             else:
-                lam = max(lam, 1e-12) * nu
+                lam = max(lam * nu, config.restart_lambda)
                 nu *= 2.0
             if small:
                 status = SolverStatus.CONVERGED
@@ -443,21 +465,14 @@ def _finish(st: _Structure, ev: _Evaluation, initial_cost: float, iterations: in
     Linv = np.linalg.solve(L, np.eye(6 * N))
     cov = Linv.T @ Linv
     cov = 0.5 * (cov + cov.T)
-    # In delta coordinates (left perturbation of the corrected pose): J cov J^T.
-    Jb = _block_diag(ev.J)
-    cov_d = Jb @ cov @ Jb.T
+    cov_d = lin.Jb @ cov @ lin.Jb.T  # over delta: the left perturbation of the corrected pose
     blocks = cov.reshape(N, 6, N, 6).transpose(0, 2, 1, 3)
     blocks_d = cov_d.reshape(N, 6, N, 6).transpose(0, 2, 1, 3)
     xi_cov = blocks[np.arange(N), np.arange(N)].copy()
     pose_cov = blocks_d[np.arange(N), np.arange(N)].copy()
-    # Landmark marginals: Hpp^-1 + sum over observer pairs of Y1^T cov_delta(a1, a2) Y2.
-    YT = np.swapaxes(Y, 1, 2)
-    lm_cov = Hpp_inv + _sum_by_landmark(st, YT @ blocks_d[st.agent, st.agent] @ Y)
-    if st.o1.size:
-        cross = YT[st.o1] @ blocks_d[st.agent[st.o1], st.agent[st.o2]] @ Y[st.o2]
-        acc = np.zeros((st.K, 3, 3))
-        np.add.at(acc, st.pair_landmark, cross + np.swapaxes(cross, 1, 2))
-        lm_cov += acc
+    # Landmark marginals: Hpp^-1 + Y_k^T cov_delta Y_k (the landmark follows the poses through
+    # dp = -Hpp^-1 Z^T ddelta).
+    lm_cov = Hpp_inv + np.swapaxes(Y, 1, 2) @ cov_d @ Y
     inv_order = np.argsort(st.order)
     T = np.zeros((N, 4, 4))
     T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = ev.R, ev.t, 1.0
