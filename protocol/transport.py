@@ -165,7 +165,7 @@ class Transport:
     def zid(self) -> str:
         return str(self.session.zid())
 
-    def locators(self, timeout_s: float = 2.0) -> list[str]:
+    def locators(self, timeout_s: float = 5.0) -> list[str]:
         """The endpoints this session actually listens on (needs ``admin_space``; else [])."""
         if not self.config.admin_space:
             return []

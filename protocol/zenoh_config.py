@@ -149,7 +149,7 @@ class TransportConfig:
     shared_memory: bool = True
     lease_ms: int = 3000
     congestion: Congestion = Congestion.DROP
-    subscriber_queue: int = 8
+    subscriber_queue: int = 16
     rate_limits: RateLimits = field(default_factory=RateLimits)
     decode_limits: DecodeLimits = field(default_factory=DecodeLimits)
     admin_space: bool = False

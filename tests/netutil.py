@@ -62,8 +62,10 @@ class Child:
         self.lines: queue.Queue[str] = queue.Queue()
         self.history: list[str] = []
         self._stderr: list[str] = []
-        threading.Thread(target=self._pump, args=(self.proc.stdout, self.lines), daemon=True).start()
-        threading.Thread(target=self._pump_stderr, daemon=True).start()
+        self._pumps = [threading.Thread(target=self._pump, args=(self.proc.stdout, self.lines), daemon=True),
+                       threading.Thread(target=self._pump_stderr, daemon=True)]
+        for pump in self._pumps:
+            pump.start()
 
     @staticmethod
     def _pump(stream, out: queue.Queue) -> None:
@@ -118,7 +120,11 @@ class Child:
         os.kill(self.proc.pid, sig)
 
     def wait(self, timeout_s: float = 10.0) -> int:
-        return self.proc.wait(timeout_s)
+        """Wait for the exit status; afterwards ``stderr`` and ``lines`` hold all the output."""
+        code = self.proc.wait(timeout_s)
+        for pump in self._pumps:
+            pump.join(timeout_s)
+        return code
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Close stdin (the child's cue to exit), then terminate, then kill."""
