@@ -18,7 +18,8 @@ ground truth an evaluator needs (:class:`FrameTruth`). Message stamps are
 ``epoch_ns + t_ns`` (the real-time server passes the wall clock at start as the epoch).
 
 Collisions: a vehicle closer than ``vehicle_radius_m`` to a non-ground obstacle has collided
-(recorded once per vehicle); with ``crash_on_collision`` its motors stop and it falls.
+(recorded once per vehicle); with ``crash_on_collision`` it stops there (an inelastic impact),
+its motors stop and it falls.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ class SimConfig:
 
     Defaults: the project's stereo camera, 64 x 48 depth images to 10 m, the default VIO and
     vehicle, camera frames at 20 Hz, a 0.2 m vehicle radius, crashing on collision, vehicles
-    starting on the ground. ``landmark_seed`` re-draws the landmarks (geometry unchanged),
+    starting on the ground, depth images rendered (``render_depth = false`` skips them for
+    evaluations that need none). ``landmark_seed`` re-draws the landmarks (geometry unchanged),
     ``landmark_count`` forces their number, ``density_scale`` scales every texture density.
     """
 
@@ -60,6 +62,7 @@ class SimConfig:
     vehicle_radius_m: float = 0.2
     crash_on_collision: bool = True
     start_airborne: bool = False
+    render_depth: bool = True
     landmark_seed: int | None = None
     landmark_count: int | None = None
     density_scale: float = 1.0
@@ -253,8 +256,8 @@ class World:
         if t_target_ns <= self.t_ns:
             return
         dt = (t_target_ns - self.t_ns) * 1e-9
-        armed = self._armed & ~self.crashed
-        self.fleet.step(dt, self._setpoints, armed)
+        if len(self._external) < self.n:  # vehicles with external poses need no integration
+            self.fleet.step(dt, self._setpoints, self._armed & ~self.crashed)
         self.t_ns = t_target_ns
         self._check_collisions()
 
@@ -266,7 +269,10 @@ class World:
             self.collided |= hit
             self.collision_t_ns[hit] = self.t_ns
             if self.config.crash_on_collision:
+                # An inelastic impact: it stops where it hit, the motors stop, it falls.
                 self.crashed |= hit
+                self.fleet.v[hit] = 0.0
+                self.fleet.w[hit] = 0.0
 
     def capture(self) -> Frame:
         """A camera frame at the current time (e.g. at t = 0, before the first step)."""
@@ -287,7 +293,7 @@ class World:
         cov_W = self.drift.covariance_W(T_est_W)
         v_est_W = self.drift.velocity_W(v_W)
         T_V_B, cov_V, v_V = self.drift.in_vio_frame(T_est_W, cov_W, v_est_W)
-        depth = self.depth.render(self.env.scene, T_W_C, rngs=self._depth_rngs)
+        depth = self.depth.render(self.env.scene, T_W_C, rngs=self._depth_rngs) if cfg.render_depth else None
         seq = self._seq
         vio_msgs, depth_msgs = [], []
         for i, agent in enumerate(self.agents):
@@ -296,7 +302,8 @@ class World:
                 agent=agent, seq=seq, stamp_ns=stamp, T_V_B=T_V_B[i], v_V=v_V[i], pose_cov=cov_V[i],
                 health=self.drift.health[i], descriptors=m.descriptors, points_B=m.points_B,
                 point_cov_B=m.point_cov_B, landmark_ids=m.landmark_ids))
-            depth_msgs.append(self.depth.message(agent, seq, stamp, self._T_B_C, depth[i]))
+            if depth is not None:
+                depth_msgs.append(self.depth.message(agent, seq, stamp, self._T_B_C, depth[i]))
         p = T_W_B[:, :3, 3]
         if self.n > 1:
             dd = np.linalg.norm(p[:, None] - p[None], axis=2)
