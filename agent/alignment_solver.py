@@ -195,7 +195,7 @@ def se3_exp_and_left_jacobian(xi: np.ndarray, *, jacobian: bool = True):
     th = np.linalg.norm(phi, axis=-1)
     coef = _coefficients_small(th) if th.size <= 64 else _coefficients(th)
     a, b, c, d, e = (k[..., None, None] for k in coef)
-    P, Rh = skew(phi), skew(rho)
+    P = skew(phi)
     PP = P @ P
     eye = np.eye(3)
     R = eye + a * P + b * PP
@@ -203,6 +203,7 @@ def se3_exp_and_left_jacobian(xi: np.ndarray, *, jacobian: bool = True):
     t = np.einsum("...ij,...j->...i", Jl, rho)
     if not jacobian:
         return R, t, None
+    Rh = skew(rho)
     PR, RP = P @ Rh, Rh @ P
     PRP = PR @ P
     Q = 0.5 * Rh + c * (PR + RP + PRP) + d * (P @ PR + RP @ P - 3 * PRP) + e * (PRP @ P + P @ PRP)
@@ -338,8 +339,10 @@ class _Linearization:
         Hxp = np.empty((st.M, 6, 3))  # H_delta,p = -G^T CW with G = [I, -S(p)]: -[CW; S CW]
         np.negative(CW, out=Hxp[:, :3])
         np.matmul(Sp, Hxp[:, :3], out=Hxp[:, 3:])
-        G = np.concatenate([st.eye_m, -Sp], axis=2)  # (M, 3, 6)
-        self.Hxx = _sum_by_agent(st, -(Hxp @ G))  # (N, 6, 6): sum of G^T CW G
+        Hxx_o = np.empty((st.M, 6, 6))  # G^T CW G = -Hxp G = [-Hxp, Hxp S(p)]
+        np.negative(Hxp, out=Hxx_o[:, :, :3])
+        np.matmul(Hxp, Sp, out=Hxx_o[:, :, 3:])
+        self.Hxx = _sum_by_agent(st, Hxx_o)  # (N, 6, 6)
         self.Dx = np.maximum(np.diagonal(self.Hxx, axis1=1, axis2=2), 1e-12)
         gx_o = np.empty((st.M, 6))  # -G^T eps = -[eps; S eps]
         np.negative(eps, out=gx_o[:, :3])
@@ -351,7 +354,10 @@ class _Linearization:
         Z[st.slot] = Hxp
         self.Z = Z.reshape(st.K, st.N * 6, 3)
         self.Zr = np.ascontiguousarray(self.Z.transpose(1, 0, 2)).reshape(st.N * 6, st.K * 3)
-        _, _, self.J = se3_exp_and_left_jacobian(ev.xi)
+        if np.any(ev.xi):
+            _, _, self.J = se3_exp_and_left_jacobian(ev.xi)
+        else:
+            self.J = np.broadcast_to(np.eye(6), (st.N, 6, 6))
         self.Jb = _block_diag(self.J)
         self.xi = ev.xi
 
@@ -412,12 +418,14 @@ def solve_alignment(
     status = SolverStatus.MAX_ITERATIONS
     iterations = 0
     lin = None
+    last = None
     try:
         while iterations < config.max_iterations:
             if lin is None:
                 lin = _Linearization(st, ev)
             iterations += 1
-            S, b, Hpp_inv, _, Dp = _reduced_system(st, lin, lam)
+            S, b, Hpp_inv, Y, Dp = _reduced_system(st, lin, lam)
+            last = (lin, S, Hpp_inv, Y) if lam == 0.0 else None
             dxi = np.linalg.solve(S, -b).reshape(N, 6)
             ddelta = np.einsum("nij,nj->ni", lin.J, dxi)
             dp = _back_substitute(st, lin, Hpp_inv, ddelta)
@@ -451,16 +459,23 @@ def solve_alignment(
             if lam > config.max_lambda:
                 status = SolverStatus.STALLED
                 break
-        return _finish(st, ev, initial_cost, iterations, status)
+        # After a converged undamped step the last system is the one at the solution to within
+        # the step tolerance: reuse it for the covariances instead of linearising once more.
+        reuse = last if status is SolverStatus.CONVERGED else None
+        return _finish(st, ev, initial_cost, iterations, status, reuse)
     except np.linalg.LinAlgError:
         return _failure(st, prob, p0, initial_cost, iterations)
 
 
-def _finish(st: _Structure, ev: _Evaluation, initial_cost: float, iterations: int, status: SolverStatus):
+def _finish(st: _Structure, ev: _Evaluation, initial_cost: float, iterations: int, status: SolverStatus,
+            reuse=None):
     """Marginal covariances from the undamped reduced system at the solution."""
     N = st.N
-    lin = _Linearization(st, ev)
-    S, _, Hpp_inv, Y, _ = _reduced_system(st, lin, 0.0)
+    if reuse is None:
+        lin = _Linearization(st, ev)
+        S, _, Hpp_inv, Y, _ = _reduced_system(st, lin, 0.0)
+    else:
+        lin, S, Hpp_inv, Y = reuse
     L = np.linalg.cholesky(S)  # raises LinAlgError if S is not positive definite
     Linv = np.linalg.solve(L, np.eye(6 * N))
     cov = Linv.T @ Linv

@@ -193,7 +193,8 @@ def test_marginal_covariances_are_blocks_of_the_inverse_hessian(rng):
     for i in range(3):
         assert np.allclose(res.xi_cov[i], C[6 * i : 6 * i + 6, 6 * i : 6 * i + 6], rtol=1e-7, atol=1e-14)
         J = se3_exp_and_left_jacobian(res.xi[i])[2]
-        assert np.allclose(res.pose_cov[i], J @ res.xi_cov[i] @ J.T, rtol=1e-9, atol=1e-15)
+        # J here is at the final xi, the solver's at the last linearisation (within the step tolerance).
+        assert np.allclose(res.pose_cov[i], J @ res.xi_cov[i] @ J.T, rtol=0, atol=1e-8 * np.abs(res.pose_cov[i]).max())
     for k in range(scene.problem.n_landmarks):
         b = 18 + 3 * k
         assert np.allclose(res.landmark_cov[k], C[b : b + 3, b : b + 3], rtol=1e-7, atol=1e-14)
