@@ -161,3 +161,25 @@ def test_bad_arguments():
         World("room", 0)
     with pytest.raises(ConfigError, match="camera_rate_hz"):
         SimConfig(camera_rate_hz=0.0)
+
+
+def test_nees_of_the_published_estimates_over_many_seeds():
+    # What an agent receives (T_V_B and pose_cov in its VIO frame) against the truth mapped into V.
+    from scipy import stats
+
+    from agent.geometry import invert_transform
+
+    cfg = SimConfig(start_airborne=True, render_depth=False)
+    q = []
+    for seed in range(60):
+        w = World("room", 1, seed=seed, config=cfg)
+        x, y, z, _ = w.starts[0]
+        for k in range(40):  # 2 s along a curve across the textured room, poses fed in
+            t = k * 0.05
+            w.set_true_state(0, make_transform(np.eye(3), [x + 1.5 * t, y + 0.3 * t * t, z]), [1.5, 0.6 * t, 0.0])
+            frames = w.step(0.05)
+        m, truth = frames[-1].vio[0], frames[-1].truth
+        T_V_B_true = invert_transform(w.initial_T_W_V(0)) @ truth.T_W_B[0]
+        q.append(nees(pose_error_twist(T_V_B_true, m.T_V_B), m.pose_cov))
+    lo, hi = stats.chi2.ppf([0.025, 0.975], 6 * len(q)) / len(q)
+    assert lo <= np.mean(q) <= hi, (np.mean(q), lo, hi)

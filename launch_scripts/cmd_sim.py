@@ -1,0 +1,166 @@
+"""``covis sim``: the simulated world server, in real time, as its own process.
+
+    covis sim --world room --agents 2 [--swarm S] [--seed N] [--camera-rate-hz 20]
+              [--duration-s D] [--zenoh-listen EP ...] [--zenoh-connect EP ...] [--mode peer|client]
+              [--vehicles idle|hover|mavlink] [--config FILE] [--set sim.KEY=VALUE ...]
+
+It publishes each agent's ``VioEstimate`` and ``DepthImage`` at the camera rate and the ground
+truth on ``covis/<swarm>/sim/truth``; agents are named ``a0``, ``a1``, ... The vehicles take
+their setpoints from ``--vehicles``: ``idle`` (motors off, the default until an autopilot link
+drives them), ``hover`` (take off to the start pose and hold it: a self-contained demo and
+load test) or ``mavlink`` (one PX4-like MAVLink endpoint per vehicle on UDP 14540+i / 14550,
+when the MAVLink endpoint is part of the build). It runs until ``--duration-s`` or SIGINT /
+SIGTERM and prints at exit the achieved camera rate and the step time p50/p99.
+
+``--config FILE`` reads ``[transport]`` (Zenoh) and ``[sim]`` (:class:`sim_world.world.SimConfig`)
+tables; ``--set sim.vio.descriptor_confusion=0.1`` or ``--set transport.lease_ms=2000``
+override single values. Agent i's VIO frame pose ``T_W_V`` is printed at start (the launcher
+computes the same from the world file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import sys
+import threading
+
+import numpy as np
+
+from protocol.config import load_config
+from protocol.errors import ConfigError, InputError
+from protocol.keys import validate_ident
+from protocol.zenoh_config import Mode, TransportConfig, validate_endpoint
+
+DEFAULT_SWARM = "default"
+VEHICLE_MODES = ("idle", "hover", "mavlink")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--world", default="room",
+                        help="world name (room, hallway, outdoor, sparse, wall) or a TOML file")
+    parser.add_argument("--agents", type=int, default=2, help="number of vehicles (default 2)")
+    parser.add_argument("--swarm", default=DEFAULT_SWARM, help=f"swarm name (default {DEFAULT_SWARM})")
+    parser.add_argument("--seed", type=int, default=0, help="random seed of the run (default 0)")
+    parser.add_argument("--camera-rate-hz", type=float, default=None, help="camera frame rate (default 20)")
+    parser.add_argument("--control-rate-hz", type=float, default=50.0, help="control loop rate (default 50)")
+    parser.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: run until "
+                                                                       "SIGINT or SIGTERM)")
+    parser.add_argument("--vehicles", choices=VEHICLE_MODES, default="idle",
+                        help="what commands the vehicles (default idle)")
+    parser.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7448 (repeatable)")
+    parser.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to (repeatable)")
+    parser.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer)")
+    parser.add_argument("--config", metavar="FILE", help="covis TOML file with [transport] and [sim] tables")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one setting, e.g. --set sim.vio.frame=world (repeatable)")
+    parser.add_argument("--stats-json", metavar="FILE", help="also write the run's statistics to this JSON file")
+    parser.add_argument("--no-zenoh", action="store_true", help=argparse.SUPPRESS)  # tests: run without a session
+
+
+def configs(args: argparse.Namespace):
+    """``(SimConfig, TransportConfig)`` from the config file, the --set overrides and the flags."""
+    from sim_world.world import SimConfig
+
+    overrides: dict[str, dict[str, object]] = {"sim": {}, "transport": {}}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        section, dot, rest = key.strip().partition(".")
+        if not sep or not dot or section not in overrides:
+            raise ConfigError("--set", f"{item!r} is not sim.KEY=VALUE or transport.KEY=VALUE")
+        overrides[section][rest] = value.strip()
+    if args.camera_rate_hz is not None:
+        overrides["sim"]["camera_rate_hz"] = args.camera_rate_hz
+    sim = load_config(SimConfig, args.config, section="sim", overrides=overrides["sim"])
+    transport = load_config(TransportConfig, args.config, section="transport", overrides=overrides["transport"])
+    listen = tuple(validate_endpoint(e, f"--zenoh-listen[{i}]") for i, e in enumerate(args.zenoh_listen))
+    connect = tuple(validate_endpoint(e, f"--zenoh-connect[{i}]") for i, e in enumerate(args.zenoh_connect))
+    changes: dict[str, object] = {}
+    if listen:
+        changes["listen"] = listen
+    if connect:
+        changes["connect"] = connect
+    if args.mode is not None:
+        changes["mode"] = Mode(args.mode)
+    return sim, dataclasses.replace(transport, **changes)
+
+
+def _sources(kind: str, world):
+    from sim_world.server import HoverSource, IdleSource
+
+    if kind == "idle":
+        return [IdleSource() for _ in range(world.n)], []
+    if kind == "hover":
+        # Staggered take-offs, as a launcher would start them.
+        return [HoverSource(world.starts[i], delay_s=1.0 + 0.5 * i) for i in range(world.n)], []
+    try:
+        from agent.mavlink_frames import LocalFrame
+        from sim_world.mavlink_endpoint import SimVehicleEndpoint
+    except ModuleNotFoundError:
+        raise InputError("--vehicles", "mavlink is not available in this build") from None
+    endpoints = []
+    for i in range(world.n):
+        p = world.vehicle_state(i).p_W  # PX4's local origin: where the vehicle boots, on the ground
+        endpoints.append(SimVehicleEndpoint(i, frame=LocalFrame(p_W_origin=tuple(float(v) for v in p))))
+    return endpoints, [ep.close for ep in endpoints]
+
+
+def main(args: argparse.Namespace) -> int:
+    from sim_world.server import WorldServer
+    from sim_world.world import World
+
+    if args.agents < 1:
+        raise ConfigError("--agents", "must be at least 1")
+    if args.duration_s is not None and not args.duration_s > 0:
+        raise ConfigError("--duration-s", "must be positive")
+    swarm = validate_ident(args.swarm, "--swarm")
+    sim_cfg, transport_cfg = configs(args)
+    world = World(args.world, args.agents, seed=args.seed, config=sim_cfg)
+    sources, closers = _sources(args.vehicles, world)
+    print(f"covis sim: world {world.env.name}, {world.n} agents ({', '.join(world.agents)}), swarm {swarm}, "
+          f"seed {args.seed}, camera {1.0 / world.frame_period_s:.1f} Hz, vehicles {args.vehicles}", flush=True)
+    for i, agent in enumerate(world.agents):
+        T = world.initial_T_W_V(i)
+        yaw = float(np.arctan2(T[1, 0], T[0, 0]))
+        print(f"covis sim: {agent} T_W_V position {np.round(T[:3, 3], 3).tolist()} yaw {yaw:.4f} rad", flush=True)
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if args.no_zenoh:
+            stats = WorldServer(world, None, sources, control_rate_hz=args.control_rate_hz).run(args.duration_s, stop)
+        else:
+            from protocol.transport import Transport
+
+            with Transport(swarm, transport_cfg) as transport:
+                server = WorldServer(world, transport, sources, control_rate_hz=args.control_rate_hz)
+                print("covis sim: running" + (f" for {args.duration_s} s" if args.duration_s else
+                                              " until SIGINT or SIGTERM"), flush=True)
+                stats = server.run(args.duration_s, stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for close in closers:
+            close()
+    print(f"covis sim: {stats.summary()}", flush=True)
+    if args.stats_json:
+        with open(args.stats_json, "w") as fh:
+            json.dump({
+                "agents": world.n, "world": world.env.name, "duration_s": stats.duration_s,
+                "frame_rate_hz": stats.frame_rate_hz, "target_frame_rate_hz": stats.target_frame_rate_hz,
+                "frames": stats.frames, "messages": stats.messages, "late_frames": stats.late_frames,
+                "publish_failures": stats.publish_failures, "max_lag_ms": stats.max_lag_s * 1e3,
+                "step_p50_ms": stats.percentile_ms(stats.tick_work_s, 50),
+                "step_p99_ms": stats.percentile_ms(stats.tick_work_s, 99),
+                "falling_behind": stats.falling_behind,
+            }, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    from launch_scripts.cli import main as cli_main
+
+    sys.exit(cli_main(["sim", *sys.argv[1:]]))
