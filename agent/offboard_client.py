@@ -1,0 +1,899 @@
+"""The agent's PX4 offboard client: connect, stream setpoints at 50 Hz, take off, track, land.
+
+It works unchanged against real PX4 (SITL or hardware) and against the simulated vehicles of
+``sim_world``: it uses only what PX4 documents and does (see ``docs/mavlink.md``).
+
+Threading. One I/O thread per client owns the link: it reads telemetry, sends a heartbeat at
+1 Hz and a SET_POSITION_TARGET_LOCAL_NED at ``setpoint_rate_hz`` on an absolute schedule, and
+runs the handshake and flight phases as a non-blocking state machine, so nothing the owner does
+can stall the stream. The owner (e.g. the agent's asyncio loop) talks to it through
+thread-safe, non-blocking calls: :meth:`OffboardClient.fly`, :meth:`~OffboardClient.land`,
+:meth:`~OffboardClient.set_setpoint` (a slot) or a ``provider`` callback that the I/O thread
+samples at each tick (best: the trajectory is evaluated at the exact send time), and reads
+:meth:`~OffboardClient.telemetry` snapshots (world frame W, ENU/FLU). Waiting helpers exist
+for threads and for asyncio.
+
+Phases (:class:`ClientPhase`): DISCONNECTED -> IDLE (heartbeat of the target system seen) ->
+PRESTREAM (hold setpoints for ``prestream_s``, as PX4 needs the stream before OFFBOARD) ->
+SET_OFFBOARD (DO_SET_MODE, ACK checked, retried) -> ARMING (waits for PX4's pre-arm bit, ACK
+checked, retried on TEMPORARILY_REJECTED) -> TAKEOFF (offboard climb to ``takeoff_altitude_m``)
+-> TRACKING (the provider's or slot's setpoints) -> LANDING (MAV_CMD_NAV_LAND, until PX4
+disarms) -> LANDED. If the vehicle leaves OFFBOARD on its own it is OVERRIDDEN: the client
+keeps streaming but does not fight a pilot or a fail-safe, except right after a link loss it
+noticed itself (:class:`ReclaimPolicy`). A link without heartbeat for ``link_timeout_s`` is
+reported and the client keeps streaming and listening; FAILED means a command was refused
+for good (the reason is in the events).
+
+NED exists only in :mod:`agent.mavlink_frames`; here everything is W (ENU) through a
+:class:`~agent.mavlink_frames.LocalFrame` that places PX4's local origin in W.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import enum
+import logging
+import math
+import select
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+
+from agent.geometry import quat_xyzw_from_matrix
+from agent.mavlink_frames import (
+    MAV_FRAME_LOCAL_NED,
+    LocalFrame,
+    TrackingSetpoint,
+    attitude_from_ned,
+    position_from_ned,
+    setpoint_to_ned,
+    vector_from_ned,
+)
+from agent.mavlink_wire import MavlinkCodec, WireCounters
+from protocol.config import require
+
+log = logging.getLogger("covis.offboard")
+
+SetpointProvider = Callable[[float], TrackingSetpoint | None]
+"""Called in the I/O thread at each tick with the client clock (s); returns the setpoint to send."""
+
+_PX4_OFFBOARD_MAIN_MODE = 6
+_MODE_FLAG_CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+_ARMED_FLAG = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+_PREARM_BIT = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+
+
+class ClientPhase(enum.Enum):
+    DISCONNECTED = "disconnected"
+    IDLE = "idle"
+    PRESTREAM = "prestream"
+    SET_OFFBOARD = "set_offboard"
+    ARMING = "arming"
+    TAKEOFF = "takeoff"
+    TRACKING = "tracking"
+    LANDING = "landing"
+    LANDED = "landed"
+    OVERRIDDEN = "overridden"
+    FAILED = "failed"
+
+
+class ReclaimPolicy(enum.Enum):
+    """When the client switches the vehicle back to OFFBOARD after it left it.
+
+    ``NEVER``: never (a pilot or fail-safe owns it). ``AFTER_LINK_LOSS``: only when the client
+    itself saw the link drop (the vehicle's offboard-loss fail-safe is then the client's fault
+    to repair), else as NEVER. ``ALWAYS``: whenever it is not in OFFBOARD (simulation only).
+    """
+
+    NEVER = "never"
+    AFTER_LINK_LOSS = "after_link_loss"
+    ALWAYS = "always"
+
+
+class EventKind(enum.Enum):
+    CONNECTED = "connected"
+    LINK_LOST = "link_lost"
+    LINK_RESTORED = "link_restored"
+    PHASE = "phase"
+    COMMAND_FAILED = "command_failed"
+    STATUSTEXT = "statustext"
+    OVERRIDDEN = "overridden"
+    RECLAIM = "reclaim"
+
+
+@dataclass(frozen=True)
+class ClientEvent:
+    kind: EventKind
+    stamp_s: float
+    text: str
+
+
+@dataclass(frozen=True)
+class OffboardClientConfig:
+    """How to reach and fly one PX4 vehicle. Defaults follow PX4 SITL instance 0.
+
+    ``url``: pymavlink connection string (``udpin:0.0.0.0:14540``, ``udpout:host:port``,
+    ``tcp:host:port``, ``/dev/ttyACM0``); ``serial_baud`` for serial devices.
+    ``target_system`` / ``target_component``: the autopilot (PX4 instance i: i+1 / 1).
+    ``source_system`` / ``source_component``: this client (255 / 191, an onboard computer).
+    ``local_origin_W`` (m, ENU) and ``local_yaw_rad``: where PX4's local NED origin is in the
+    world W and how its north is turned (see :class:`~agent.mavlink_frames.LocalFrame`).
+    Timing: ``setpoint_rate_hz`` (PX4 needs > 2 Hz), ``heartbeat_rate_hz``, ``link_timeout_s``
+    (no vehicle heartbeat -> link lost), ``prestream_s`` (stream before asking for OFFBOARD),
+    ``command_timeout_s`` per attempt and ``command_retries`` resends, ``rejected_retry_s``
+    between retries of a TEMPORARILY_REJECTED command, ``arm_timeout_s`` to keep trying to arm
+    (pre-arm checks may take seconds after boot), ``mode_grace_s`` after an accepted mode
+    change before heartbeats are trusted (they are 1 Hz), ``setpoint_stale_s`` after which a
+    slot setpoint that was not refreshed is replaced by a hold at its position.
+    Flight: ``takeoff_altitude_m`` above the start point, climbing at ``takeoff_speed_mps``,
+    done within ``takeoff_tolerance_m``. ``telemetry_rates_hz``: SET_MESSAGE_INTERVAL requests
+    sent on connection (empty: keep the vehicle's rates).
+    """
+
+    url: str = "udpin:0.0.0.0:14540"
+    serial_baud: int = 921600
+    target_system: int = 1
+    target_component: int = 1
+    source_system: int = 255
+    source_component: int = 191
+    local_origin_W: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    local_yaw_rad: float = 0.0
+    setpoint_rate_hz: float = 50.0
+    heartbeat_rate_hz: float = 1.0
+    link_timeout_s: float = 3.0
+    prestream_s: float = 1.0
+    command_timeout_s: float = 0.5
+    command_retries: int = 5
+    rejected_retry_s: float = 1.0
+    arm_timeout_s: float = 20.0
+    mode_grace_s: float = 2.5
+    setpoint_stale_s: float = 0.5
+    takeoff_altitude_m: float = 1.5
+    takeoff_speed_mps: float = 1.0
+    takeoff_tolerance_m: float = 0.15
+    reclaim: ReclaimPolicy = ReclaimPolicy.AFTER_LINK_LOSS
+    telemetry_rates_hz: tuple[tuple[str, float], ...] = (("LOCAL_POSITION_NED", 30.0), ("ATTITUDE_QUATERNION", 50.0))
+
+    def __post_init__(self):
+        require(bool(self.url), "url", "must not be empty")
+        for name in ("target_system", "source_system"):
+            require(1 <= getattr(self, name) <= 255, name, "must be in 1..255")
+        for name in ("target_component", "source_component"):
+            require(0 <= getattr(self, name) <= 255, name, "must be in 0..255")
+        require(self.setpoint_rate_hz > 2.0, "setpoint_rate_hz", "must exceed 2 Hz (PX4's offboard minimum)")
+        for name in ("heartbeat_rate_hz", "link_timeout_s", "command_timeout_s", "rejected_retry_s", "arm_timeout_s",
+                     "setpoint_stale_s", "takeoff_altitude_m", "takeoff_speed_mps", "takeoff_tolerance_m"):
+            require(getattr(self, name) > 0, name, "must be positive")
+        for name in ("prestream_s", "mode_grace_s"):
+            require(getattr(self, name) >= 0, name, "must be non-negative")
+        require(self.command_retries >= 0, "command_retries", "must be non-negative")
+        require(len(self.local_origin_W) == 3, "local_origin_W", "must have 3 values")
+        for msg, rate in self.telemetry_rates_hz:
+            require(hasattr(mavlink2, f"MAVLINK_MSG_ID_{msg}"), "telemetry_rates_hz", f"unknown message {msg!r}")
+            require(rate > 0, "telemetry_rates_hz", f"rate of {msg} must be positive")
+
+
+@dataclass(frozen=True)
+class VehicleTelemetry:
+    """What the client knows about the vehicle, in W (ENU/FLU). Stamps are client-clock seconds;
+    None where nothing has arrived yet."""
+
+    stamp_s: float
+    link_ok: bool
+    heartbeat_age_s: float | None
+    armed: bool
+    mode: str  # PX4 mode name as pymavlink reports it ("OFFBOARD", "LOITER", "POSCTL", ...)
+    custom_mode: int
+    landed_state: int  # MAV_LANDED_STATE
+    prearm_ok: bool | None  # PX4's MAV_SYS_STATUS_PREARM_CHECK health bit (None: not reported)
+    p_W: np.ndarray | None
+    v_W: np.ndarray | None
+    position_stamp_s: float | None
+    R_W_B: np.ndarray | None
+    q_xyzw: np.ndarray | None
+    omega_B: np.ndarray | None
+    attitude_stamp_s: float | None
+    home_W: np.ndarray | None
+
+
+@dataclass
+class ClientCounters:
+    setpoints_sent: int = 0
+    heartbeats_sent: int = 0
+    late_ticks: int = 0  # setpoint ticks that started more than one period late
+    provider_errors: int = 0
+    stale_holds: int = 0  # times a stale slot setpoint was replaced by a hold
+    wrong_system: int = 0  # messages from another system (ignored)
+    link_losses: int = 0
+    commands_sent: int = 0  # including resends
+    command_failures: int = 0
+    link_errors: int = 0  # OS errors reading or writing the link
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+@dataclass
+class _Command:
+    command: int
+    params: tuple[float, ...]
+    on_done: Callable[[int | None], None]  # MAV_RESULT, or None after the last timeout
+    attempts: int = 0
+    sent_at: float = -math.inf
+    not_before: float = -math.inf
+
+
+class _Transport:
+    """A pymavlink connection used for its transport only (framing is :class:`MavlinkCodec`'s).
+
+    On UDP the client answers only its vehicle: with ``udpin`` the peer is the address the
+    target's heartbeat came from (pymavlink would send to every address it ever heard from).
+    """
+
+    def __init__(self, cfg: OffboardClientConfig):
+        self.conn = mavutil.mavlink_connection(cfg.url, baud=cfg.serial_baud, source_system=cfg.source_system,
+                                               source_component=cfg.source_component, autoreconnect=True)
+        self.udp = isinstance(self.conn, mavutil.mavudp)
+        self.listening = self.udp and self.conn.udp_server
+        self.peer: tuple[str, int] | None = None
+        if self.udp and not self.listening:
+            host, port = self.conn.destination_addr
+            self.peer = (socket.gethostbyname(host), port)
+
+    @property
+    def local_port(self) -> int | None:
+        """The bound UDP port (useful with ``udpin:host:0``)."""
+        return self.conn.port.getsockname()[1] if self.udp else None
+
+    def fileno(self) -> int | None:
+        port = getattr(self.conn, "port", None)
+        try:
+            return port.fileno() if hasattr(port, "fileno") else self.conn.fd
+        except (OSError, ValueError):
+            return None
+
+    def read(self) -> list[tuple[bytes, tuple[str, int] | None]]:
+        chunks = []
+        for _ in range(256):
+            if self.udp:
+                try:
+                    data, addr = self.conn.port.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except ConnectionRefusedError:  # ICMP from an earlier send: nothing to read
+                    continue
+                chunks.append((data, addr))
+            else:
+                data = self.conn.recv(4096)
+                if not data:
+                    break
+                chunks.append((data if isinstance(data, bytes) else bytes(data, "latin-1"), None))
+        return chunks
+
+    def write(self, data: bytes) -> None:
+        if self.udp:
+            if self.peer is not None:
+                self.conn.port.sendto(data, self.peer)
+        else:
+            self.conn.write(data)
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+class OffboardClient:
+    """Fly one PX4 vehicle in offboard mode from world-frame setpoints (see the module doc)."""
+
+    def __init__(self, config: OffboardClientConfig | None = None, *, provider: SetpointProvider | None = None,
+                 frame: LocalFrame | None = None, on_event: Callable[[ClientEvent], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic):
+        self.config = cfg = config or OffboardClientConfig()
+        self.frame = frame or LocalFrame(cfg.local_origin_W, cfg.local_yaw_rad)
+        self._provider = provider
+        self._on_event = on_event
+        self._clock = clock
+        self._codec = MavlinkCodec(cfg.source_system, cfg.source_component)
+        self.counters = ClientCounters()
+        self.events: collections.deque[ClientEvent] = collections.deque(maxlen=200)
+        self.statustexts: collections.deque[tuple[float, int, str]] = collections.deque(maxlen=50)
+        self._text_chunks: dict[int, list[str]] = {}
+        self.send_times = collections.deque(maxlen=1 << 16)  # setpoint send instants (s), for timing stats
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._transport: _Transport | None = None
+        self._t0 = clock()
+        # requests from the owner (under the lock)
+        self._fly_requested = False
+        self._fly_requested_at: float | None = None
+        self._land_requested = False
+        self._slot: tuple[TrackingSetpoint, float] | None = None
+        # vehicle state (under the lock)
+        self._phase = ClientPhase.DISCONNECTED
+        self._phase_t = self._t0
+        self._hb_t: float | None = None
+        self._link_ok = False
+        self._link_lost_since_offboard = False
+        self._armed = False
+        self._custom_mode = 0
+        self._mode = "UNKNOWN"
+        self._landed_state = 0
+        self._prearm: bool | None = None
+        self._p: np.ndarray | None = None
+        self._v: np.ndarray | None = None
+        self._p_t: float | None = None
+        self._R: np.ndarray | None = None
+        self._q: np.ndarray | None = None
+        self._w: np.ndarray | None = None
+        self._R_t: float | None = None
+        self._home: np.ndarray | None = None
+        # flight-phase memory (I/O thread only)
+        self._commands: collections.deque[_Command] = collections.deque()
+        self._inflight: _Command | None = None
+        self._hold: TrackingSetpoint | None = None
+        self._takeoff: tuple[float, np.ndarray, float, float | None] | None = None  # t0, start p, target z, yaw
+        self._arm_deadline = math.inf
+        self._grace_from = -math.inf
+        self._arm_retry_at = -math.inf
+        self._resume_phase = ClientPhase.TAKEOFF
+        self._land_sent = False
+        self._stale = False
+
+    # --- owner API (thread-safe, non-blocking) ---------------------------------------------
+
+    def start(self) -> OffboardClient:
+        """Open the link and start the I/O thread."""
+        if self._thread is not None:
+            return self
+        self._transport = _Transport(self.config)
+        self._thread = threading.Thread(target=self._run, name=f"offboard-{self.config.target_system}", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """Stop streaming and close the link. A vehicle still in OFFBOARD will fail safe."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        if self._transport is not None:
+            self._transport.close()
+
+    def __enter__(self) -> OffboardClient:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def fly(self) -> None:
+        """Start the handshake (stream, OFFBOARD, arm) and take off as soon as connected."""
+        with self._lock:
+            self._fly_requested = True
+            self._land_requested = False
+
+    def land(self) -> None:
+        """Land where the vehicle is (MAV_CMD_NAV_LAND) and finish when PX4 has disarmed."""
+        with self._lock:
+            self._land_requested = True
+
+    def set_setpoint(self, setpoint: TrackingSetpoint | None) -> None:
+        """Put the setpoint to stream while TRACKING (replaces the previous one; None clears)."""
+        with self._lock:
+            self._slot = None if setpoint is None else (setpoint, self._clock())
+
+    def set_provider(self, provider: SetpointProvider | None) -> None:
+        with self._lock:
+            self._provider = provider
+
+    @property
+    def phase(self) -> ClientPhase:
+        with self._lock:
+            return self._phase
+
+    def now(self) -> float:
+        """The client clock (s), the time base of providers and telemetry stamps."""
+        return self._clock()
+
+    def telemetry(self) -> VehicleTelemetry:
+        with self._lock:
+            now = self._clock()
+            return VehicleTelemetry(
+                stamp_s=now, link_ok=self._link_ok, heartbeat_age_s=None if self._hb_t is None else now - self._hb_t,
+                armed=self._armed, mode=self._mode, custom_mode=self._custom_mode, landed_state=self._landed_state,
+                prearm_ok=self._prearm, p_W=self._p, v_W=self._v, position_stamp_s=self._p_t, R_W_B=self._R,
+                q_xyzw=self._q, omega_B=self._w, attitude_stamp_s=self._R_t, home_W=self._home)
+
+    def wire_counters(self) -> WireCounters:
+        return self._codec.counters
+
+    @property
+    def local_port(self) -> int | None:
+        """The UDP port the client is bound to (after :meth:`start`; None for other links)."""
+        return None if self._transport is None else self._transport.local_port
+
+    def wait_for(self, predicate: Callable[[OffboardClient], bool], timeout_s: float) -> bool:
+        """Block the calling thread until ``predicate(client)`` holds (re-checked on every state
+        change and at least every 50 ms); False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while not predicate(self):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            with self._changed:
+                self._changed.wait(min(remaining, 0.05))
+        return True
+
+    def wait_for_phase(self, *phases: ClientPhase, timeout_s: float) -> bool:
+        return self.wait_for(lambda c: c.phase in phases, timeout_s)
+
+    async def async_wait_for_phase(self, *phases: ClientPhase, timeout_s: float, poll_s: float = 0.02) -> bool:
+        """The asyncio form of :meth:`wait_for_phase` (never blocks the event loop)."""
+        deadline = time.monotonic() + timeout_s
+        while self.phase not in phases:
+            if time.monotonic() >= deadline:
+                return False
+            await asyncio.sleep(poll_s)
+        return True
+
+    # --- I/O thread -----------------------------------------------------------------------
+
+    def _run(self) -> None:
+        cfg = self.config
+        period = 1.0 / cfg.setpoint_rate_hz
+        hb_period = 1.0 / cfg.heartbeat_rate_hz
+        next_tick = self._clock()
+        next_hb = next_tick
+        while not self._stop.is_set():
+            now = self._clock()
+            if now >= next_hb:
+                self._send(self._codec.mav.heartbeat_encode(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                            mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                            mavlink2.MAV_STATE_ACTIVE, 3))
+                self.counters.heartbeats_sent += 1
+                next_hb += hb_period
+                if next_hb < now:
+                    next_hb = now + hb_period
+            if now >= next_tick:
+                if now - next_tick > period:
+                    self.counters.late_ticks += 1
+                    next_tick = now
+                self._tick(now)
+                next_tick += period
+            wait = min(next_tick, next_hb) - self._clock()
+            self._receive(max(wait, 0.0))
+
+    def _receive(self, timeout_s: float) -> None:
+        transport = self._transport
+        fd = transport.fileno()
+        if fd is not None:
+            try:
+                ready, _, _ = select.select([fd], [], [], timeout_s)
+            except (OSError, ValueError):
+                ready = []
+                time.sleep(timeout_s)
+            if not ready:
+                return
+        else:
+            time.sleep(min(timeout_s, 0.002))
+        try:
+            chunks = transport.read()
+        except OSError:
+            self.counters.link_errors += 1
+            return
+        codec = self._codec
+        for data, addr in chunks:
+            msgs = codec.decode_datagram(data) if transport.udp else codec.feed_stream(data)
+            if msgs:
+                now = self._clock()
+                with self._changed:
+                    for msg in msgs:
+                        if self._handle(msg, now) and transport.listening:
+                            transport.peer = addr  # the vehicle's address: answer it only
+                    self._changed.notify_all()
+
+    def _send(self, msg) -> None:
+        try:
+            self._transport.write(self._codec.pack(msg))
+        except OSError:
+            self.counters.link_errors += 1
+
+    # --- incoming (I/O thread, lock held) -----------------------------------------------------
+
+    def _handle(self, msg, now: float) -> bool:
+        """Apply one message; True if it is the target autopilot's heartbeat."""
+        cfg = self.config
+        if msg.get_srcSystem() != cfg.target_system:
+            self.counters.wrong_system += 1
+            return False
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if msg.get_srcComponent() != cfg.target_component or msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+                return False  # another component of the vehicle (camera, gimbal, ...)
+            first = self._hb_t is None
+            self._hb_t = now
+            if not self._link_ok:
+                self._link_ok = True
+                if first:
+                    self._event(EventKind.CONNECTED, now, f"heartbeat of system {cfg.target_system}")
+                    if msg.autopilot != mavlink2.MAV_AUTOPILOT_PX4:
+                        log.warning("system %d is not a PX4 autopilot (MAV_AUTOPILOT %d)", cfg.target_system,
+                                    msg.autopilot)
+                    self._request_rates()
+                else:
+                    self._event(EventKind.LINK_RESTORED, now, "heartbeat back")
+            self._armed = bool(msg.base_mode & _ARMED_FLAG)
+            self._custom_mode = int(msg.custom_mode)
+            self._mode = mavutil.interpret_px4_mode(msg.base_mode, msg.custom_mode)
+            return True
+        elif kind == "LOCAL_POSITION_NED":
+            self._p = position_from_ned(self.frame, np.array([msg.x, msg.y, msg.z]))
+            self._v = vector_from_ned(self.frame, np.array([msg.vx, msg.vy, msg.vz]))
+            self._p_t = now
+        elif kind == "ATTITUDE_QUATERNION":
+            q_wxyz = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
+            if np.all(np.isfinite(q_wxyz)) and np.linalg.norm(q_wxyz) > 0.5:
+                self._R = attitude_from_ned(self.frame, q_wxyz)
+                self._q = quat_xyzw_from_matrix(self._R)
+                self._w = np.array([msg.rollspeed, -msg.pitchspeed, -msg.yawspeed])  # FRD -> FLU rates
+                self._R_t = now
+        elif kind == "EXTENDED_SYS_STATE":
+            self._landed_state = int(msg.landed_state)
+        elif kind == "SYS_STATUS":
+            if msg.onboard_control_sensors_present & _PREARM_BIT:
+                self._prearm = bool(msg.onboard_control_sensors_health & _PREARM_BIT)
+        elif kind == "HOME_POSITION":
+            self._home = position_from_ned(self.frame, np.array([msg.x, msg.y, msg.z]))
+        elif kind == "COMMAND_ACK":
+            self._on_ack(msg, now)
+        elif kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode("utf-8", "replace")
+            chunk_id = getattr(msg, "id", 0)
+            if chunk_id:  # a long text in 50-character chunks: the last one is shorter
+                parts = self._text_chunks.setdefault(chunk_id, [])
+                parts.append(text)
+                if len(text) == 50 and len(parts) < 255:
+                    if len(self._text_chunks) > 16:
+                        self._text_chunks.pop(next(iter(self._text_chunks)))
+                    return False
+                text = "".join(self._text_chunks.pop(chunk_id))
+            self.statustexts.append((now, int(msg.severity), text))
+            log.info("vehicle %d: %s", cfg.target_system, text)
+            self._event(EventKind.STATUSTEXT, now, text)
+        return False
+
+    def _on_ack(self, msg, now: float) -> None:
+        cmd = self._inflight
+        if cmd is None or msg.command != cmd.command:
+            return
+        # MAVLink 1 ACKs carry no target; MAVLink 2 ones must be for us (or broadcast).
+        if getattr(msg, "target_system", 0) not in (0, self.config.source_system):
+            return
+        result = int(msg.result)
+        if result == mavlink2.MAV_RESULT_IN_PROGRESS:
+            cmd.sent_at = now  # PX4 is working on it: keep waiting
+            return
+        if result == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED and cmd.attempts <= self.config.command_retries:
+            cmd.not_before = now + self.config.rejected_retry_s
+            cmd.sent_at = -math.inf
+            self._commands.appendleft(cmd)
+            self._inflight = None
+            return
+        self._inflight = None
+        cmd.on_done(result)
+
+    def _request_rates(self) -> None:
+        for name, rate in self.config.telemetry_rates_hz:
+            msg_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")
+            self._queue_command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate), lambda r: None)
+
+    # --- the tick (I/O thread) ------------------------------------------------------------------
+
+    def _tick(self, now: float) -> None:
+        with self._changed:
+            self._check_link(now)
+            self._step_commands(now)
+            self._step_phase(now)
+            sp = self._setpoint(now)
+            self._changed.notify_all()
+        if sp is not None:
+            self._send_setpoint(sp, now)
+
+    def _check_link(self, now: float) -> None:
+        if self._link_ok and self._hb_t is not None and now - self._hb_t > self.config.link_timeout_s:
+            self._link_ok = False
+            self.counters.link_losses += 1
+            if self._phase in (ClientPhase.TAKEOFF, ClientPhase.TRACKING, ClientPhase.SET_OFFBOARD,
+                               ClientPhase.ARMING, ClientPhase.OVERRIDDEN):
+                self._link_lost_since_offboard = True
+            self._event(EventKind.LINK_LOST, now, f"no heartbeat for {now - self._hb_t:.1f} s; still streaming")
+
+    def _queue_command(self, command: int, params: tuple[float, ...], on_done: Callable[[int | None], None]) -> None:
+        self._commands.append(_Command(command, tuple(params) + (0.0,) * (7 - len(params)), on_done))
+
+    def _step_commands(self, now: float) -> None:
+        cfg = self.config
+        if not self._link_ok:
+            return  # frozen while the link is down: no resends, no timeouts
+        cmd = self._inflight
+        if cmd is not None and now - cmd.sent_at >= cfg.command_timeout_s:
+            if cmd.attempts > cfg.command_retries:
+                self._inflight = None
+                cmd.on_done(None)
+            else:
+                self._send_command(cmd, now)
+            return
+        if cmd is None and self._commands and self._commands[0].not_before <= now:
+            self._inflight = self._commands.popleft()
+            self._send_command(self._inflight, now)
+
+    def _send_command(self, cmd: _Command, now: float) -> None:
+        cfg = self.config
+        p = cmd.params
+        self._send(self._codec.mav.command_long_encode(cfg.target_system, cfg.target_component, cmd.command,
+                                                       min(cmd.attempts, 255), *p))
+        cmd.attempts += 1
+        cmd.sent_at = now
+        self.counters.commands_sent += 1
+
+    def _set_phase(self, phase: ClientPhase, now: float, why: str = "") -> None:
+        if phase is self._phase:
+            return
+        self._phase = phase
+        self._phase_t = now
+        self._event(EventKind.PHASE, now, f"{phase.value}{': ' + why if why else ''}")
+
+    def _fail(self, now: float, what: str) -> None:
+        self.counters.command_failures += 1
+        self._event(EventKind.COMMAND_FAILED, now, what)
+        self._set_phase(ClientPhase.FAILED, now, what)
+
+    def _step_phase(self, now: float) -> None:
+        cfg = self.config
+        phase = self._phase
+        if phase is ClientPhase.DISCONNECTED:
+            if self._link_ok:
+                self._set_phase(ClientPhase.IDLE, now)
+            return
+        if phase in (ClientPhase.LANDED, ClientPhase.FAILED):
+            if self._fly_requested and not self._armed:
+                self._set_phase(ClientPhase.IDLE, now, "fly again")
+            return
+        if self._land_requested and phase in (ClientPhase.PRESTREAM, ClientPhase.SET_OFFBOARD, ClientPhase.ARMING,
+                                              ClientPhase.TAKEOFF, ClientPhase.TRACKING, ClientPhase.OVERRIDDEN):
+            if self._armed or phase in (ClientPhase.TAKEOFF, ClientPhase.TRACKING, ClientPhase.OVERRIDDEN):
+                self._start_landing(now)
+            else:
+                self._commands.clear()
+                self._set_phase(ClientPhase.LANDED, now, "landing requested before takeoff")
+            return
+        if phase is ClientPhase.IDLE:
+            if self._fly_requested and self._p is None:
+                if self._fly_requested_at is None:
+                    self._fly_requested_at = now
+                elif now - self._fly_requested_at > cfg.arm_timeout_s:
+                    self._fly_requested = False
+                    self._fail(now, "no local position from the vehicle (is its estimator up?)")
+            elif self._fly_requested:
+                self._fly_requested = False
+                self._fly_requested_at = None
+                self._hold = TrackingSetpoint(self._p.copy(), yaw_rad=self._yaw())
+                self._set_phase(ClientPhase.PRESTREAM, now)
+        elif phase is ClientPhase.PRESTREAM:
+            if now - self._phase_t >= cfg.prestream_s:
+                self._resume_phase = ClientPhase.ARMING
+                self._request_offboard(now)
+        elif phase is ClientPhase.ARMING:
+            self._step_arming(now)
+        elif phase in (ClientPhase.TAKEOFF, ClientPhase.TRACKING):
+            self._watch_mode(now)
+            if self._phase is ClientPhase.TAKEOFF:
+                self._step_takeoff(now)
+        elif phase is ClientPhase.OVERRIDDEN:
+            if not self._armed and now - self._phase_t > cfg.mode_grace_s:
+                self._set_phase(ClientPhase.LANDED, now, "vehicle disarmed")
+            elif self._may_reclaim():
+                self._reclaim(now)
+        elif phase is ClientPhase.LANDING:
+            if self._land_sent and not self._armed and now - self._phase_t > 1.0:
+                self._set_phase(ClientPhase.LANDED, now, "disarmed")
+
+    def _request_offboard(self, now: float) -> None:
+        self._set_phase(ClientPhase.SET_OFFBOARD, now)
+
+        def done(result: int | None) -> None:
+            t = self._clock()
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                self._grace_from = t
+                self._link_lost_since_offboard = False
+                if self._resume_phase is ClientPhase.ARMING:
+                    self._arm_deadline = t + self.config.arm_timeout_s
+                self._set_phase(self._resume_phase, t, "OFFBOARD accepted")
+            else:
+                self._fail(t, f"DO_SET_MODE OFFBOARD: {_result_name(result)}")
+
+        # param1: base mode with the custom-mode flag; param2: PX4 main mode; param3: sub mode.
+        self._queue_command(mavlink2.MAV_CMD_DO_SET_MODE, (_MODE_FLAG_CUSTOM, _PX4_OFFBOARD_MAIN_MODE, 0), done)
+
+    def _step_arming(self, now: float) -> None:
+        if self._inflight is not None or self._commands:
+            return
+        if self._armed:
+            self._begin_takeoff(now)
+            return
+        if now > self._arm_deadline:
+            self._fail(now, "arming: refused until the deadline (pre-arm checks, or no setpoint stream)")
+            return
+        if now < self._arm_retry_at or self._prearm is False:
+            return  # PX4 says its pre-arm checks fail: arming now would only be refused
+
+        def done(result: int | None) -> None:
+            t = self._clock()
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                self._armed = True  # the heartbeat will confirm
+                self._grace_from = t
+                self._begin_takeoff(t)
+            elif result in (mavlink2.MAV_RESULT_TEMPORARILY_REJECTED, None) and t < self._arm_deadline:
+                self._arm_retry_at = t + self.config.rejected_retry_s  # stay in ARMING and try again
+            else:
+                self._fail(t, f"arm: {_result_name(result)}")
+
+        self._queue_command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0), done)
+
+    def _begin_takeoff(self, now: float) -> None:
+        if self._landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR:
+            # Already flying (e.g. fly() on a hovering vehicle): hold here and track.
+            self._set_phase(ClientPhase.TRACKING, now, "already in the air")
+            return
+        p0 = self._p.copy() if self._p is not None else self._hold.p_W.copy()
+        target = float(p0[2] + self.config.takeoff_altitude_m)
+        self._takeoff = (now, p0, target, self._yaw())
+        self._set_phase(ClientPhase.TAKEOFF, now)
+
+    def _step_takeoff(self, now: float) -> None:
+        t0, p0, target, yaw = self._takeoff
+        if self._p is None:
+            return
+        ramp_done = p0[2] + self.config.takeoff_speed_mps * (now - t0) >= target
+        if ramp_done and abs(self._p[2] - target) <= self.config.takeoff_tolerance_m and \
+                (self._v is None or abs(self._v[2]) < 0.2):
+            self._hold = TrackingSetpoint([p0[0], p0[1], target], yaw_rad=yaw)
+            self._set_phase(ClientPhase.TRACKING, now, f"at {target:.2f} m")
+
+    def _watch_mode(self, now: float) -> None:
+        """In TAKEOFF/TRACKING the vehicle must stay armed and in OFFBOARD."""
+        if now - self._grace_from < self.config.mode_grace_s or not self._link_ok:
+            return
+        in_offboard = (self._custom_mode >> 16) & 0xFF == _PX4_OFFBOARD_MAIN_MODE
+        if in_offboard and self._armed:
+            return
+        if not self._armed:
+            self._set_phase(ClientPhase.LANDED, now, "vehicle disarmed itself")
+            return
+        self._resume_phase = self._phase
+        if self._may_reclaim():
+            self._reclaim(now)
+        else:
+            self._event(EventKind.OVERRIDDEN, now, f"vehicle left OFFBOARD for {self._mode}")
+            self._set_phase(ClientPhase.OVERRIDDEN, now, self._mode)
+
+    def _may_reclaim(self) -> bool:
+        policy = self.config.reclaim
+        if not self._link_ok or not self._armed:
+            return False
+        return policy is ReclaimPolicy.ALWAYS or (
+            policy is ReclaimPolicy.AFTER_LINK_LOSS and self._link_lost_since_offboard)
+
+    def _reclaim(self, now: float) -> None:
+        self._event(EventKind.RECLAIM, now, f"requesting OFFBOARD again (vehicle in {self._mode})")
+        if self._resume_phase not in (ClientPhase.TAKEOFF, ClientPhase.TRACKING):
+            self._resume_phase = ClientPhase.TRACKING
+        self._request_offboard(now)
+
+    def _start_landing(self, now: float) -> None:
+        self._commands.clear()
+        self._land_requested = False
+        self._land_sent = False
+        if self._p is not None:
+            self._hold = TrackingSetpoint(self._p.copy(), yaw_rad=self._yaw())
+        self._set_phase(ClientPhase.LANDING, now)
+
+        def done(result: int | None) -> None:
+            t = self._clock()
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                self._land_sent = True
+            else:
+                self._fail(t, f"NAV_LAND: {_result_name(result)}")
+
+        self._queue_command(mavlink2.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan), done)
+
+    # --- setpoints ------------------------------------------------------------------------------
+
+    def _yaw(self) -> float | None:
+        if self._R is None:
+            return None
+        return float(math.atan2(self._R[1, 0], self._R[0, 0]))
+
+    def _setpoint(self, now: float) -> TrackingSetpoint | None:
+        """What to stream now (lock held). None before PRESTREAM and once LANDED or FAILED."""
+        phase = self._phase
+        if phase in (ClientPhase.DISCONNECTED, ClientPhase.IDLE, ClientPhase.LANDED, ClientPhase.FAILED):
+            return None
+        if phase is ClientPhase.TAKEOFF and self._takeoff is not None:
+            t0, p0, target, yaw = self._takeoff
+            z = p0[2] + self.config.takeoff_speed_mps * (now - t0)
+            if z < target:
+                return TrackingSetpoint([p0[0], p0[1], z], v_W=[0.0, 0.0, self.config.takeoff_speed_mps], yaw_rad=yaw)
+            return TrackingSetpoint([p0[0], p0[1], target], yaw_rad=yaw)
+        if phase is ClientPhase.TRACKING:
+            sp = self._tracking_setpoint(now)
+            if sp is not None:
+                self._hold = TrackingSetpoint(sp.p_W, yaw_rad=sp.yaw_rad)
+                return sp
+        return self._hold
+
+    def _tracking_setpoint(self, now: float) -> TrackingSetpoint | None:
+        provider = self._provider
+        if provider is not None:
+            try:
+                return provider(now)
+            except Exception as err:  # the provider is the owner's code: never let it stop the stream
+                self.counters.provider_errors += 1
+                log.exception("setpoint provider failed: %s", err)
+                return None
+        if self._slot is None:
+            return None
+        sp, stamp = self._slot
+        if now - stamp > self.config.setpoint_stale_s:
+            if not self._stale:
+                self._stale = True
+                self.counters.stale_holds += 1
+            return TrackingSetpoint(sp.p_W, yaw_rad=sp.yaw_rad)
+        self._stale = False
+        return sp
+
+    def _send_setpoint(self, sp: TrackingSetpoint, now: float) -> None:
+        cfg = self.config
+        ned = setpoint_to_ned(self.frame, sp)
+        boot_ms = int((now - self._t0) * 1000.0) & 0xFFFFFFFF
+        self._send(self._codec.mav.set_position_target_local_ned_encode(
+            boot_ms, cfg.target_system, cfg.target_component, MAV_FRAME_LOCAL_NED, *ned))
+        self.counters.setpoints_sent += 1
+        self.send_times.append(now)
+
+    def _event(self, kind: EventKind, now: float, text: str) -> None:
+        event = ClientEvent(kind, now, text)
+        self.events.append(event)
+        if kind is not EventKind.STATUSTEXT:
+            log.info("offboard client %d: %s %s", self.config.target_system, kind.value, text)
+        if self._on_event is not None:
+            try:
+                self._on_event(event)
+            except Exception:  # the owner's callback must not break the I/O thread
+                log.exception("offboard event callback failed")
+
+
+def _result_name(result: int | None) -> str:
+    if result is None:
+        return "no COMMAND_ACK (timeout)"
+    entry = mavlink2.enums["MAV_RESULT"].get(result)
+    return entry.name if entry is not None else f"MAV_RESULT {result}"
+
+
+__all__ = [
+    "ClientCounters",
+    "ClientEvent",
+    "ClientPhase",
+    "EventKind",
+    "OffboardClient",
+    "OffboardClientConfig",
+    "ReclaimPolicy",
+    "SetpointProvider",
+    "VehicleTelemetry",
+]

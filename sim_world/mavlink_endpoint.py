@@ -1,0 +1,673 @@
+"""A simulated vehicle's MAVLink side, speaking to clients as a PX4 SITL instance does.
+
+One :class:`SimVehicleEndpoint` per vehicle i, with PX4 SITL's links:
+
+* offboard API link: binds UDP 14580+i, streams to 14540+i (PX4's "onboard" stream set);
+* ground-station link: binds UDP 18570+i, streams to 14550 (PX4's "normal" stream set).
+
+Both send from system id i+1, component 1, start sending to their configured remote port and
+then reply to the address they last heard from; both start in MAVLink 1 and switch to
+MAVLink 2 once they receive a MAVLink 2 frame (PX4's MAV_PROTO_VER = 0). Commands, setpoints,
+parameter and message-interval requests are served on either link; commands and setpoints
+addressed to another system or component are ignored and counted, as are malformed datagrams,
+refused type masks and unsupported frames. Nothing received can raise out of :meth:`poll`.
+
+The endpoint does not own the vehicle's dynamics: the host (the world server, or
+:class:`SimPx4Runner` below, for tests and benchmarks) calls, once per control step,
+``command = endpoint.step(now_s, state, on_ground)`` and steps its dynamics with
+``command.setpoint`` and ``command.armed``. ``now_s`` is any monotonic clock in seconds; the
+endpoint's sockets are non-blocking and it never sleeps, so one thread can host many.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from agent.geometry import R_ned_frd_from_enu_flu
+from agent.mavlink_frames import (
+    FORCE_SET,
+    IGNORE_ACCELERATION,
+    IGNORE_AX,
+    IGNORE_AY,
+    IGNORE_AZ,
+    IGNORE_VELOCITY,
+    IGNORE_VX,
+    IGNORE_VY,
+    IGNORE_VZ,
+    IGNORE_X,
+    IGNORE_Y,
+    IGNORE_YAW,
+    IGNORE_YAW_RATE,
+    IGNORE_Z,
+    MAV_FRAME_BODY_NED,
+    MAV_FRAME_LOCAL_NED,
+    LocalFrame,
+    position_from_ned,
+    vector_from_ned,
+    yaw_from_ned,
+)
+from agent.mavlink_wire import MavlinkCodec, WireCounters
+from protocol.config import require
+from sim_world.dynamics import QuadrotorFleet, QuadrotorParams, QuadrotorState, Setpoint
+from sim_world.px4_modes import float_param_to_u8, unpack_custom_mode
+from sim_world.px4_telemetry import GeodeticOrigin, Px4Parameters, TelemetryFrame
+from sim_world.px4_vehicle import (
+    FORCE_ARM_DISARM_CODE,
+    CommandResult,
+    Px4Vehicle,
+    Px4VehicleConfig,
+    VehicleCommand,
+)
+
+COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
+_MAX_DATAGRAM = 1400  # bytes per outgoing datagram (frames are packed like PX4 does, under the MTU)
+
+# PX4's "onboard" (offboard API link) and "normal" (ground station link) stream rates, Hz.
+ONBOARD_RATES_HZ: tuple[tuple[str, float], ...] = (
+    ("HEARTBEAT", 1.0), ("SYS_STATUS", 5.0), ("EXTENDED_SYS_STATE", 5.0), ("LOCAL_POSITION_NED", 30.0),
+    ("ATTITUDE", 100.0), ("ATTITUDE_QUATERNION", 50.0), ("GLOBAL_POSITION_INT", 50.0), ("GPS_RAW_INT", 10.0),
+    ("HOME_POSITION", 0.5),
+)
+NORMAL_RATES_HZ: tuple[tuple[str, float], ...] = (
+    ("HEARTBEAT", 1.0), ("SYS_STATUS", 1.0), ("EXTENDED_SYS_STATE", 1.0), ("LOCAL_POSITION_NED", 1.0),
+    ("ATTITUDE", 15.0), ("ATTITUDE_QUATERNION", 10.0), ("GLOBAL_POSITION_INT", 5.0), ("GPS_RAW_INT", 1.0),
+    ("HOME_POSITION", 0.5),
+)
+STREAMABLE = tuple(name for name, _ in ONBOARD_RATES_HZ)
+_STREAM_IDS = {getattr(mavlink2, f"MAVLINK_MSG_ID_{name}"): name for name in STREAMABLE}
+_AUTOPILOT_VERSION_ID = mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+
+
+@dataclass(frozen=True)
+class EndpointConfig:
+    """Ports, stream rates and the vehicle behaviour of the simulated PX4 endpoints.
+
+    Vehicle i binds ``bind_host:offboard_local_port_base+i`` and first sends to
+    ``client_host:offboard_remote_port_base+i``; its ground-station link (if ``gcs_enabled``)
+    binds ``bind_host:gcs_local_port_base+i`` and sends to ``gcs_host:gcs_remote_port``. A local
+    port base of 0 binds ephemeral ports (tests). Rates are (message name, Hz) pairs; 0 disables.
+    """
+
+    bind_host: str = "127.0.0.1"
+    offboard_local_port_base: int = 14580
+    client_host: str = "127.0.0.1"
+    offboard_remote_port_base: int = 14540
+    gcs_enabled: bool = True
+    gcs_local_port_base: int = 18570
+    gcs_host: str = "127.0.0.1"
+    gcs_remote_port: int = 14550
+    offboard_rates_hz: tuple[tuple[str, float], ...] = ONBOARD_RATES_HZ
+    gcs_rates_hz: tuple[tuple[str, float], ...] = NORMAL_RATES_HZ
+    geodetic_origin: GeodeticOrigin = field(default_factory=GeodeticOrigin)
+    vehicle: Px4VehicleConfig = field(default_factory=Px4VehicleConfig)
+
+    def __post_init__(self):
+        for name in ("offboard_local_port_base", "offboard_remote_port_base", "gcs_local_port_base",
+                     "gcs_remote_port"):
+            require(0 <= getattr(self, name) <= 65535, name, "must be a UDP port (0-65535)")
+        for name in ("offboard_rates_hz", "gcs_rates_hz"):
+            for msg, rate in getattr(self, name):
+                require(msg in STREAMABLE, name, f"{msg!r} is not a stream (known: {', '.join(STREAMABLE)})")
+                require(rate >= 0, name, f"rate of {msg} must be non-negative")
+
+
+@dataclass(frozen=True)
+class LinkAddresses:
+    """Where one endpoint's links bind and first send. ``None`` remote: wait to be contacted;
+    ``None`` gcs_local: no ground-station link."""
+
+    offboard_local: tuple[str, int]
+    offboard_remote: tuple[str, int] | None
+    gcs_local: tuple[str, int] | None = None
+    gcs_remote: tuple[str, int] | None = None
+
+    @classmethod
+    def for_instance(cls, index: int, config: EndpointConfig) -> LinkAddresses:
+        """PX4 SITL's numbering for instance ``index`` (ephemeral local ports when a base is 0)."""
+        def local(base: int) -> tuple[str, int]:
+            return (config.bind_host, base + index if base else 0)
+        return cls(
+            offboard_local=local(config.offboard_local_port_base),
+            offboard_remote=(config.client_host, config.offboard_remote_port_base + index),
+            gcs_local=local(config.gcs_local_port_base) if config.gcs_enabled else None,
+            gcs_remote=(config.gcs_host, config.gcs_remote_port) if config.gcs_enabled else None,
+        )
+
+
+@dataclass
+class EndpointCounters:
+    """What the endpoint ignored or refused (beyond the per-link wire counters)."""
+
+    wrong_target: int = 0  # commands / setpoints / requests addressed to another system or component
+    bad_type_mask: int = 0  # SET_POSITION_TARGET_LOCAL_NED refused for its type mask or values
+    unsupported_frame: int = 0  # SET_POSITION_TARGET_LOCAL_NED in a frame PX4 does not take
+    setpoints: int = 0  # accepted setpoints
+    commands: int = 0
+    unsupported_commands: int = 0
+    ignored_messages: int = 0  # valid messages the endpoint has no use for
+    before_boot: int = 0  # datagrams that arrived before the simulated autopilot was up
+    send_errors: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+class _Link:
+    """One UDP link: socket, codec, peer address, protocol version and stream schedule."""
+
+    def __init__(self, name: str, system_id: int, local: tuple[str, int], remote: tuple[str, int] | None,
+                 rates: tuple[tuple[str, float], ...]):
+        self.name = name
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        self.sock.bind(local)
+        self.codec = MavlinkCodec(system_id, COMPONENT_ID)
+        self.remote = remote
+        self.v2 = False  # MAV_PROTO_VER 0: MAVLink 1 until the peer speaks MAVLink 2
+        self._default_rates = {getattr(mavlink2, f"MAVLINK_MSG_ID_{n}"): r for n, r in rates}
+        self.intervals: dict[int, float] = {}
+        self.next_due: dict[int, float] = {}
+        for msg_id, rate in self._default_rates.items():
+            self.set_rate(msg_id, rate, 0.0)
+        self._out: list[bytes] = []
+        self._out_len = 0
+
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def set_rate(self, msg_id: int, rate_hz: float, now_s: float) -> None:
+        if rate_hz > 0:
+            self.intervals[msg_id] = 1.0 / rate_hz
+            self.next_due.setdefault(msg_id, now_s)
+        else:
+            self.intervals.pop(msg_id, None)
+            self.next_due.pop(msg_id, None)
+
+    def default_rate(self, msg_id: int) -> float:
+        return self._default_rates.get(msg_id, 0.0)
+
+    def due(self, now_s: float) -> list[int]:
+        out = []
+        for msg_id, interval in self.intervals.items():
+            t = self.next_due[msg_id]
+            if now_s >= t:
+                out.append(msg_id)
+                # Keep the phase but never queue a burst after a stall.
+                self.next_due[msg_id] = max(t + interval, now_s - interval)
+        return out
+
+    def queue(self, msg) -> None:
+        data = self.codec.pack(msg, mavlink1=not self.v2)
+        self._out.append(data)
+        self._out_len += len(data)
+
+    def flush(self, counters: EndpointCounters) -> None:
+        if not self._out or self.remote is None:
+            self._out.clear()
+            self._out_len = 0
+            return
+        chunk: list[bytes] = []
+        size = 0
+        for data in self._out:
+            if size + len(data) > _MAX_DATAGRAM and chunk:
+                self._send(b"".join(chunk), counters)
+                chunk, size = [], 0
+            chunk.append(data)
+            size += len(data)
+        if chunk:
+            self._send(b"".join(chunk), counters)
+        self._out.clear()
+        self._out_len = 0
+
+    def _send(self, datagram: bytes, counters: EndpointCounters) -> None:
+        try:
+            self.sock.sendto(datagram, self.remote)
+        except OSError:  # ICMP port unreachable from an earlier send, full buffers, ...
+            counters.send_errors += 1
+
+    def receive(self, max_datagrams: int) -> list[tuple[bytes, tuple[str, int]]]:
+        out = []
+        for _ in range(max_datagrams):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ECONNREFUSED reported for an earlier send: nothing to read
+                continue
+            out.append((data, addr))
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class SetpointRejection(Exception):
+    """Why a SET_POSITION_TARGET_LOCAL_NED was refused (``reason``: frame, force, empty, pair, value)."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+def parse_position_target(msg, frame: LocalFrame, R_W_B: np.ndarray) -> Setpoint:
+    """Turn a SET_POSITION_TARGET_LOCAL_NED into a world setpoint as PX4's receiver does.
+
+    MAV_FRAME_LOCAL_NED: every axis whose ignore bit is clear is commanded (NaN = not
+    commanded, per axis). MAV_FRAME_BODY_NED: position is ignored, velocity and acceleration
+    are body FRD vectors (ignored components zero) rotated by the attitude. Refused (raises
+    :class:`SetpointRejection`): other frames; FORCE together with an acceleration; nothing
+    commanded; x/y (or vx/vy, ax/ay) not given as a pair, as PX4's multicopter controller needs;
+    infinite values.
+    """
+    mask = int(msg.type_mask)
+    values = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz], dtype=float)
+    if np.isinf(values).any() or math.isinf(msg.yaw) or math.isinf(msg.yaw_rate):
+        raise SetpointRejection("value")
+    bits = (IGNORE_X, IGNORE_Y, IGNORE_Z, IGNORE_VX, IGNORE_VY, IGNORE_VZ, IGNORE_AX, IGNORE_AY, IGNORE_AZ)
+    if msg.coordinate_frame == MAV_FRAME_LOCAL_NED:
+        axes = np.where([bool(mask & b) for b in bits], np.nan, values)
+        p_ned, v_ned, a_ned = axes[0:3], axes[3:6], axes[6:9]
+    elif msg.coordinate_frame == MAV_FRAME_BODY_NED:
+        zeroed = np.where([bool(mask & b) for b in bits], 0.0, values)
+        R_ned_frd = _R_ned_frd(frame, R_W_B)
+        p_ned = np.full(3, np.nan)
+        v_ned = R_ned_frd @ zeroed[3:6] if (mask & IGNORE_VELOCITY) != IGNORE_VELOCITY else np.full(3, np.nan)
+        a_ned = R_ned_frd @ zeroed[6:9] if (mask & IGNORE_ACCELERATION) != IGNORE_ACCELERATION else np.full(3, np.nan)
+    else:
+        raise SetpointRejection("frame")
+    has_p, has_v, has_a = (bool(np.isfinite(x).any()) for x in (p_ned, v_ned, a_ned))
+    if has_a and mask & FORCE_SET:
+        raise SetpointRejection("force")
+    if not (has_p or has_v or has_a):
+        raise SetpointRejection("empty")
+    for vec in (p_ned, v_ned, a_ned):
+        if np.isfinite(vec[0]) != np.isfinite(vec[1]):
+            raise SetpointRejection("pair")
+    p_W = position_from_ned(frame, p_ned) if has_p else None
+    v_W = vector_from_ned(frame, v_ned) if has_v else None
+    a_W = vector_from_ned(frame, a_ned) if has_a else None
+    yaw = None if mask & IGNORE_YAW or math.isnan(msg.yaw) else float(yaw_from_ned(frame, msg.yaw))
+    rate = None if mask & IGNORE_YAW_RATE or math.isnan(msg.yaw_rate) else -float(msg.yaw_rate)
+    return Setpoint(p_W=p_W, v_W=v_W, a_W=a_W, yaw_rad=yaw, yaw_rate_radps=rate)
+
+
+def _R_ned_frd(frame: LocalFrame, R_W_B: np.ndarray) -> np.ndarray:
+    return R_ned_frd_from_enu_flu(frame.R_W_L.T @ R_W_B)
+
+
+class SimVehicleEndpoint:
+    """The PX4-like MAVLink endpoint of simulated vehicle ``index`` (system id ``index + 1``).
+
+    ``frame``: where the vehicle's local NED origin sits in W (its start position, as PX4 SITL's
+    EKF origin). ``start_s``: the boot instant on the clock the host passes as ``now_s``.
+    ``addresses`` overrides the SITL port numbering (tests bind ephemeral ports).
+    """
+
+    def __init__(self, index: int, config: EndpointConfig | None = None, *, frame: LocalFrame | None = None,
+                 start_s: float = 0.0, addresses: LinkAddresses | None = None):
+        self.config = config or EndpointConfig()
+        self.index = int(index)
+        self.system_id = self.index + 1
+        require(1 <= self.system_id <= 255, "index", "system id index + 1 must be in 1..255")
+        self.frame = frame or LocalFrame()
+        self.vehicle = Px4Vehicle(self.config.vehicle, start_s=start_s)
+        self.params = Px4Parameters(self.system_id, self.vehicle)
+        self.counters = EndpointCounters()
+        addr = addresses or LinkAddresses.for_instance(self.index, self.config)
+        self.links: list[_Link] = [_Link("offboard", self.system_id, addr.offboard_local, addr.offboard_remote,
+                                         self.config.offboard_rates_hz)]
+        if addr.gcs_local is not None:
+            self.links.append(_Link("gcs", self.system_id, addr.gcs_local, addr.gcs_remote, self.config.gcs_rates_hz))
+        self._state: QuadrotorState | None = None
+        self._text_id = 0
+        self._on_ground = True
+        self._now = float(start_s)
+        self._handlers: dict[str, Callable] = {
+            "COMMAND_LONG": self._on_command_long,
+            "COMMAND_INT": self._on_command_int,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_position_target,
+            "SET_MODE": self._on_set_mode,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+            "TIMESYNC": self._on_timesync,
+            "HEARTBEAT": lambda link, msg, now: None,
+        }
+
+    # --- host API -------------------------------------------------------------------------
+
+    @property
+    def offboard_port(self) -> int:
+        """The UDP port the offboard API link is bound to."""
+        return self.links[0].port
+
+    @property
+    def gcs_port(self) -> int | None:
+        return self.links[1].port if len(self.links) > 1 else None
+
+    def fileno_list(self) -> list[int]:
+        """Socket descriptors, for a host that waits in ``select``."""
+        return [link.sock.fileno() for link in self.links]
+
+    def wire_counters(self) -> dict[str, WireCounters]:
+        return {link.name: link.codec.counters for link in self.links}
+
+    def step(self, now_s: float, state: QuadrotorState, on_ground: bool) -> VehicleCommand:
+        """Receive and handle everything pending, update the vehicle, send what is due, and
+        return the command for the dynamics' next step."""
+        self.poll(now_s)
+        return self.update(now_s, state, on_ground)
+
+    def poll(self, now_s: float, max_datagrams: int = 256) -> int:
+        """Handle pending datagrams on all links (non-blocking). Returns how many were read."""
+        self._now = now_s
+        n = 0
+        for link in self.links:
+            for data, addr in link.receive(max_datagrams):
+                n += 1
+                if not self.vehicle.booted(now_s):
+                    self.counters.before_boot += 1
+                    continue
+                link.remote = addr  # PX4 answers whoever it last heard from on this link
+                for msg in link.codec.decode_datagram(data):
+                    if msg._msgbuf[0] == 0xFD:
+                        link.v2 = True
+                    handler = self._handlers.get(msg.get_type())
+                    if handler is None:
+                        self.counters.ignored_messages += 1
+                        continue
+                    handler(link, msg, now_s)
+            link.flush(self.counters)
+        return n
+
+    def update(self, now_s: float, state: QuadrotorState, on_ground: bool) -> VehicleCommand:
+        """Update the vehicle with its true state, stream due telemetry, return the dynamics command."""
+        self._now = now_s
+        self._state = state
+        self._on_ground = bool(on_ground)
+        veh = self.vehicle
+        veh.update(now_s, state.p_W, state.v_W, state.yaw_rad, on_ground)
+        texts = veh.drain_outbox()
+        if veh.booted(now_s):
+            telemetry = self._telemetry(now_s)
+            for link in self.links:
+                for text in texts:
+                    self._queue_statustext(link, int(text.severity), text.text)
+                for msg_id in link.due(now_s):
+                    msg = telemetry.message(_STREAM_IDS[msg_id])
+                    if msg is not None:
+                        link.queue(msg)
+                link.flush(self.counters)
+        return veh.command(now_s)
+
+    def close(self) -> None:
+        for link in self.links:
+            link.close()
+
+    def _queue_statustext(self, link: _Link, severity: int, text: str) -> None:
+        """STATUSTEXT carries 50 characters; longer texts go in chunks sharing an id, as PX4 sends
+        them (the last chunk is shorter than 50, so receivers know the text is complete)."""
+        data = text.encode()[:50 * 255]
+        if len(data) <= 50:
+            link.queue(link.codec.mav.statustext_encode(severity, data, 0, 0))
+            return
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [data[i:i + 50] for i in range(0, len(data), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")
+        for seq, chunk in enumerate(chunks):
+            link.queue(link.codec.mav.statustext_encode(severity, chunk, self._text_id, seq))
+
+    # --- handlers ---------------------------------------------------------------------------
+
+    def _targets_us(self, target_system: int, target_component: int) -> bool:
+        ok = target_system in (0, self.system_id) and target_component in (0, COMPONENT_ID)
+        if not ok:
+            self.counters.wrong_target += 1
+        return ok
+
+    def _telemetry(self, now_s: float) -> TelemetryFrame:
+        s = self._state
+        if s is None:
+            s = QuadrotorState.at_rest(self.frame.p_W_origin)
+        return TelemetryFrame(self.links[0].codec.mav, now_s=now_s, vehicle=self.vehicle, frame=self.frame,
+                              origin=self.config.geodetic_origin, p_W=s.p_W, v_W=s.v_W, R_W_B=s.R_W_B,
+                              omega_B=s.omega_B, system_id=self.system_id)
+
+    def _ack(self, link: _Link, msg, command: int, result: CommandResult) -> None:
+        link.queue(link.codec.mav.command_ack_encode(command, int(result), 0, 0, msg.get_srcSystem(),
+                                                     msg.get_srcComponent()))
+
+    def _on_command_long(self, link: _Link, msg, now_s: float) -> None:
+        if not self._targets_us(msg.target_system, msg.target_component):
+            return
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        self._command(link, msg, msg.command, params, now_s)
+
+    def _on_command_int(self, link: _Link, msg, now_s: float) -> None:
+        if not self._targets_us(msg.target_system, msg.target_component):
+            return
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+        self._command(link, msg, msg.command, params, now_s)
+
+    def _command(self, link: _Link, msg, command: int, p: tuple[float, ...], now_s: float) -> None:
+        self.counters.commands += 1
+        veh = self.vehicle
+        follow_up = None
+        if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+            action = round(p[0]) if math.isfinite(p[0]) else -1
+            forced = math.isfinite(p[1]) and round(p[1]) == FORCE_ARM_DISARM_CODE
+            if action == 1:
+                result = veh.arm(now_s)  # PX4 runs the checks for external arm requests even if forced
+            elif action == 0:
+                result = veh.disarm(now_s, forced=forced)
+            else:
+                result = CommandResult.UNSUPPORTED
+        elif command == mavlink2.MAV_CMD_DO_SET_MODE:
+            result = veh.set_mode(now_s, float_param_to_u8(p[0]), float_param_to_u8(p[1]), float_param_to_u8(p[2]))
+        elif command == mavlink2.MAV_CMD_NAV_TAKEOFF:
+            z = self.config.geodetic_origin.z_W_from_amsl(p[6]) if math.isfinite(p[6]) else None
+            result = veh.takeoff(now_s, z)
+        elif command == mavlink2.MAV_CMD_NAV_LAND:
+            result = veh.land(now_s)
+        elif command == mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            result = veh.return_to_launch(now_s)
+        elif command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(link, p[0], p[1], now_s)
+        elif command == mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL:
+            result, follow_up = self._get_interval(link, p[0])
+        elif command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            result, follow_up = self._requested_message(link, p[0], now_s)
+        elif command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            result, follow_up = self._requested_message(link, _AUTOPILOT_VERSION_ID, now_s)
+        else:
+            self.counters.unsupported_commands += 1
+            result = CommandResult.UNSUPPORTED
+        self._ack(link, msg, command, result)
+        if follow_up is not None:
+            link.queue(follow_up)
+
+    def _set_interval(self, link: _Link, msg_id: float, interval_us: float, now_s: float) -> CommandResult:
+        if not (math.isfinite(msg_id) and math.isfinite(interval_us)) or int(msg_id) not in _STREAM_IDS:
+            return CommandResult.DENIED
+        mid = int(msg_id)
+        if interval_us < 0:
+            rate = 0.0
+        elif interval_us == 0:
+            rate = link.default_rate(mid)
+        else:
+            rate = 1e6 / interval_us
+        link.set_rate(mid, rate, now_s)
+        return CommandResult.ACCEPTED
+
+    def _get_interval(self, link: _Link, msg_id: float):
+        if not math.isfinite(msg_id) or int(msg_id) not in _STREAM_IDS:
+            return CommandResult.DENIED, None
+        interval = link.intervals.get(int(msg_id))
+        interval_us = -1 if interval is None else round(interval * 1e6)
+        return CommandResult.ACCEPTED, link.codec.mav.message_interval_encode(int(msg_id), interval_us)
+
+    def _requested_message(self, link: _Link, msg_id: float, now_s: float):
+        if not math.isfinite(msg_id):
+            return CommandResult.DENIED, None
+        mid = int(msg_id)
+        if mid == _AUTOPILOT_VERSION_ID:
+            return CommandResult.ACCEPTED, self._telemetry(now_s).message("AUTOPILOT_VERSION")
+        if mid in _STREAM_IDS:
+            msg = self._telemetry(now_s).message(_STREAM_IDS[mid])
+            if msg is None:  # e.g. HOME_POSITION before home is set
+                return CommandResult.TEMPORARILY_REJECTED, None
+            return CommandResult.ACCEPTED, msg
+        return CommandResult.DENIED, None
+
+    def _on_position_target(self, link: _Link, msg, now_s: float) -> None:
+        if not self._targets_us(msg.target_system, msg.target_component):
+            return
+        R = self._state.R_W_B if self._state is not None else np.eye(3)
+        try:
+            sp = parse_position_target(msg, self.frame, R)
+        except SetpointRejection as rej:
+            if rej.reason == "frame":
+                self.counters.unsupported_frame += 1
+            else:
+                self.counters.bad_type_mask += 1
+            return
+        self.counters.setpoints += 1
+        self.vehicle.offboard_setpoint(now_s, sp)
+
+    def _on_set_mode(self, link: _Link, msg, now_s: float) -> None:
+        if msg.target_system != self.system_id:
+            self.counters.wrong_target += 1
+            return
+        main, sub = unpack_custom_mode(msg.custom_mode)
+        result = self.vehicle.set_mode(now_s, int(msg.base_mode) & 0xFF, main, sub)
+        self._ack(link, msg, mavlink2.MAV_CMD_DO_SET_MODE, result)
+
+    def _param_value(self, link: _Link, i: int) -> None:
+        name, value, ptype = self.params.wire_value(i)
+        link.queue(link.codec.mav.param_value_encode(name.encode(), value, ptype, len(self.params), i))
+
+    def _on_param_request_list(self, link: _Link, msg, now_s: float) -> None:
+        if not self._targets_us(msg.target_system, msg.target_component):
+            return
+        for i in range(len(self.params)):
+            self._param_value(link, i)
+
+    def _on_param_request_read(self, link: _Link, msg, now_s: float) -> None:
+        if not self._targets_us(msg.target_system, msg.target_component):
+            return
+        i = msg.param_index if msg.param_index >= 0 else self.params.index_of(_param_name(msg.param_id))
+        if i is None or not 0 <= i < len(self.params):
+            self.counters.ignored_messages += 1
+            return
+        self._param_value(link, i)
+
+    def _on_param_set(self, link: _Link, msg, now_s: float) -> None:
+        if not self._targets_us(msg.target_system, msg.target_component):
+            return
+        name = _param_name(msg.param_id)
+        i = self.params.index_of(name)
+        if i is None:
+            self.counters.ignored_messages += 1
+            return
+        self.params.set_from_wire(name, msg.param_value, msg.param_type)
+        self._param_value(link, i)  # the value now in force, accepted or not
+
+    def _on_timesync(self, link: _Link, msg, now_s: float) -> None:
+        if msg.tc1 == 0:  # a request: answer with our boot-relative time in ns
+            now_ns = int((now_s - self.vehicle.start_s) * 1e9)
+            link.queue(link.codec.mav.timesync_encode(now_ns, msg.ts1))
+
+
+def _param_name(param_id) -> str:
+    if isinstance(param_id, bytes):
+        param_id = param_id.decode("ascii", errors="replace")
+    return str(param_id).rstrip("\x00")
+
+
+class SimPx4Runner:
+    """A real-time host for simulated PX4 vehicles: dynamics and endpoints in one thread.
+
+    What a world server does for its vehicles, without the world: for tests, benchmarks and
+    trying a client against simulated vehicles. Vehicle ``i`` starts resting at ``starts_W[i]``
+    (x, y in W; z is put on the ground), its local NED origin there.
+    """
+
+    def __init__(self, starts_W, config: EndpointConfig | None = None, *,
+                 addresses: list[LinkAddresses] | None = None, quad_params=None, rate_hz: float = 100.0,
+                 clock: Callable[[], float] | None = None):
+        require(rate_hz >= 20, "rate_hz", "must be at least 20 Hz")
+        self._clock = clock or time.monotonic
+        self.config = config or EndpointConfig()
+        params = quad_params or QuadrotorParams()
+        starts = [np.asarray(s, dtype=float).reshape(-1) for s in starts_W]
+        states = [QuadrotorState.at_rest([s[0], s[1], params.landing_gear_height_m]) for s in starts]
+        self.fleet = QuadrotorFleet(params, states)
+        t0 = self._clock()
+        self.endpoints = [
+            SimVehicleEndpoint(i, self.config, frame=LocalFrame(tuple(self.fleet.p[i])), start_s=t0,
+                               addresses=None if addresses is None else addresses[i])
+            for i in range(len(states))
+        ]
+        self.period_s = 1.0 / rate_hz
+        self.lock = threading.Lock()
+        self.steps = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sim-px4", daemon=True)
+        self._last = t0
+
+    def __enter__(self) -> SimPx4Runner:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+        for ep in self.endpoints:
+            ep.close()
+
+    def states(self) -> list[QuadrotorState]:
+        with self.lock:
+            return [self.fleet.state(i) for i in range(self.fleet.n)]
+
+    def _run(self) -> None:
+        fds = [fd for ep in self.endpoints for fd in ep.fileno_list()]
+        next_t = self._clock()
+        while not self._stop.is_set():
+            now = self._clock()
+            with self.lock:
+                commands = [ep.step(now, self.fleet.state(i), bool(self.fleet.on_ground[i]))
+                            for i, ep in enumerate(self.endpoints)]
+                dt = min(max(now - self._last, 0.0), 0.05)
+                self._last = now
+                self.fleet.step(dt, [c.setpoint for c in commands], [c.armed for c in commands])
+                self.steps += 1
+            next_t = max(next_t + self.period_s, now)
+            # Wait for the next tick, answering requests as they arrive rather than a tick late.
+            while not self._stop.is_set():
+                remaining = next_t - self._clock()
+                if remaining <= 0:
+                    break
+                ready, _, _ = select.select(fds, [], [], remaining)
+                if ready:
+                    with self.lock:
+                        t = self._clock()
+                        for ep in self.endpoints:
+                            ep.poll(t)
