@@ -36,6 +36,7 @@ from protocol.config import require
 # chi-square quantiles with 3 degrees of freedom, for reference: 95 % 7.81, 99 % 11.34,
 # 99.9 % 16.27.
 _CHI2_3_99 = 11.345
+_RANSAC_BATCH = 32  # hypotheses scored per vectorised batch
 
 
 @dataclass(frozen=True)
@@ -61,18 +62,21 @@ class MatchingConfig:
 class VerificationConfig:
     """RANSAC verification of a pair's matches.
 
-    ``ransac_iterations``: 3-point hypotheses drawn (all scored at once). With 30 % wrong
-    matches a sample is clean with probability 0.34, so 200 draws miss a clean one with
-    probability 1e-36. ``inlier_chi2``: Mahalanobis bound (3 dof, default 99 %) on
-    ``p_a - D p_b`` under the two points' covariances in W. ``min_inliers`` and
-    ``min_inlier_fraction`` (of the matches): below either, the pair forms no edge.
+    ``ransac_iterations``: most 3-point hypotheses drawn. With 30 % wrong matches a sample is
+    clean with probability 0.34, so 200 draws miss a clean one with probability 1e-36.
+    ``inlier_chi2``: Mahalanobis bound (3 dof, default 99 %) on ``p_a - D p_b`` under the two
+    points' covariances in W. ``min_inliers`` and ``min_inlier_fraction`` (of the matches):
+    below either, the pair forms no edge.
     ``min_spread_m``: the inliers' RMS distance from their best-fit line (and a sample
     triangle's smallest height) must reach this, else the rotation about that line is not
     observable and the pair is degenerate. ``refine_rounds``: refit-and-reclassify rounds
-    after the best hypothesis.
+    after the best hypothesis. ``ransac_confidence``: stop drawing once a clean sample has been
+    seen with this probability, given the best inlier fraction so far (at most
+    ``ransac_iterations``; with 30 % outliers about 33 samples, with 3 % a handful).
     """
 
     ransac_iterations: int = 200
+    ransac_confidence: float = 0.999999
     inlier_chi2: float = _CHI2_3_99
     min_inliers: int = 8
     min_inlier_fraction: float = 0.2
@@ -81,6 +85,7 @@ class VerificationConfig:
 
     def __post_init__(self) -> None:
         require(self.ransac_iterations >= 1, "ransac_iterations", "must be at least 1")
+        require(0.0 < self.ransac_confidence < 1.0, "ransac_confidence", "must be within (0, 1)")
         require(self.inlier_chi2 > 0.0, "inlier_chi2", "must be positive")
         require(self.min_inliers >= 3, "min_inliers", "must be at least 3 (a rigid fit needs three points)")
         require(0.0 <= self.min_inlier_fraction <= 1.0, "min_inlier_fraction", "must be within [0, 1]")
@@ -203,19 +208,31 @@ def verify_rigid(
     lam = np.maximum(lam, 1e-300)
     thr = config.inlier_chi2
 
+    # All samples are drawn up front (the generator's use does not depend on early stopping),
+    # then scored in batches until the standard confidence bound says a clean sample must
+    # have been seen: k >= log(1 - confidence) / log(1 - w^3) for inlier fraction w.
     idx = sample_triples(n, config.ransac_iterations, rng)  # (H, 3)
     sample_b = p_b[idx]
     valid = triangle_heights(sample_b).min(axis=1) >= config.min_spread_m
     if not np.any(valid):
         return _failed(VerificationStatus.DEGENERATE, n)
-    idx = idx[valid]
-    R, t = kabsch(sample_b[valid], p_a[idx])  # (H', 3, 3), (H', 3)
-    pred = np.einsum("hij,nj->hni", R, p_b) + t[:, None, :]
-    s = np.sum((p_a[None] - pred) ** 2, axis=-1) / lam[None]  # (H', n)
-    score = np.minimum(s, thr).sum(axis=1)  # MSAC: truncated quadratic cost, lower is better
-    best = int(np.argmin(score))  # first minimum: deterministic
-    inliers = s[best] <= thr
-    R_ab, t_ab = R[best], t[best]
+    idx, sample_b = idx[valid], sample_b[valid]
+    best_score, best = np.inf, None
+    done = 0
+    for start in range(0, idx.shape[0], _RANSAC_BATCH):
+        stop = min(idx.shape[0], start + _RANSAC_BATCH)
+        R, t = kabsch(sample_b[start:stop], p_a[idx[start:stop]])  # (h, 3, 3), (h, 3)
+        pred = np.einsum("hij,nj->hni", R, p_b) + t[:, None, :]
+        s = np.sum((p_a[None] - pred) ** 2, axis=-1) / lam[None]  # (h, n)
+        score = np.minimum(s, thr).sum(axis=1)  # MSAC: truncated quadratic cost, lower is better
+        h = int(np.argmin(score))  # first minimum: deterministic
+        if score[h] < best_score:
+            best_score, best = score[h], (R[h], t[h], s[h] <= thr)
+        done = stop
+        w = np.count_nonzero(best[2]) / n
+        if w >= 1.0 or done >= np.log(1.0 - config.ransac_confidence) / np.log(1.0 - w**3 + 1e-300):
+            break
+    R_ab, t_ab, inliers = best
 
     for _ in range(config.refine_rounds):
         if np.count_nonzero(inliers) < 3:
