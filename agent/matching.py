@@ -229,8 +229,9 @@ def verify_rigid(
         if score[h] < best_score:
             best_score, best = score[h], (R[h], t[h], s[h] <= thr)
         done = stop
-        w = np.count_nonzero(best[2]) / n
-        if w >= 1.0 or done >= np.log(1.0 - config.ransac_confidence) / np.log(1.0 - w**3 + 1e-300):
+        w3 = (np.count_nonzero(best[2]) / n) ** 3
+        needed = 1.0 if w3 >= 1.0 else (np.inf if w3 <= 0.0 else np.log1p(-config.ransac_confidence) / np.log1p(-w3))
+        if done >= needed:
             break
     R_ab, t_ab, inliers = best
 
