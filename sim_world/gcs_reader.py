@@ -162,6 +162,10 @@ class GroundStationReader:
         return VehiclePose(system_id, v.p_W, v.v_W, v.p_t, v.R_W_B, quat_xyzw_from_matrix(v.R_W_B), v.omega_B, v.R_t,
                            v.armed, v.mode)
 
+    def pose_source(self, system_id: int) -> GcsPoseSource:
+        """A :class:`sim_world.server.PoseSource` for one vehicle (poll the reader in a server hook)."""
+        return GcsPoseSource(self, system_id)
+
     def is_stale(self, system_id: int, now_s: float | None = None) -> bool:
         v = self.vehicles.get(system_id)
         now = self._clock() if now_s is None else now_s
@@ -245,6 +249,26 @@ class GroundStationReader:
                     self.sock.sendto(b"".join(self.codec.pack(m) for m in out), v.address)
                 except OSError:
                     pass
+
+
+class GcsPoseSource:
+    """One vehicle's true state from a :class:`GroundStationReader`, extrapolated to the reader's
+    clock at the time of the call (the world server's own clock may differ). None while the
+    vehicle is unknown or its pose is stale."""
+
+    def __init__(self, reader: GroundStationReader, system_id: int):
+        self.reader = reader
+        self.system_id = system_id
+
+    def true_state(self, now_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        pose = self.reader.pose(self.system_id)
+        if pose is None or self.reader.is_stale(self.system_id):
+            return None
+        p_W, R_W_B = pose.predict(self.reader._clock())
+        T = np.eye(4)
+        T[:3, :3] = R_W_B
+        T[:3, 3] = p_W
+        return T, pose.v_W.copy()
 
 
 _IDENTITY = LocalFrame()

@@ -125,6 +125,9 @@ def test_two_vehicles_side_by_side_and_the_ground_station_reader():
                 np.testing.assert_allclose(p, truths[sid - 1].p_W, atol=0.1)
                 np.testing.assert_allclose(R, truths[sid - 1].R_W_B, atol=0.05)
                 assert pose.armed and pose.mode == "OFFBOARD" and not reader.is_stale(sid)
+                T_W_B, v_W = reader.pose_source(sid).true_state(0.0)  # the world server's PoseSource form
+                np.testing.assert_allclose(T_W_B[:3, 3], truths[sid - 1].p_W, atol=0.1)
+                assert np.linalg.norm(v_W) < 0.3
     finally:
         for c in clients:
             c.close()
