@@ -12,17 +12,15 @@ from agent.alignment_solver import (
     RobustLoss,
     SolverConfig,
     SolverStatus,
-    _coefficients,
-    _coefficients_small,
     _Evaluation,
     _Linearization,
     _reduced_system,
     _Structure,
     robust_rho_and_weight,
-    se3_exp_and_left_jacobian,
     solve_alignment,
 )
 from agent.geometry import invert_transform, se3_exp, se3_log, skew
+from agent.se3_jacobian import _coefficients, _coefficients_small, se3_exp_and_left_jacobian
 from launch_scripts.bench_alignment import make_scene, scipy_solve
 
 PLAIN = SolverConfig(loss=RobustLoss.NONE)
