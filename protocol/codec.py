@@ -32,10 +32,11 @@ one :class:`~protocol.errors.ProtocolError` subclass naming the field; nothing e
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgpack
 import numpy as np
@@ -98,6 +99,29 @@ def wire_dtype(dtype: np.dtype) -> str:
     return np.dtype(dtype).newbyteorder("<").str
 
 
+class _Field(NamedTuple):
+    """One field of a message type, with what the codec needs precomputed."""
+
+    name: str
+    spec: Spec
+    wire_types: tuple[type, ...]  # accepted wire types of a scalar field
+    dtype: np.dtype | None  # little-endian dtype of an array field
+    wire_dtype: str | None
+    shape: tuple[int | str, ...]
+
+
+@functools.cache
+def _layout(cls: type[Message]) -> tuple[_Field, ...]:
+    fields = []
+    for name, spec in cls.specs().items():
+        if spec.kind == "array":
+            le = spec.dtype.newbyteorder("<")
+            fields.append(_Field(name, spec, (), le, le.str, spec.shape))
+        else:
+            fields.append(_Field(name, spec, _WIRE_TYPES[spec.kind], None, None, ()))
+    return tuple(fields)
+
+
 # --- encoding ---------------------------------------------------------------------------
 
 
@@ -111,21 +135,23 @@ def encode(msg: Message) -> bytes:
     if MESSAGE_TYPES.get(getattr(cls, "KIND", None)) is not cls:
         raise TypeError(f"not a covis message: {cls.__name__}")
     fields: dict[str, Any] = {}
-    for name, spec in cls.specs().items():
-        fields[name] = _encode_value(getattr(msg, name), spec)
+    for f in _layout(cls):
+        fields[f.name] = _encode_value(getattr(msg, f.name), f)
     return msgpack.packb([MAGIC, SCHEMA_VERSION, cls.KIND.value, fields], use_bin_type=True)
 
 
-def _encode_value(value: Any, spec: Spec) -> Any:
-    if spec.kind == "array":
+def _encode_value(value: Any, f: _Field) -> Any:
+    kind = f.spec.kind
+    if kind == "array":
         if value is None:
             return None
-        arr = np.ascontiguousarray(value, dtype=spec.dtype.newbyteorder("<"))
+        if not (value.dtype == f.dtype and value.flags.c_contiguous):  # a big-endian host, or a strided view
+            value = np.ascontiguousarray(value, dtype=f.dtype)
         # A memoryview is packed as one msgpack bin without an intermediate bytes copy.
-        return [wire_dtype(spec.dtype), list(arr.shape), memoryview(arr)]
-    if spec.kind == "enum":
+        return [f.wire_dtype, list(value.shape), memoryview(value)]
+    if kind == "enum":
         return value.value
-    if spec.kind == "idents":
+    if kind == "idents":
         return list(value)
     return value
 
@@ -156,16 +182,16 @@ def _decode(data: Any, limits: DecodeLimits) -> Message:
     envelope = _unpack(data, limits)
     cls = _check_header(envelope)
     raw_fields = envelope[3]
-    specs = cls.specs()
-    missing = [name for name in specs if name not in raw_fields]
-    if missing:
-        raise SchemaError(missing[0], f"missing from {cls.__name__}")
-    unknown = [name for name in raw_fields if name not in specs]
-    if unknown:
+    layout = _layout(cls)
+    if len(raw_fields) != len(layout) or any(f.name not in raw_fields for f in layout):
+        missing = [f.name for f in layout if f.name not in raw_fields]
+        if missing:
+            raise SchemaError(missing[0], f"missing from {cls.__name__}")
+        unknown = [name for name in raw_fields if name not in cls.specs()]
         raise SchemaError(_printable(unknown[0]), f"unknown field of {cls.__name__}")
     dims: dict[str, tuple[int, str]] = {}
-    kwargs = {name: _decode_value(raw_fields[name], spec, name, dims) for name, spec in specs.items()}
-    _check_limits(kwargs, specs, dims, limits)
+    kwargs = {f.name: _decode_value(raw_fields[f.name], f, dims) for f in layout}
+    _check_limits(kwargs, cls.specs(), dims, limits)
     # Hostile but finite values (1e308) may overflow inside the validators' products; that
     # must end in a ValidationError, not a floating-point warning turned exception.
     with np.errstate(all="ignore"):
@@ -216,29 +242,28 @@ def _check_header(envelope: Any) -> type[Message]:
     return cls
 
 
-def _decode_value(value: Any, spec: Spec, name: str, dims: dict[str, tuple[int, str]]) -> Any:
-    if spec.kind == "array":
+def _decode_value(value: Any, f: _Field, dims: dict[str, tuple[int, str]]) -> Any:
+    if f.dtype is not None:
         if value is None:
-            if spec.optional:
+            if f.spec.optional:
                 return None
-            raise ValidationError(name, "is required but nil on the wire")
-        return _decode_array(value, spec, name, dims)
-    wire = _WIRE_TYPES[spec.kind]
-    if isinstance(value, bool) or not isinstance(value, wire):
-        raise ValidationError(name, f"expected {_WIRE_NAMES[spec.kind]} on the wire, got {type(value).__name__}")
+            raise ValidationError(f.name, "is required but nil on the wire")
+        return _decode_array(value, f, dims)
+    if isinstance(value, bool) or not isinstance(value, f.wire_types):
+        raise ValidationError(f.name, f"expected {_WIRE_NAMES[f.spec.kind]} on the wire, got {type(value).__name__}")
     return value
 
 
-def _decode_array(value: Any, spec: Spec, name: str, dims: dict[str, tuple[int, str]]) -> np.ndarray:
-    if not isinstance(value, list) or len(value) != 3:
+def _decode_array(value: Any, f: _Field, dims: dict[str, tuple[int, str]]) -> np.ndarray:
+    name = f.name
+    if type(value) is not list or len(value) != 3:
         raise DecodeError(name, "an array must be [dtype, shape, data]")
     dtype_str, shape, data = value
-    want = wire_dtype(spec.dtype)
-    if dtype_str != want:
-        raise ValidationError(name, f"dtype {_printable(dtype_str)} where {want!r} is expected")
-    if not isinstance(shape, list) or len(shape) != len(spec.shape):
-        raise ValidationError(name, f"shape must be a list of {len(spec.shape)} sizes")
-    for axis, (got, expected) in enumerate(zip(shape, spec.shape, strict=True)):
+    if dtype_str != f.wire_dtype:
+        raise ValidationError(name, f"dtype {_printable(dtype_str)} where {f.wire_dtype!r} is expected")
+    if type(shape) is not list or len(shape) != len(f.shape):
+        raise ValidationError(name, f"shape must be a list of {len(f.shape)} sizes")
+    for axis, (got, expected) in enumerate(zip(shape, f.shape, strict=True)):
         if isinstance(got, bool) or not isinstance(got, int) or got < 0:
             raise ValidationError(name, f"shape[{axis}] is not a non-negative integer")
         if isinstance(expected, str):
@@ -249,13 +274,12 @@ def _decode_array(value: Any, spec: Spec, name: str, dims: dict[str, tuple[int, 
                 )
         elif got != expected:
             raise ValidationError(name, f"shape {tuple(shape)} where axis {axis} must be {expected}")
-    if not isinstance(data, bytes):
+    if type(data) is not bytes:
         raise DecodeError(name, f"array data must be msgpack bin, got {type(data).__name__}")
-    itemsize = spec.dtype.itemsize
-    expected_len = math.prod(shape) * itemsize
+    expected_len = math.prod(shape) * f.dtype.itemsize
     if len(data) != expected_len:
         raise DecodeError(name, f"{len(data)} data bytes for shape {tuple(shape)} (expected {expected_len})")
-    return np.frombuffer(data, dtype=want).reshape(shape)
+    return np.frombuffer(data, dtype=f.dtype).reshape(shape)
 
 
 def _check_limits(kwargs: Mapping[str, Any], specs: Mapping[str, Spec], dims: dict[str, tuple[int, str]],

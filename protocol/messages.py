@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -29,6 +30,8 @@ DESCRIPTOR_BYTES = 32  # 256-bit binary descriptors
 
 _INT64_MAX = 2**63 - 1
 _ROTATION_TOLERANCE = 1e-6
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_EYE3 = np.eye(3)
 
 
 class MessageKind(enum.Enum):
@@ -134,9 +137,12 @@ def choice(enum_type) -> Any:
 
 
 def _check_array(value: Any, spec: Spec, name: str, dims: dict[str, int]) -> np.ndarray:
-    if isinstance(value, (str, bytes, Mapping)) or value is None:
+    if type(value) is np.ndarray:  # the common case (and every decoded array): skip the ABC checks
+        arr = value
+    elif isinstance(value, (str, bytes, Mapping)) or value is None:
         raise ValidationError(name, f"expected an array, got {type(value).__name__}")
-    arr = value if isinstance(value, np.ndarray) else np.asarray(value)
+    else:
+        arr = value if isinstance(value, np.ndarray) else np.asarray(value)
     if arr.dtype != spec.dtype:
         same_family = (spec.dtype.kind == "f" and arr.dtype.kind in "fiu") or (
             spec.dtype.kind in "iu" and arr.dtype.kind in "iu"
@@ -178,12 +184,18 @@ def _shape_text(shape) -> str:
 def _check_rigid(T: np.ndarray, name: str) -> None:
     if T.size == 0:
         return
-    if np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-9:
+    if np.abs(T[..., 3, :] - _LAST_ROW).max() > 1e-9:
         raise ValidationError(name, "last row of a transform must be [0, 0, 0, 1]")
     R = T[..., :3, :3]
-    err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max()
+    err = np.abs(R.swapaxes(-1, -2) @ R - _EYE3).max()
     if err > _ROTATION_TOLERANCE or np.abs(np.linalg.det(R) - 1.0).max() > _ROTATION_TOLERANCE:
         raise ValidationError(name, f"rotation is not orthonormal with det +1 (error {err:.2e})")
+
+
+@functools.lru_cache(maxsize=8)
+def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of the strict upper triangle of an n x n matrix (cached)."""
+    return np.triu_indices(n, 1)
 
 
 def _check_covariance(C: np.ndarray, name: str) -> None:
@@ -191,12 +203,12 @@ def _check_covariance(C: np.ndarray, name: str) -> None:
         return
     # Compare only the off-diagonal pairs: a gather of n(n-1)/2 entries per matrix is several
     # times faster than subtracting the whole transposed stack (10,000-feature maps).
-    upper = np.triu_indices(C.shape[-1], 1)
-    asym = np.abs(C[..., upper[0], upper[1]] - C[..., upper[1], upper[0]]).max(initial=0.0)
+    rows, cols = _upper_pairs(C.shape[-1])
+    asym = np.abs(C[..., rows, cols] - C[..., cols, rows]).max(initial=0.0)
     scale = 1.0 + np.abs(C).max()
     if asym > 1e-6 * scale:
         raise ValidationError(name, f"covariance is not symmetric (asymmetry {asym:.2e})")
-    if np.diagonal(C, axis1=-2, axis2=-1).min() < -1e-12 * scale:
+    if C.diagonal(0, -2, -1).min() < -1e-12 * scale:
         raise ValidationError(name, "covariance has a negative variance")
 
 

@@ -20,16 +20,19 @@ threads never wait for Python. One covis worker thread per subscription drains t
 decodes, validates and calls the callback; the callback must not block (hand the message to
 the owner's loop, e.g. with :class:`protocol.inbox.LatestInbox`). An exception in the
 callback is caught, counted and logged once; it never reaches Zenoh or stops the worker.
-Presence callbacks run on one Zenoh-managed Python thread per watch, under the same rules.
+Presence callbacks run on the watch's own worker thread, under the same rules. All
+worker threads are daemons, and ``close()`` (or the ``with`` block) ends them.
 """
 
 from __future__ import annotations
 
+import atexit
 import enum
 import json
 import logging
 import threading
 import time
+import weakref
 from collections import defaultdict
 from collections.abc import Callable
 from typing import Any
@@ -55,6 +58,20 @@ log = logging.getLogger("covis.transport")
 
 MAX_REASONS_PER_KIND = 32  # distinct drop reasons kept per kind; hostile input cannot grow the table
 
+# Transports not yet closed. At interpreter exit they are closed before Python finalizes:
+# a worker thread still waiting inside Zenoh when the interpreter tears down daemon threads
+# would abort the process ("FATAL: exception not rethrown") instead of exiting cleanly.
+_OPEN: weakref.WeakSet[Transport] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_transports() -> None:
+    for transport in list(_OPEN):
+        try:
+            transport.close()
+        except Exception:  # exiting anyway; one broken session must not keep the others open
+            log.exception("closing a transport at exit failed")
+
 
 class PublishOutcome(enum.Enum):
     """What :meth:`Transport.publish` did with a message."""
@@ -65,18 +82,20 @@ class PublishOutcome(enum.Enum):
 
 
 class Subscription:
-    """One covis subscription: a Zenoh subscriber with a ring buffer and a worker thread.
+    """One covis subscription: a Zenoh subscriber with a bounded channel and a worker thread.
 
-    The worker drains the ring and calls ``handle(sample)``; it ends when the subscriber is
-    undeclared (``close()``, or closing the transport).
+    The worker drains the channel and calls ``handle(sample)``; it ends when the subscriber
+    is undeclared (``close()``, or closing the transport). The worker is a daemon thread that
+    covis owns (Zenoh's own Python callback threads are not daemons, so a process that forgot
+    to close its transport could never exit).
     """
 
-    def __init__(self, key: str, kind: MessageKind, zsub: zenoh.Subscriber, handle: Callable[[zenoh.Sample], None]):
+    def __init__(self, key: str, label: str, zsub: zenoh.Subscriber, handle: Callable[[zenoh.Sample], None]):
         self.key = key
-        self.kind = kind
+        self.label = label
         self._zsub = zsub
         self._handle = handle
-        self._thread = threading.Thread(target=self._run, name=f"covis-sub-{kind.value}", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"covis-sub-{label}", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
@@ -91,7 +110,7 @@ class Subscription:
             try:
                 self._handle(sample)
             except Exception:  # never let one sample end the subscription
-                log.exception("internal error while handling a %s sample", self.kind.value)
+                log.exception("internal error while handling a %s sample", self.label)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Undeclare the subscriber and wait (up to ``timeout_s``) for the worker to finish."""
@@ -130,6 +149,7 @@ class Transport:
         self._closed = False
         self.session = zenoh.open(build_zenoh_config(self.config))
         """The underlying Zenoh session, for tools that need raw Zenoh (covis code uses this class)."""
+        _OPEN.add(self)
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -145,6 +165,7 @@ class Transport:
             if self._closed:
                 return
             self._closed = True
+            _OPEN.discard(self)
             subscriptions, self._subscriptions = self._subscriptions, []
             publishers, self._publishers = list(self._publishers.values()), {}
             tokens, self._tokens = self._tokens, []
@@ -240,7 +261,7 @@ class Transport:
             if self._closed:
                 raise RuntimeError("subscribe() on a closed Transport")
             zsub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(self.config.subscriber_queue))
-            sub = Subscription(key, kind, zsub, lambda sample: self._on_sample(kind, sample, callback))
+            sub = Subscription(key, kind.value, zsub, lambda sample: self._on_sample(kind, sample, callback))
             self._subscriptions.append(sub)
         sub.start()
         return sub
@@ -315,11 +336,16 @@ class Transport:
         are reported too.
         """
         watch = PresenceWatch(self, on_join, on_leave)
-        zsub = self.session.liveliness().declare_subscriber(
-            alive_wildcard(self.swarm), zenoh.handlers.Callback(watch.on_sample), history=True)
-        watch.attach(zsub)
+        key = alive_wildcard(self.swarm)
         with self._lock:
+            if self._closed:
+                raise RuntimeError("watch_presence() on a closed Transport")
+            # A FIFO, not a ring: a join or leave must never be overwritten. Presence changes
+            # are rare and the worker only updates a set, so the channel never fills.
+            zsub = self.session.liveliness().declare_subscriber(key, zenoh.handlers.FifoChannel(1024), history=True)
+            watch.attach(Subscription(key, "presence", zsub, watch.on_sample))
             self._subscriptions.append(watch)
+        watch.start()
         return watch
 
     # --- statistics ------------------------------------------------------------------------
@@ -352,10 +378,14 @@ class PresenceWatch:
         self._on_join, self._on_leave = on_join, on_leave
         self._present: set[str] = set()
         self._lock = threading.Lock()
-        self._zsub: zenoh.Subscriber | None = None
+        self._sub: Subscription | None = None
 
-    def attach(self, zsub: zenoh.Subscriber) -> None:
-        self._zsub = zsub
+    def attach(self, sub: Subscription) -> None:
+        self._sub = sub
+
+    def start(self) -> None:
+        if self._sub is not None:
+            self._sub.start()
 
     def present(self) -> set[str]:
         with self._lock:
@@ -380,9 +410,6 @@ class PresenceWatch:
             self._transport._count_once("callback_errors", "presence", "presence callback raised", exc_info=True)
 
     def close(self) -> None:
-        if self._zsub is not None:
-            try:
-                self._zsub.undeclare()
-            except zenoh.ZError:
-                pass
-            self._zsub = None
+        if self._sub is not None:
+            self._sub.close()
+            self._sub = None

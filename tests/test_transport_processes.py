@@ -68,6 +68,20 @@ sys.stdin.read()
 """
 
 
+# A child that uses every feature of the transport, then simply ends without closing it.
+FORGETFUL = r"""
+import sys
+from protocol.messages import MessageKind
+from protocol.transport import Transport
+from protocol.zenoh_config import TransportConfig
+t = Transport("xp", TransportConfig(listen=("tcp/127.0.0.1:0",), connect=(sys.argv[1],)))
+t.subscribe(MessageKind.STATUS, print)
+t.watch_presence(print, print)
+t.declare_alive("forgetful")
+print("READY", flush=True)
+"""
+
+
 class Presence:
     def __init__(self, transport: Transport):
         self.events: list[tuple[str, str, float]] = []
@@ -185,3 +199,13 @@ def test_a_stalled_receiver_neither_blocks_the_publisher_nor_loses_the_link(rng)
 def _got(child: Child, seq: int) -> bool:
     child.drain()
     return f"GOT {seq}" in child.history
+
+
+def test_a_process_that_never_closes_its_transport_still_exits():
+    endpoint = loopback_endpoint()
+    with Transport(SWARM, TransportConfig(listen=(endpoint,))) as t, Child(FORGETFUL, endpoint) as child:
+        presence = Presence(t)
+        child.expect("READY")
+        code = child.wait(20.0)
+        assert code == 0, child.stderr[-2000:]
+        wait_until(lambda: presence.when("leave", "forgetful") or not presence.when("join", "forgetful"), 10.0)
