@@ -1,22 +1,12 @@
-"""Obstacle primitives and a vectorised ray caster over all of them.
+"""The scene: all obstacles of a world packed for vectorised ray casting, culling and distances.
 
-Primitives (all in the world frame W, ENU, metres):
-
-* :class:`Box`: an oriented box (centre, full size, roll/pitch/yaw). ``inverted=True`` makes it
-  an *enclosure*: its inside is free space and everything outside is solid (a room's walls,
-  floor and ceiling as one primitive, which is also six times cheaper to ray cast).
-* :class:`Cylinder`: a vertical, capped cylinder (tree trunks, pillars).
-* :class:`HeightField`: terrain ``z = h(x, y)`` by bilinear interpolation of a regular grid;
-  solid below. Outside its rectangle there is no terrain.
-
-A :class:`Scene` packs them into arrays. :meth:`Scene.cast` intersects many rays at once and
-returns the first hit distance of each (``inf`` for none within its ``max_t``). Rays belong to
+A :class:`Scene` holds the primitives of :mod:`sim_world.obstacles` (boxes first, then
+cylinders, then the height field). :meth:`Scene.cast` intersects many rays at once and returns
+the first hit distance of each (``inf`` for none within its ``max_t``). Rays belong to
 *groups* (one per camera); :meth:`Scene.relevant_for_cameras` culls, per group, the primitives
 whose bounding sphere is out of range or outside the camera's cone, so each primitive is
-tested only against the rays that can see it. Boxes and cylinders are exact slab/quadric
-tests; the height field is sphere-traced with its global Lipschitz bound (each step is the
-vertical gap over the largest rate at which the gap can shrink, so it never passes the first
-crossing) to a 1 mm gap.
+tested only against the rays that can see it (or pass per-primitive ``candidates``, as the
+depth renderer does from projected bounding boxes).
 
 Primitives flagged ``ground`` (the floor, the terrain) are what vehicles stand on: they are
 left out of :meth:`Scene.signed_distance` collision checks and make up
@@ -26,113 +16,20 @@ left out of :meth:`Scene.signed_distance` collision checks and make up
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.geometry import rot_x, rot_y, rot_z
+from sim_world.obstacles import (
+    Box,
+    Cylinder,
+    HeightField,
+    ray_box,
+    ray_cylinder,
+    ray_heightfield,
+    safe_inverse,
+)
 
-_TOL_HIT_M = 1e-3  # height-field gap at which a ray counts as having hit the terrain
-_MAX_TRACE_STEPS = 24  # then grazing rays are finished by marching
-
-
-@dataclass(frozen=True)
-class Box:
-    """An oriented box. ``size_m`` is the full extent along its own axes; ``rpy_rad`` rotates it
-    (``R_W_O = Rz(yaw) Ry(pitch) Rx(roll)``). ``inverted``: solid outside, free inside."""
-
-    name: str
-    center_m: tuple[float, float, float]
-    size_m: tuple[float, float, float]
-    rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    inverted: bool = False
-    ground: bool = False
-
-    @property
-    def R_W_O(self) -> np.ndarray:
-        r, p, y = self.rpy_rad
-        return rot_z(y) @ rot_y(p) @ rot_x(r)
-
-    @property
-    def half_m(self) -> np.ndarray:
-        return 0.5 * np.asarray(self.size_m, dtype=float)
-
-
-@dataclass(frozen=True)
-class Cylinder:
-    """A vertical cylinder with flat caps, from ``z_min_m`` to ``z_max_m``."""
-
-    name: str
-    center_xy_m: tuple[float, float]
-    radius_m: float
-    z_min_m: float
-    z_max_m: float
-    ground: bool = False
-
-
-@dataclass(frozen=True, eq=False)
-class HeightField:
-    """Terrain over ``[x0, x0 + (nx-1) cell] x [y0, y0 + (ny-1) cell]``; ``heights_m[iy, ix]``."""
-
-    name: str
-    origin_xy_m: tuple[float, float]
-    cell_m: float
-    heights_m: np.ndarray
-    ground: bool = True
-    lipschitz: float = field(init=False)
-
-    def __post_init__(self) -> None:
-        h = np.asarray(self.heights_m, dtype=float)
-        if h.ndim != 2 or min(h.shape) < 2 or not np.isfinite(h).all():
-            raise ValueError("heights_m must be a finite (ny >= 2, nx >= 2) grid")
-        h = h.copy()
-        h.flags.writeable = False
-        object.__setattr__(self, "heights_m", h)
-        # Bilinear patches: |dh/dx| is largest on a cell edge, so the edge slopes bound the gradient.
-        gx = np.abs(np.diff(h, axis=1)).max() / self.cell_m
-        gy = np.abs(np.diff(h, axis=0)).max() / self.cell_m
-        object.__setattr__(self, "lipschitz", float(math.hypot(gx, gy)))
-
-    @property
-    def extent_xy_m(self) -> tuple[float, float, float, float]:
-        ny, nx = self.heights_m.shape
-        x0, y0 = self.origin_xy_m
-        return x0, x0 + (nx - 1) * self.cell_m, y0, y0 + (ny - 1) * self.cell_m
-
-    def height(self, xy: np.ndarray) -> np.ndarray:
-        """Bilinear height at ``(..., 2)`` points (clamped to the grid's border outside it)."""
-        xy = np.asarray(xy, dtype=float)
-        return self.height_xy(xy[..., 0], xy[..., 1])
-
-    def height_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """:meth:`height` from separate coordinate arrays (the ray tracer's fast path)."""
-        ny, nx = self.heights_m.shape
-        gx = (np.asarray(x, dtype=float) - self.origin_xy_m[0]) * (1.0 / self.cell_m)
-        gy = (np.asarray(y, dtype=float) - self.origin_xy_m[1]) * (1.0 / self.cell_m)
-        np.clip(gx, 0.0, nx - 1.0, out=gx)
-        np.clip(gy, 0.0, ny - 1.0, out=gy)
-        ix = np.minimum(gx.astype(np.intp), nx - 2)
-        iy = np.minimum(gy.astype(np.intp), ny - 2)
-        fx = gx - ix
-        fy = gy - iy
-        # One gather of the cell's coefficients: h = a + b fx + c fy + d fx fy.
-        k = self._coef[iy * (nx - 1) + ix]
-        return k[..., 0] + fx * (k[..., 1] + k[..., 3] * fy) + k[..., 2] * fy
-
-    @property
-    def _coef(self) -> np.ndarray:
-        coef = self.__dict__.get("_coef_cache")
-        if coef is None:
-            h = self.heights_m
-            h00, h01, h10, h11 = h[:-1, :-1], h[:-1, 1:], h[1:, :-1], h[1:, 1:]
-            coef = np.stack([h00, h01 - h00, h10 - h00, h11 - h01 - h10 + h00], axis=-1).reshape(-1, 4)
-            object.__setattr__(self, "_coef_cache", coef)
-        return coef
-
-    def contains_xy(self, xy: np.ndarray) -> np.ndarray:
-        x0, x1, y0, y1 = self.extent_xy_m
-        xy = np.asarray(xy, dtype=float)
-        return (xy[..., 0] >= x0) & (xy[..., 0] <= x1) & (xy[..., 1] >= y0) & (xy[..., 1] <= y1)
+__all__ = ["Box", "Cylinder", "HeightField", "Scene", "candidates_from_groups"]
 
 
 class Scene:
@@ -224,11 +121,11 @@ class Scene:
                 continue
             if idx is None:
                 if inv3 is None:
-                    inv3 = _safe_inverse(d3)
+                    inv3 = safe_inverse(d3)
                 oo, dd, ii, lim = o3, d3, inv3, np.minimum(limit, best)
             else:
                 dd = d3[:, idx]
-                oo, ii, lim = o3[:, idx], _safe_inverse(dd), np.minimum(limit[idx], best[idx])
+                oo, ii, lim = o3[:, idx], safe_inverse(dd), np.minimum(limit[idx], best[idx])
             t = self._cast_one(p, oo, dd, ii, lim)
             better = t < lim
             if not better.any():
@@ -258,112 +155,13 @@ class Scene:
 
     def _cast_one(self, p: int, o3, d3, inv3, limit) -> np.ndarray:
         if p < self.n_boxes:
-            return self._cast_box(p, o3, d3, inv3)
+            return ray_box(o3, d3, inv3, self.box_c[p], self.box_R[p], self.box_h[p],
+                           inverted=bool(self.box_inverted[p]), axis_aligned=self._box_axis_aligned[p])
         if p < self.n_boxes + self.n_cylinders:
-            return self._cast_cylinder(p - self.n_boxes, o3, d3, inv3)
-        return self._cast_heightfield(o3, d3, inv3, limit)
-
-    def _cast_box(self, i: int, o3, d3, inv3) -> np.ndarray:
-        R, h, c = self.box_R[i], self.box_h[i], self.box_c[i]
-        if self._box_axis_aligned[i] or o3.shape[1] == 0:
-            o_l = o3 - c[:, None]
-            inv_l = inv3
-        else:
-            o_l = R.T @ (o3 - c[:, None])
-            inv_l = _safe_inverse(R.T @ d3)
-        if self.box_inverted[i]:
-            # From inside the enclosure the ray leaves it (hits a wall) where it crosses the first
-            # far plane: on each axis the plane ahead of it. Outside the enclosure is solid.
-            t_out = (np.where(inv_l[0] > 0, h[0], -h[0]) - o_l[0]) * inv_l[0]
-            for k in (1, 2):
-                np.minimum(t_out, (np.where(inv_l[k] > 0, h[k], -h[k]) - o_l[k]) * inv_l[k], out=t_out)
-            inside = (np.abs(o_l[0]) < h[0]) & (np.abs(o_l[1]) < h[1]) & (np.abs(o_l[2]) < h[2])
-            return np.where(inside, t_out, 0.0)
-        t_in, t_out = _slab3(o_l, inv_l, -h, h)
-        return _first_entry(t_in, t_out)
-
-    def _cast_cylinder(self, i: int, o3, d3, inv3) -> np.ndarray:
-        ex = o3[0] - self.cyl_xy[i, 0]
-        ey = o3[1] - self.cyl_xy[i, 1]
-        a = d3[0] * d3[0] + d3[1] * d3[1]
-        b = ex * d3[0] + ey * d3[1]
-        c = ex * ex + ey * ey - self.cyl_r[i] ** 2
-        disc = b * b - a * c
-        vertical = a < 1e-14
-        a_safe = np.where(vertical, 1.0, a)
-        sq = np.sqrt(np.maximum(disc, 0.0))
-        t0 = np.where(vertical, -np.inf, (-b - sq) / a_safe)
-        t1 = np.where(vertical, np.inf, (-b + sq) / a_safe)
-        miss_xy = np.where(vertical, c > 0.0, disc < 0.0)
-        tz1 = (self.cyl_z[i, 0] - o3[2]) * inv3[2]
-        tz2 = (self.cyl_z[i, 1] - o3[2]) * inv3[2]
-        t_in = np.maximum(t0, np.minimum(tz1, tz2))
-        t_out = np.minimum(t1, np.maximum(tz1, tz2))
-        t = _first_entry(t_in, t_out)
-        t[miss_xy] = np.inf
-        return t
-
-    def _cast_heightfield(self, o3, d3, inv3, limit) -> np.ndarray:
-        hf = self.heightfield
-        x0, x1, y0, y1 = hf.extent_xy_m
-        zlo = float(hf.heights_m.min()) - 1.0
-        zhi = float(hf.heights_m.max())
-        t_in, t_out = _slab3(o3, inv3, np.array([x0, y0, zlo]), np.array([x1, y1, zhi]))
-        t = np.maximum(t_in, 0.0)
-        t_end = np.minimum(t_out, limit)
-        out = np.full(o3.shape[1], np.inf)
-        act = np.flatnonzero(t <= t_end)
-        if act.size == 0:
-            return out
-        oa, da = o3[:, act].T, d3[:, act].T
-        # Rays starting below the terrain are inside the solid.
-        inside = (oa[:, 2] <= hf.height(oa[:, :2])) & hf.contains_xy(oa[:, :2])
-        out[act[inside]] = 0.0
-        keep = ~inside
-        act, oa, da, t, t_end = act[keep], oa[keep], da[keep], t[act][keep], t_end[act][keep]
-        ox, oy, oz = oa[:, 0].copy(), oa[:, 1].copy(), oa[:, 2].copy()
-        dx, dy, dz = da[:, 0].copy(), da[:, 1].copy(), da[:, 2].copy()
-        # |d/dt (z - h)| <= |d_z| + L |d_xy|: the largest rate at which the gap can close.
-        inv_rate = 1.0 / (np.abs(dz) + hf.lipschitz * np.hypot(dx, dy) + 1e-12)
-        alive = np.ones(act.size, dtype=bool)
-        for it in range(_MAX_TRACE_STEPS):
-            if act.size == 0:
-                break
-            gap = oz + t * dz - hf.height_xy(ox + t * dx, oy + t * dy)
-            hit = alive & (gap <= _TOL_HIT_M)
-            if hit.any():
-                out[act[hit]] = t[hit]
-            t = np.where(alive, t + np.maximum(gap * inv_rate, 0.2 * _TOL_HIT_M), t)
-            alive &= ~hit & (t <= t_end)
-            if it % 4 == 3 or it == _MAX_TRACE_STEPS - 1:  # compacting every step costs more than it saves
-                act, t, t_end = act[alive], t[alive], t_end[alive]
-                ox, oy, oz, dx, dy, dz, inv_rate = (a[alive] for a in (ox, oy, oz, dx, dy, dz, inv_rate))
-                alive = np.ones(act.size, dtype=bool)
-        if act.size:
-            # Rays that graze the terrain converge slowly: finish them by marching in quarter cells
-            # to the first sample at (or under) the surface, then bisecting back to the crossing.
-            out[act] = self._march_heightfield(np.column_stack([ox, oy, oz]), np.column_stack([dx, dy, dz]), t, t_end)
-        return out
-
-    def _march_heightfield(self, o: np.ndarray, d: np.ndarray, t0: np.ndarray, t1: np.ndarray) -> np.ndarray:
-        hf = self.heightfield
-        step = 0.25 * hf.cell_m
-        n_steps = int(np.ceil((t1 - t0).max() / step)) + 1
-        ts = np.minimum(t0[:, None] + step * np.arange(1, n_steps + 1)[None, :], t1[:, None])
-        pts = o[:, None, :] + ts[..., None] * d[:, None, :]
-        gap = pts[..., 2] - hf.height(pts[..., :2])
-        under = gap <= _TOL_HIT_M
-        found = under.any(axis=1)
-        j = np.argmax(under, axis=1)
-        hi = ts[np.arange(len(ts)), j]
-        lo = np.where(j > 0, ts[np.arange(len(ts)), np.maximum(j - 1, 0)], t0)
-        for _ in range(8):
-            mid = 0.5 * (lo + hi)
-            p = o + mid[:, None] * d
-            below = p[:, 2] - hf.height(p[:, :2]) <= _TOL_HIT_M
-            hi = np.where(below, mid, hi)
-            lo = np.where(below, lo, mid)
-        return np.where(found, hi, np.inf)
+            i = p - self.n_boxes
+            return ray_cylinder(o3, d3, inv3, self.cyl_xy[i], float(self.cyl_r[i]), float(self.cyl_z[i, 0]),
+                                float(self.cyl_z[i, 1]))
+        return ray_heightfield(self.heightfield, o3, d3, inv3, limit)
 
     # --- distances and ground -------------------------------------------------------------
 
@@ -436,33 +234,3 @@ def candidates_from_groups(groups: np.ndarray, relevant: np.ndarray) -> list[np.
         col = relevant[:, p]
         out.append(None if col.all() else np.flatnonzero(col[groups]))
     return out
-
-
-def _safe_inverse(d3: np.ndarray) -> np.ndarray:
-    """``1 / d`` with exact zeros replaced by 1e-300 first: a huge but finite reciprocal, so no
-    ``0 * inf = NaN`` arises in the slab tests."""
-    return 1.0 / np.where(d3 == 0.0, 1e-300, d3)
-
-
-def _slab3(o3: np.ndarray, inv3: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Entry and exit parameters of rays ``o + t d`` through the axis-aligned box ``[lo, hi]``.
-
-    ``o3``, ``inv3``: ``(3, K)`` origins and reciprocal directions. An axis-parallel ray has a
-    huge reciprocal on that axis, so outside that slab both of its parameters are huge with one
-    sign and the ray misses, inside they bracket everything.
-    """
-    t1 = (lo[0] - o3[0]) * inv3[0]
-    t2 = (hi[0] - o3[0]) * inv3[0]
-    t_near, t_far = np.minimum(t1, t2), np.maximum(t1, t2)
-    for k in (1, 2):
-        t1 = (lo[k] - o3[k]) * inv3[k]
-        t2 = (hi[k] - o3[k]) * inv3[k]
-        np.maximum(t_near, np.minimum(t1, t2), out=t_near)
-        np.minimum(t_far, np.maximum(t1, t2), out=t_far)
-    return t_near, t_far
-
-
-def _first_entry(t_in: np.ndarray, t_out: np.ndarray) -> np.ndarray:
-    """Hit distance into a solid given the ray's [t_in, t_out] overlap: 0 if it starts inside."""
-    hit = (t_out >= np.maximum(t_in, 0.0)) & (t_out >= 0.0)
-    return np.where(hit, np.maximum(t_in, 0.0), np.inf)
