@@ -305,7 +305,7 @@ class OffboardClient:
         self.statustexts: collections.deque[tuple[float, int, str]] = collections.deque(maxlen=50)
         self._text_chunks: dict[int, list[str]] = {}
         self.send_times = collections.deque(maxlen=1 << 16)  # setpoint send instants (s), for timing stats
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # re-entrant: providers and event callbacks may call back in
         self._changed = threading.Condition(self._lock)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -696,8 +696,14 @@ class OffboardClient:
             if self._phase is ClientPhase.TAKEOFF:
                 self._step_takeoff(now)
         elif phase is ClientPhase.OVERRIDDEN:
+            in_offboard = (self._custom_mode >> 16) & 0xFF == _PX4_OFFBOARD_MAIN_MODE
             if not self._armed and now - self._phase_t > cfg.mode_grace_s:
                 self._set_phase(ClientPhase.LANDED, now, "vehicle disarmed")
+            elif in_offboard and self._armed:  # handed back (e.g. the pilot switched to OFFBOARD again)
+                self._grace_from = now
+                resume = self._resume_phase if self._resume_phase in (ClientPhase.TAKEOFF, ClientPhase.TRACKING) \
+                    else ClientPhase.TRACKING
+                self._set_phase(resume, now, "vehicle back in OFFBOARD")
             elif self._may_reclaim():
                 self._reclaim(now)
         elif phase is ClientPhase.LANDING:
@@ -823,8 +829,10 @@ class OffboardClient:
     def _setpoint(self, now: float) -> TrackingSetpoint | None:
         """What to stream now (lock held). None before PRESTREAM and once LANDED or FAILED."""
         phase = self._phase
-        if phase in (ClientPhase.DISCONNECTED, ClientPhase.IDLE, ClientPhase.LANDED, ClientPhase.FAILED):
+        if phase in (ClientPhase.DISCONNECTED, ClientPhase.IDLE, ClientPhase.LANDED):
             return None
+        if phase is ClientPhase.FAILED and not self._armed:
+            return None  # a failure on the ground ends the stream; in the air it holds position
         if phase is ClientPhase.TAKEOFF and self._takeoff is not None:
             t0, p0, target, yaw = self._takeoff
             z = p0[2] + self.config.takeoff_speed_mps * (now - t0)

@@ -41,6 +41,7 @@ def test_client_takes_off_tracks_a_trajectory_and_lands():
 
     def circle(t0):
         def provider(t):
+            assert client.telemetry().armed  # providers may read the client (its lock is re-entrant)
             s, w, r = t - t0, 0.8, 0.6
             c, n = math.cos(w * s), math.sin(w * s)
             return TrackingSetpoint(center + np.array([r * (c - 1), r * n, 0.3 * min(s, 2.0) / 2.0]),
@@ -81,7 +82,7 @@ def test_client_takes_off_tracks_a_trajectory_and_lands():
     assert _phases(client) == ["idle", "prestream", "set_offboard", "arming", "takeoff", "tracking", "landing",
                                "landed"]
     c = client.counters
-    assert c.command_failures == 0 and c.wrong_system == 0 and c.late_ticks <= 2
+    assert c.provider_errors == 0 and c.command_failures == 0 and c.wrong_system == 0 and c.late_ticks <= 2
     assert client.wire_counters().malformed_datagrams == 0
 
 
@@ -183,7 +184,11 @@ def test_client_does_not_fight_a_mode_change_it_did_not_cause():
             assert client.wait_for_phase(ClientPhase.OVERRIDDEN, timeout_s=5.0), client.phase
             time.sleep(1.0)
             assert runner.endpoints[0].vehicle.reported_mode.name == "AUTO_LOITER"
-            assert client.counters.setpoints_sent > 0 and client.phase is ClientPhase.OVERRIDDEN
+            sent = client.counters.setpoints_sent
+            time.sleep(0.2)
+            assert client.counters.setpoints_sent > sent and client.phase is ClientPhase.OVERRIDDEN  # still streaming
+            pilot.send(pilot.mav.command_long_encode(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0))  # handed back
+            assert client.wait_for_phase(ClientPhase.TRACKING, timeout_s=5.0), client.phase
             pilot.close()
     finally:
         client.close()
@@ -278,3 +283,51 @@ def test_asyncio_wait_does_not_block_the_loop():
     finally:
         client.close()
     assert not threading.current_thread().daemon
+
+
+def test_client_over_a_tcp_link():
+    """A byte-stream transport (as through mavlink-router): frames split across reads still parse."""
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind((LOCAL, 0))
+    server.listen(1)
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the bridge's end towards the vehicle
+    udp.bind((LOCAL, 0))
+    udp.settimeout(0.01)
+    runner = make_runner([udp.getsockname()[1]])
+    stop = threading.Event()
+
+    def bridge():
+        conn, _ = server.accept()
+        conn.settimeout(0.01)
+        vehicle = None
+        while not stop.is_set():
+            try:
+                data, vehicle = udp.recvfrom(65535)
+                for i in range(0, len(data), 7):  # deliberately chop frames
+                    conn.sendall(data[i:i + 7])
+            except (TimeoutError, OSError):
+                pass
+            try:
+                data = conn.recv(65535)
+                if data and vehicle is not None:
+                    udp.sendto(data, vehicle)
+            except (TimeoutError, OSError):
+                pass
+        conn.close()
+
+    thread = threading.Thread(target=bridge, daemon=True)
+    thread.start()
+    client = OffboardClient(OffboardClientConfig(url=f"tcp:{LOCAL}:{server.getsockname()[1]}")).start()
+    try:
+        with runner:
+            assert client.wait_for(lambda c: c.telemetry().p_W is not None, timeout_s=5.0)
+            np.testing.assert_allclose(client.telemetry().p_W, runner.states()[0].p_W, atol=0.05)
+            # Its rate requests went the other way and were acknowledged.
+            assert client.wait_for(lambda c: runner.endpoints[0].counters.commands >= 2, timeout_s=3.0)
+            assert client.wire_counters().malformed_datagrams == 0 and client.wire_counters().messages > 50
+    finally:
+        client.close()
+        stop.set()
+        thread.join(timeout=2.0)
+        server.close()
+        udp.close()
