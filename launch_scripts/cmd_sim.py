@@ -8,8 +8,11 @@ It publishes each agent's ``VioEstimate`` and ``DepthImage`` at the camera rate 
 truth on ``covis/<swarm>/sim/truth``; agents are named ``a0``, ``a1``, ... The vehicles take
 their setpoints from ``--vehicles``: ``idle`` (motors off, the default until an autopilot link
 drives them), ``hover`` (take off to the start pose and hold it: a self-contained demo and
-load test) or ``mavlink`` (one PX4-like MAVLink endpoint per vehicle on UDP 14540+i / 14550,
-when the MAVLink endpoint is part of the build). It runs until ``--duration-s`` or SIGINT /
+load test), ``mavlink`` (one simulated PX4-like MAVLink endpoint per vehicle on UDP 14540+i,
+ground-station stream to 14550) or ``px4`` (real PX4 SITL instances fly the vehicles: the world
+reads vehicle i's pose from the ground-station stream on UDP 14550, system id i+1, and only
+renders the perception; PX4 instance i must be spawned at the world's start i, its local
+origin there with its axes along W's). It runs until ``--duration-s`` or SIGINT /
 SIGTERM and prints at exit the achieved camera rate and the step time p50/p99.
 
 ``--config FILE`` reads ``[transport]`` (Zenoh) and ``[sim]`` (:class:`sim_world.world.SimConfig`)
@@ -35,7 +38,7 @@ from protocol.keys import validate_ident
 from protocol.zenoh_config import Mode, TransportConfig, validate_endpoint
 
 DEFAULT_SWARM = "default"
-VEHICLE_MODES = ("idle", "hover", "mavlink")
+VEHICLE_MODES = ("idle", "hover", "mavlink", "px4")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -90,23 +93,32 @@ def configs(args: argparse.Namespace):
 
 
 def _sources(kind: str, world):
+    """``(setpoint sources, pose sources, hooks, closers)`` for ``--vehicles kind``."""
     from sim_world.server import HoverSource, IdleSource
 
+    idle = [IdleSource() for _ in range(world.n)]
     if kind == "idle":
-        return [IdleSource() for _ in range(world.n)], []
+        return idle, {}, [], []
     if kind == "hover":
         # Staggered take-offs, as a launcher would start them.
-        return [HoverSource(world.starts[i], delay_s=1.0 + 0.5 * i) for i in range(world.n)], []
+        return [HoverSource(world.starts[i], delay_s=1.0 + 0.5 * i) for i in range(world.n)], {}, [], []
     try:
         from agent.mavlink_frames import LocalFrame
-        from sim_world.mavlink_endpoint import SimVehicleEndpoint
+
+        if kind == "mavlink":
+            from sim_world.mavlink_endpoint import SimVehicleEndpoint
+        else:
+            from sim_world.gcs_reader import GroundStationReader
     except ModuleNotFoundError:
-        raise InputError("--vehicles", "mavlink is not available in this build") from None
-    endpoints = []
-    for i in range(world.n):
-        p = world.vehicle_state(i).p_W  # PX4's local origin: where the vehicle boots, on the ground
-        endpoints.append(SimVehicleEndpoint(i, frame=LocalFrame(p_W_origin=tuple(float(v) for v in p))))
-    return endpoints, [ep.close for ep in endpoints]
+        raise InputError("--vehicles", f"{kind} is not available in this build") from None
+    # PX4's local origin: where vehicle i boots, on the ground at its start, axes along W's.
+    frames = {i + 1: LocalFrame(p_W_origin=tuple(float(v) for v in world.vehicle_state(i).p_W))
+              for i in range(world.n)}
+    if kind == "mavlink":
+        endpoints = [SimVehicleEndpoint(i, frame=frames[i + 1]) for i in range(world.n)]
+        return endpoints, {}, [], [ep.close for ep in endpoints]
+    reader = GroundStationReader(frames=frames)
+    return idle, {i: reader.pose_source(i + 1) for i in range(world.n)}, [lambda _t: reader.poll()], [reader.close]
 
 
 def main(args: argparse.Namespace) -> int:
@@ -120,7 +132,7 @@ def main(args: argparse.Namespace) -> int:
     swarm = validate_ident(args.swarm, "--swarm")
     sim_cfg, transport_cfg = configs(args)
     world = World(args.world, args.agents, seed=args.seed, config=sim_cfg)
-    sources, closers = _sources(args.vehicles, world)
+    sources, pose_sources, hooks, closers = _sources(args.vehicles, world)
     print(f"covis sim: world {world.env.name}, {world.n} agents ({', '.join(world.agents)}), swarm {swarm}, "
           f"seed {args.seed}, camera {1.0 / world.frame_period_s:.1f} Hz, vehicles {args.vehicles}", flush=True)
     for i, agent in enumerate(world.agents):
@@ -130,13 +142,14 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
+        options = {"control_rate_hz": args.control_rate_hz, "pose_sources": pose_sources, "hooks": hooks}
         if args.no_zenoh:
-            stats = WorldServer(world, None, sources, control_rate_hz=args.control_rate_hz).run(args.duration_s, stop)
+            stats = WorldServer(world, None, sources, **options).run(args.duration_s, stop)
         else:
             from protocol.transport import Transport
 
             with Transport(swarm, transport_cfg) as transport:
-                server = WorldServer(world, transport, sources, control_rate_hz=args.control_rate_hz)
+                server = WorldServer(world, transport, sources, **options)
                 print("covis sim: running" + (f" for {args.duration_s} s" if args.duration_s else
                                               " until SIGINT or SIGTERM"), flush=True)
                 stats = server.run(args.duration_s, stop)
@@ -155,6 +168,8 @@ def main(args: argparse.Namespace) -> int:
                 "publish_failures": stats.publish_failures, "max_lag_ms": stats.max_lag_s * 1e3,
                 "step_p50_ms": stats.percentile_ms(stats.tick_work_s, 50),
                 "step_p99_ms": stats.percentile_ms(stats.tick_work_s, 99),
+                "frame_step_p50_ms": stats.percentile_ms(stats.frame_tick_work_s, 50),
+                "frame_step_p99_ms": stats.percentile_ms(stats.frame_tick_work_s, 99),
                 "falling_behind": stats.falling_behind,
             }, fh, indent=2)
     return 0

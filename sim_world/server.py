@@ -110,6 +110,7 @@ class ServerStats:
     late_frames: int = 0
     target_frame_rate_hz: float = 0.0
     tick_work_s: list[float] = field(default_factory=list)
+    frame_tick_work_s: list[float] = field(default_factory=list)  # the ticks that produced a frame
     tick_lateness_s: list[float] = field(default_factory=list)
     max_lag_s: float = 0.0
     first_publish_s: float | None = None
@@ -136,7 +137,9 @@ class ServerStats:
                 f"over {self.duration_s:.1f} s: {self.frames} frames, {self.messages} messages, "
                 f"{self.late_frames} late, {self.publish_failures} not sent; "
                 f"step time p50 {self.percentile_ms(self.tick_work_s, 50):.2f} ms, "
-                f"p99 {self.percentile_ms(self.tick_work_s, 99):.2f} ms; "
+                f"p99 {self.percentile_ms(self.tick_work_s, 99):.2f} ms (ticks with a frame: "
+                f"p50 {self.percentile_ms(self.frame_tick_work_s, 50):.2f} ms, "
+                f"p99 {self.percentile_ms(self.frame_tick_work_s, 99):.2f} ms); "
                 f"tick start lateness p99 {self.percentile_ms(self.tick_lateness_s, 99):.2f} ms; "
                 f"max lag {self.max_lag_s * 1e3:.1f} ms" + ("; FELL BEHIND" if self.falling_behind else ""))
 
@@ -200,6 +203,8 @@ class WorldServer:
             for f in frames:
                 self._publish(f)
             st.tick_work_s.append(self._clock() - started)
+            if frames:
+                st.frame_tick_work_s.append(st.tick_work_s[-1])
             st.ticks += 1
             k += 1
             # After a long stall, restart the schedule instead of bursting through missed ticks.

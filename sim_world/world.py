@@ -165,6 +165,7 @@ class World:
         self._depth_rngs = [self._rng(i, _RNG_DEPTH) for i in range(n_agents)]
         self._T_B_C = cfg.camera.T_B_C
         self.last_frame: Frame | None = None
+        self._pending_faults: list[tuple[int, int, np.ndarray, float]] = []
 
     def _rng(self, i: int, purpose: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, i + 1, purpose])
@@ -225,9 +226,14 @@ class World:
         """Pose of agent ``i``'s VIO frame V in W, ``(4, 4)``, which the launcher tells the agent."""
         return self._T_W_V[i].copy()
 
-    def inject_drift(self, i: int, offset_W, yaw_rad: float = 0.0) -> None:
-        """From now on, agent ``i``'s estimate carries a fixed fault ``offset_W`` (m, in W) and a
-        yaw about its current position (the alignment experiment). ``(0, 0, 0), 0`` removes it."""
+    def inject_drift(self, i: int, offset_W, yaw_rad: float = 0.0, at_s: float | None = None) -> None:
+        """From ``at_s`` (default: now) on, agent ``i``'s estimate carries a fixed fault ``offset_W``
+        (m, in W) and a yaw about its position at that time (the alignment experiment).
+        ``(0, 0, 0), 0`` removes it. A scheduled fault switches on at the first frame at or after
+        ``at_s``."""
+        if at_s is not None and round(at_s * 1e9) > self.t_ns:
+            self._pending_faults.append((round(at_s * 1e9), i, np.asarray(offset_W, dtype=float), float(yaw_rad)))
+            return
         T_W_B, _ = self._true_poses()
         self.drift.inject(i, offset_W, yaw_rad, T_W_B[i])
 
@@ -283,6 +289,9 @@ class World:
         t = self.t_ns
         stamp = self.epoch_ns + t
         T_W_B, v_W = self._true_poses()
+        for fault in [f for f in self._pending_faults if f[0] <= t]:
+            self._pending_faults.remove(fault)
+            self.drift.inject(fault[1], fault[2], fault[3], T_W_B[fault[1]])
         T_W_C = T_W_B @ self._T_B_C
         vis: Visibility = visible_landmarks(self.env.scene, cfg.camera, T_W_C, self.env.landmarks.positions_W)
         counts = vis.counts

@@ -183,3 +183,13 @@ def test_nees_of_the_published_estimates_over_many_seeds():
         q.append(nees(pose_error_twist(T_V_B_true, m.T_V_B), m.pose_cov))
     lo, hi = stats.chi2.ppf([0.025, 0.975], 6 * len(q)) / len(q)
     assert lo <= np.mean(q) <= hi, (np.mean(q), lo, hi)
+
+
+def test_a_scheduled_drift_fault_switches_on_at_its_time():
+    w = World("wall", 1, seed=0, config=SimConfig(start_airborne=True, render_depth=False))
+    w.inject_drift(0, [0.0, 0.0, 0.5], at_s=0.5)
+    frames = w.step(1.0)
+    dz = np.array([f.truth.T_W_B_est[0, 2, 3] - f.truth.T_W_B[0, 2, 3] for f in frames])
+    t = np.array([f.t_ns for f in frames]) * 1e-9
+    assert np.all(np.abs(dz[t < 0.5 - 1e-9]) < 0.05)
+    np.testing.assert_allclose(dz[t >= 0.5 - 1e-9], 0.5, atol=0.05)
