@@ -1,8 +1,8 @@
 """Compiled (numba) kernel: visibility, covisibility and information of many poses, with culling.
 
 The same model as :mod:`agent.information` and :func:`agent.rewards.reference_information`
-(the plain numpy path that it must equal; a test checks it), written as loops so that it runs
-in a few milliseconds for 100 candidates x 10 poses x thousands of features:
+(the plain numpy path that it must equal; tests check it), written as loops so that 100
+candidates x 10 poses x thousands of features take a few milliseconds on one core:
 
 1. Culling, per candidate (its ``k`` poses): a feature can only be visible from one of them if
    it lies within ``r + D`` of the centre ``m`` of the candidate's camera positions (``r`` their
@@ -10,13 +10,31 @@ in a few milliseconds for 100 candidates x 10 poses x thousands of features:
    factor), and, when the optical axes stay within ``beta`` of their mean ``f`` and
    ``theta = theta_corner + beta < 90 deg``, inside the cone of half-angle ``theta`` about ``f``
    with its apex moved back to ``m - (r / sin theta) f`` (which contains every pose's frustum).
-   Both tests are conservative (with a small slack), so culling never changes the result.
-2. For each pose and each surviving feature: the exact frustum test of
-   :meth:`agent.camera.CameraConfig.in_frustum`; for a visible feature, the prior information
-   ``J_k^T Sigma_b^-1 J_k`` with motion blur, and, if a neighbour's camera sees it at the same
-   time, the stereo measurement information; both over the camera-centred perturbation ``xi_C``.
+   Then, per pose, the bounding sphere of each surviving cell must touch that pose's frustum
+   (depth slab and the four side planes). All tests are conservative (with a small slack), so
+   culling never changes the result.
+2. Per pose, over the points of the surviving cells: the exact frustum test of
+   :meth:`agent.camera.CameraConfig.in_frustum` (same arithmetic, so the counts equal the
+   reference's exactly), compaction of the visible points, and the covisibility test in each
+   neighbour's camera.
+3. The information of the visible features. Every term is a quadratic form in the feature's
+   position ``p_C``: with ``G = dp_C/dxi_C = [-I, S(p_C)]``, a feature contributes
+   ``G^T Q G`` where ``Q`` (3x3) is the information about ``p_C`` of all its measurements:
 
-The kernel is compiled on first use (cached on disk by numba); :func:`warm_up` forces it.
+   * the projection with blur: ``Q = Pi^T W Pi``, ``Pi = db/dp_C``,
+     ``W = Sigma_b^-1 = (I - c u_hat u_hat^T) / sigma_px^2`` (``c = s^2 / (sigma_px^2 + s^2)``);
+   * if covisible, the stereo measurement adds ``w_st Pi^T Pi`` (pixel noise) and
+     ``w_d d d^T`` with ``d = d(disparity)/dp_C = (0, 0, -f_x b / z^2)``.
+
+   So ``Lambda = [[sum Q, -sum T], [-sum T^T, sum S^T T]]`` with ``T = Q S(p_C)``: 21 sums of
+   terms that are cheap to form (about 60 % fewer operations than summing ``J^T W J`` of the
+   2x6 Jacobians). The sums run over ``LANES`` interleaved partial sums (feature ``s`` goes to
+   lane ``s mod LANES``), which lets the compiler vectorise the loop across features without
+   any fast-math licence (every lane is summed in order; only the grouping differs from the
+   reference's, at the 1e-16 level).
+
+No fast-math anywhere (the frustum tests must round exactly like numpy's). The kernel is
+compiled on first use (cached on disk by numba); :func:`warm_up` forces it.
 """
 
 from __future__ import annotations
@@ -35,14 +53,277 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 
 # Intrinsics row layout: fx, fy, cx, cy, width, height, min_depth, max_depth.
 _SLACK = 1e-6
+LANES = 16  # interleaved partial sums of the accumulation (a multiple of the SIMD width)
+_N_SUMS = 21  # sum Q (6), sum T (9), sum S^T T (6)
+_SYM3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # order of the 6 sums of a symmetric 3x3 block
 
 
-def _in_frustum(x, y, z, cam):
-    if z < cam[6] or z > cam[7]:
-        return False
-    u = cam[0] * x / z + cam[2]
-    v = cam[1] * y / z + cam[3]
-    return u >= 0.0 and u < cam[4] and v >= 0.0 and v < cam[5]
+def _jit(**kwargs):
+    """``numba.njit`` with the kernel's options (no fast-math; numpy's error model so that a
+    division is a plain division without a zero check), or the identity without numba."""
+    if not HAVE_NUMBA:  # pragma: no cover
+        return lambda f: f
+    return numba.njit(cache=True, error_model="numpy", **kwargs)
+
+
+@_jit()
+def _candidate_cells(R_C_W, t_W_C, p0, k_poses, cell_center, cell_radius, reach, theta_corner, cull, out):
+    """Indices of the cells that any of poses ``p0 .. p0 + k_poses - 1`` may see, into ``out``; their count."""
+    C = cell_center.shape[0]
+    if not cull:
+        for i in range(C):
+            out[i] = i
+        return C
+    mx = my = mz = 0.0
+    fx = fy = fz = 0.0
+    for tau in range(k_poses):
+        q = p0 + tau
+        mx += t_W_C[q, 0] / k_poses
+        my += t_W_C[q, 1] / k_poses
+        mz += t_W_C[q, 2] / k_poses
+        fx += R_C_W[q, 2, 0]
+        fy += R_C_W[q, 2, 1]
+        fz += R_C_W[q, 2, 2]
+    fn = math.sqrt(fx * fx + fy * fy + fz * fz)
+    r = 0.0
+    cos_beta = 1.0
+    for tau in range(k_poses):
+        q = p0 + tau
+        dx, dy, dz = t_W_C[q, 0] - mx, t_W_C[q, 1] - my, t_W_C[q, 2] - mz
+        r = max(r, math.sqrt(dx * dx + dy * dy + dz * dz))
+        if fn > 0.0:
+            cos_beta = min(cos_beta, (R_C_W[q, 2, 0] * fx + R_C_W[q, 2, 1] * fy + R_C_W[q, 2, 2] * fz) / fn)
+    beta = math.acos(max(-1.0, min(1.0, cos_beta))) if fn > 0.0 else math.pi
+    theta = theta_corner + beta + _SLACK
+    use_cone = theta < 0.5 * math.pi - 1e-3
+    sin_theta = math.sin(theta)
+    cos_sq = math.cos(theta) ** 2
+    if use_cone:
+        fx, fy, fz = fx / fn, fy / fn, fz / fn
+    n = 0
+    for i in range(C):
+        rho = cell_radius[i] + _SLACK
+        dx, dy, dz = cell_center[i, 0] - mx, cell_center[i, 1] - my, cell_center[i, 2] - mz
+        lim = (r + reach + rho) * (1.0 + _SLACK)
+        if dx * dx + dy * dy + dz * dz > lim * lim:
+            continue
+        if use_cone:
+            # Apex moved back so that the cone holds every pose's frustum grown by rho.
+            back = (r + rho + _SLACK) / sin_theta
+            ax, ay, az = dx + back * fx, dy + back * fy, dz + back * fz
+            along = ax * fx + ay * fy + az * fz
+            if along < 0.0 or along * along < (ax * ax + ay * ay + az * az) * cos_sq:
+                continue
+        out[n] = i
+        n += 1
+    return n
+
+
+@_jit()
+def _visible_points(R, t, cam, cells, n_cells, ccx, ccy, ccz, crad, cell_start, cell_count, points, cull, planes,
+                    keep, lx, ly, lz, flag, wx, wy, wz):
+    """The points that the pose ``(R = R_C_W, t = t_W_C)`` sees, compacted into ``wx, wy, wz`` (W); their count.
+
+    Only the cells (of this candidate, with centres and radii ``ccx, ccy, ccz, crad``) whose
+    bounding sphere touches the pose's frustum are visited; ``planes`` = (zmin, zmax, then the
+    four side planes' inward unit normals in C as (n_x, n_z) / (n_y, n_z) pairs). The tests run
+    as long branch-free loops over contiguous buffers (``keep``, ``lx, ly, lz``, ``flag``) so
+    that they vectorise; the point test has the arithmetic of ``CameraConfig.in_frustum`` exactly.
+    """
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    tx, ty, tz = t[0], t[1], t[2]
+    zmin, zmax = planes[0], planes[1]
+    lxa, lza, rxa, rza = planes[2], planes[3], planes[4], planes[5]
+    tya, tza, bya, bza = planes[6], planes[7], planes[8], planes[9]
+    fx, fy, ppx, ppy, width, height = cam[0], cam[1], cam[2], cam[3], cam[4], cam[5]
+    for ci in range(n_cells):
+        rho = crad[ci] + _SLACK
+        dx, dy, dz = ccx[ci] - tx, ccy[ci] - ty, ccz[ci] - tz
+        z = r20 * dx + r21 * dy + r22 * dz
+        x = r00 * dx + r01 * dy + r02 * dz
+        y = r10 * dx + r11 * dy + r12 * dz
+        keep[ci] = ((z >= zmin - rho) & (z <= zmax + rho) & (lxa * x + lza * z >= -rho) & (rxa * x + rza * z >= -rho)
+                    & (tya * y + tza * z >= -rho) & (bya * y + bza * z >= -rho)) | (not cull)
+    cnt = 0
+    for ci in range(n_cells):
+        if keep[ci]:
+            i = cells[ci]
+            for s in range(cell_start[i], cell_start[i] + cell_count[i]):
+                lx[cnt] = points[s, 0]
+                ly[cnt] = points[s, 1]
+                lz[cnt] = points[s, 2]
+                cnt += 1
+    for s in range(cnt):
+        dx = lx[s] - tx
+        dy = ly[s] - ty
+        dz = lz[s] - tz
+        z = r20 * dx + r21 * dy + r22 * dz
+        x = r00 * dx + r01 * dy + r02 * dz
+        y = r10 * dx + r11 * dy + r12 * dz
+        u = fx * x / z + ppx
+        v = fy * y / z + ppy
+        flag[s] = (z >= zmin) & (z <= zmax) & (u >= 0.0) & (u < width) & (v >= 0.0) & (v < height)
+    nv = 0
+    for s in range(cnt):  # compaction without branches: always write, advance on a hit
+        wx[nv] = lx[s]
+        wy[nv] = ly[s]
+        wz[nv] = lz[s]
+        nv += flag[s]
+    return nv
+
+
+@_jit()
+def _covisible(nb_R, nb_t, nb_cam, q, nv, wx, wy, wz, seen):
+    """``seen[s] = 1.0`` where visible point ``s`` (W) is inside some neighbour's frustum at pose ``q``, else 0.0.
+
+    Returns the count. The test is ``CameraConfig.in_frustum``'s, branch-free.
+    """
+    for s in range(nv):
+        seen[s] = 0.0
+    for nb in range(nb_R.shape[0]):
+        R = nb_R[nb, q]
+        t = nb_t[nb, q]
+        cam = nb_cam[nb]
+        r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+        r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+        r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+        tx, ty, tz = t[0], t[1], t[2]
+        fx, fy, ppx, ppy, width, height, zmin, zmax = cam[0], cam[1], cam[2], cam[3], cam[4], cam[5], cam[6], cam[7]
+        for s in range(nv):
+            ex = wx[s] - tx
+            ey = wy[s] - ty
+            ez = wz[s] - tz
+            x = r00 * ex + r01 * ey + r02 * ez
+            y = r10 * ex + r11 * ey + r12 * ez
+            z = r20 * ex + r21 * ey + r22 * ez
+            u = fx * x / z + ppx
+            v = fy * y / z + ppy
+            hit = (z >= zmin) & (z <= zmax) & (u >= 0.0) & (u < width) & (v >= 0.0) & (v < height)
+            seen[s] = max(seen[s], 1.0 if hit else 0.0)
+    n = 0.0
+    for s in range(nv):
+        n += seen[s]
+    return int(n)
+
+
+@_jit()
+def _accumulate(npad, R, t, wx, wy, wz, seen, real, v_C, w_C, cam, noise, acc, out):
+    """``Lambda = sum G^T Q G`` over ``npad`` (a multiple of LANES) features into ``out (6, 6)``.
+
+    Features: world points ``wx, wy, wz`` seen by the pose ``(R = R_C_W, t = t_W_C)`` moving at
+    ``v_C``, ``w_C``; ``seen`` 1.0 where covisible (adds the stereo terms), ``real`` 0.0 for
+    padding (contributes nothing). ``acc``: scratch of ``21 * LANES``.
+    """
+    fx, fy = cam[0], cam[1]
+    sigma_sq = noise[0] * noise[0]
+    w_prior = 1.0 / sigma_sq
+    w_stereo = 1.0 / (noise[4] * noise[4])
+    w_d = 1.0 / (noise[5] * noise[5])
+    w_blur = noise[2] * noise[1] * noise[1]
+    fxb = fx * noise[3]
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    tx, ty, tz = t[0], t[1], t[2]
+    vcx, vcy, vcz = v_C[0], v_C[1], v_C[2]
+    ox, oy, oz = w_C[0], w_C[1], w_C[2]
+    for i in range(_N_SUMS * LANES):
+        acc[i] = 0.0
+    for s0 in range(0, npad, LANES):
+        for lane in range(LANES):
+            s = s0 + lane
+            # p_C, with the arithmetic of the visibility test (so the same values).
+            dx = wx[s] - tx
+            dy = wy[s] - ty
+            dz = wz[s] - tz
+            z = r20 * dx + r21 * dy + r22 * dz
+            x = r00 * dx + r01 * dy + r02 * dz
+            y = r10 * dx + r11 * dy + r12 * dz
+            iz = 1.0 / z
+            xb = x * iz
+            yb = y * iz
+            # Image-plane velocity b_dot = Pi p_dot, p_dot = -omega x p - v (px/s).
+            qx = -(oy * z - oz * y) - vcx
+            qy = -(oz * x - ox * z) - vcy
+            qz = -(ox * y - oy * x) - vcz
+            bu = fx * iz * (qx - xb * qz)
+            bv = fy * iz * (qy - yb * qz)
+            # W = w_iso I - h b_dot b_dot^T: the blur removes c / sigma^2 along u_hat = b_dot / |b_dot|.
+            m = real[s]
+            cv = seen[s]
+            kb = m * w_blur
+            h = kb / (sigma_sq * (sigma_sq + kb * (bu * bu + bv * bv)))
+            wi = m * (w_prior + cv * w_stereo)
+            w11 = wi - h * bu * bu
+            w12 = -h * bu * bv
+            w22 = wi - h * bv * bv
+            # Q = Pi^T W Pi with Pi = [[a, 0, -a xb], [0, b, -b yb]], plus the disparity term.
+            a = fx * iz
+            b = fy * iz
+            k00 = w11 * a
+            k01 = w12 * b
+            k02 = -(k00 * xb + k01 * yb)
+            k10 = w12 * a
+            k11 = w22 * b
+            k12 = -(k10 * xb + k11 * yb)
+            kd = fxb * iz * iz
+            q00 = a * k00
+            q01 = a * k01
+            q02 = a * k02
+            q11 = b * k11
+            q12 = b * k12
+            q22 = -(a * xb) * k02 - (b * yb) * k12 + (m * cv * w_d) * kd * kd
+            # T = Q S(p), S(p) = [[0, -z, y], [z, 0, -x], [-y, x, 0]].
+            t00 = q01 * z - q02 * y
+            t01 = q02 * x - q00 * z
+            t02 = q00 * y - q01 * x
+            t10 = q11 * z - q12 * y
+            t11 = q12 * x - q01 * z
+            t12 = q01 * y - q11 * x
+            t20 = q12 * z - q22 * y
+            t21 = q22 * x - q02 * z
+            t22 = q02 * y - q12 * x
+            acc[0 * LANES + lane] += q00
+            acc[1 * LANES + lane] += q01
+            acc[2 * LANES + lane] += q02
+            acc[3 * LANES + lane] += q11
+            acc[4 * LANES + lane] += q12
+            acc[5 * LANES + lane] += q22
+            acc[6 * LANES + lane] += t00
+            acc[7 * LANES + lane] += t01
+            acc[8 * LANES + lane] += t02
+            acc[9 * LANES + lane] += t10
+            acc[10 * LANES + lane] += t11
+            acc[11 * LANES + lane] += t12
+            acc[12 * LANES + lane] += t20
+            acc[13 * LANES + lane] += t21
+            acc[14 * LANES + lane] += t22
+            # S^T T (symmetric: the upper triangle).
+            acc[15 * LANES + lane] += z * t10 - y * t20
+            acc[16 * LANES + lane] += z * t11 - y * t21
+            acc[17 * LANES + lane] += z * t12 - y * t22
+            acc[18 * LANES + lane] += x * t21 - z * t01
+            acc[19 * LANES + lane] += x * t22 - z * t02
+            acc[20 * LANES + lane] += y * t02 - x * t12
+    sums = np.empty(_N_SUMS)
+    for e in range(_N_SUMS):
+        total = 0.0
+        for lane in range(LANES):
+            total += acc[e * LANES + lane]
+        sums[e] = total
+    # Lambda = [[sum Q, -sum T], [-sum T^T, sum S^T T]] over xi_C = [rho, phi]; upper triangles first.
+    for k in range(6):
+        i, j = _SYM3[k]
+        out[i, j] = sums[k]
+        out[3 + i, 3 + j] = sums[15 + k]
+    for i in range(3):
+        for j in range(3):
+            out[i, 3 + j] = -sums[6 + 3 * i + j]
+    for i in range(6):
+        for j in range(i):
+            out[i, j] = out[j, i]
 
 
 def _information_kernel(R_C_W, t_W_C, v_C, w_C, nb_R, nb_t, nb_cam, points, cell_center, cell_radius,
@@ -57,243 +338,130 @@ def _information_kernel(R_C_W, t_W_C, v_C, w_C, nb_R, nb_t, nb_cam, points, cell
     P = R_C_W.shape[0]
     N = points.shape[0]
     C = cell_center.shape[0]
-    n_nb = nb_R.shape[0]
     n_cand = P // k_poses
     lam = np.zeros((P, 6, 6))
     vis = np.zeros(P, dtype=np.int64)
     covis = np.zeros(P, dtype=np.int64)
-    sigma_sq = noise[0] * noise[0]
-    blur_k = noise[2] * noise[1] * noise[1]
-    w_st = 1.0 / (noise[4] * noise[4])
-    w_d = 1.0 / (noise[5] * noise[5])
-    fx, fy = cam[0], cam[1]
-    fxb = cam[0] * noise[3]
     reach = cam[7] * corner_factor
     theta_corner = math.atan(corner_tan)
-    zmin, zmax, width, height = cam[6], cam[7], cam[4], cam[5]
-    # Side planes of the frustum through the camera centre, inward unit normals (in C).
+    # Depth slab and the frustum's side planes through the camera centre, inward unit normals in C.
     nl = math.hypot(cam[0], cam[2])
-    nr = math.hypot(cam[0], width - cam[2])
+    nr = math.hypot(cam[0], cam[4] - cam[2])
     nt = math.hypot(cam[1], cam[3])
-    nbm = math.hypot(cam[1], height - cam[3])
+    nbm = math.hypot(cam[1], cam[5] - cam[3])
+    planes = np.array([cam[6], cam[7], cam[0] / nl, cam[2] / nl, -cam[0] / nr, (cam[4] - cam[2]) / nr,
+                       cam[1] / nt, cam[3] / nt, -cam[1] / nbm, (cam[5] - cam[3]) / nbm])
     cells = np.empty(C, dtype=np.int64)
-    local = np.empty((N, 3))
-    pc = np.empty((N, 3))
+    ccx, ccy, ccz, crad = np.empty(C), np.empty(C), np.empty(C), np.empty(C)
+    keep = np.empty(C, dtype=np.bool_)
+    cap = N + LANES
+    lx, ly, lz = np.empty(N), np.empty(N), np.empty(N)
     flag = np.empty(N, dtype=np.bool_)
+    wx, wy, wz = np.empty(cap), np.empty(cap), np.empty(cap)
+    seen, real = np.empty(cap), np.ones(cap)
+    acc = np.empty(_N_SUMS * LANES)
     for c in range(n_cand):
         p0 = c * k_poses
-        # --- culling region of this candidate ---------------------------------------------
-        m = np.zeros(3)
-        f = np.zeros(3)
-        for tau in range(k_poses):
-            for i in range(3):
-                m[i] += t_W_C[p0 + tau, i] / k_poses
-                f[i] += R_C_W[p0 + tau, 2, i]
-        fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
-        r = 0.0
-        cos_beta = 1.0
-        for tau in range(k_poses):
-            d2 = 0.0
-            cb = 0.0
-            for i in range(3):
-                d = t_W_C[p0 + tau, i] - m[i]
-                d2 += d * d
-                if fn > 0.0:
-                    cb += R_C_W[p0 + tau, 2, i] * f[i] / fn
-            r = max(r, math.sqrt(d2))
-            cos_beta = min(cos_beta, cb)
-        beta = math.acos(max(-1.0, min(1.0, cos_beta))) if fn > 0.0 else math.pi
-        theta = theta_corner + beta + _SLACK
-        use_cone = cull and theta < 0.5 * math.pi - 1e-3
-        sin_theta = math.sin(theta)
-        cos_theta = math.cos(theta)
-        if use_cone:
-            for i in range(3):
-                f[i] /= fn
-        n_cells = 0
-        for i in range(C):
-            if cull:
-                rho = cell_radius[i] + _SLACK
-                dx, dy, dz = cell_center[i, 0] - m[0], cell_center[i, 1] - m[1], cell_center[i, 2] - m[2]
-                lim = (r + reach + rho) * (1.0 + _SLACK)
-                if dx * dx + dy * dy + dz * dz > lim * lim:
-                    continue
-                if use_cone:
-                    # Apex moved back so that the cone holds every pose's frustum grown by rho.
-                    back = (r + rho + _SLACK) / sin_theta
-                    ax, ay, az = dx + back * f[0], dy + back * f[1], dz + back * f[2]
-                    along = ax * f[0] + ay * f[1] + az * f[2]
-                    if along < 0.0 or along * along < (ax * ax + ay * ay + az * az) * cos_theta * cos_theta:
-                        continue
-            cells[n_cells] = i
-            n_cells += 1
-        # --- exact visibility and information, pose by pose -------------------------------
+        n_cells = _candidate_cells(R_C_W, t_W_C, p0, k_poses, cell_center, cell_radius, reach, theta_corner, cull,
+                                   cells)
+        for ci in range(n_cells):
+            i = cells[ci]
+            ccx[ci] = cell_center[i, 0]
+            ccy[ci] = cell_center[i, 1]
+            ccz[ci] = cell_center[i, 2]
+            crad[ci] = cell_radius[i]
         for tau in range(k_poses):
             q = p0 + tau
-            r00, r01, r02 = R_C_W[q, 0, 0], R_C_W[q, 0, 1], R_C_W[q, 0, 2]
-            r10, r11, r12 = R_C_W[q, 1, 0], R_C_W[q, 1, 1], R_C_W[q, 1, 2]
-            r20, r21, r22 = R_C_W[q, 2, 0], R_C_W[q, 2, 1], R_C_W[q, 2, 2]
-            tx, ty, tz = t_W_C[q, 0], t_W_C[q, 1], t_W_C[q, 2]
-            wx, wy, wz = w_C[q, 0], w_C[q, 1], w_C[q, 2]
-            # Cells whose bounding sphere touches this pose's frustum; their points, contiguous.
-            cnt = 0
-            for ci in range(n_cells):
-                i = cells[ci]
-                if cull:
-                    rho = cell_radius[i] + _SLACK
-                    dx = cell_center[i, 0] - tx
-                    dy = cell_center[i, 1] - ty
-                    dz = cell_center[i, 2] - tz
-                    z = r20 * dx + r21 * dy + r22 * dz
-                    x = r00 * dx + r01 * dy + r02 * dz
-                    y = r10 * dx + r11 * dy + r12 * dz
-                    if z < zmin - rho or z > zmax + rho:
-                        continue
-                    if (cam[0] * x + cam[2] * z) / nl < -rho or (-cam[0] * x + (width - cam[2]) * z) / nr < -rho:
-                        continue
-                    if (cam[1] * y + cam[3] * z) / nt < -rho or (-cam[1] * y + (height - cam[3]) * z) / nbm < -rho:
-                        continue
-                for s in range(cell_start[i], cell_start[i] + cell_count[i]):
-                    local[cnt, 0] = points[s, 0]
-                    local[cnt, 1] = points[s, 1]
-                    local[cnt, 2] = points[s, 2]
-                    cnt += 1
-            a00 = a01 = a02 = a03 = a04 = a05 = a11 = a12 = a13 = a14 = a15 = 0.0
-            a22 = a23 = a24 = a25 = a33 = a34 = a35 = a44 = a45 = a55 = 0.0
-            # Pass 1, branch-free (so that it vectorises and never mispredicts): the exact test of
-            # CameraConfig.in_frustum, same arithmetic.
-            for s in range(cnt):
-                dx = local[s, 0] - tx
-                dy = local[s, 1] - ty
-                dz = local[s, 2] - tz
-                z = r20 * dx + r21 * dy + r22 * dz
-                x = r00 * dx + r01 * dy + r02 * dz
-                y = r10 * dx + r11 * dy + r12 * dz
-                u = cam[0] * x / z + cam[2]
-                v = cam[1] * y / z + cam[3]
-                flag[s] = (z >= zmin) & (z <= zmax) & (u >= 0.0) & (u < width) & (v >= 0.0) & (v < height)
-                pc[s, 0] = x
-                pc[s, 1] = y
-                pc[s, 2] = z
-            # Pass 2: the visible ones.
-            for s in range(cnt):
-                if not flag[s]:
-                    continue
-                x, y, z = pc[s, 0], pc[s, 1], pc[s, 2]
-                vis[q] += 1
-                iz = 1.0 / z
-                xb, yb = x * iz, y * iz
-                # Image-plane velocity: p_dot = -w x p - v.
-                px = -(wy * z - wz * y) - v_C[q, 0]
-                py = -(wz * x - wx * z) - v_C[q, 1]
-                pz = -(wx * y - wy * x) - v_C[q, 2]
-                bu = fx * iz * px - fx * x * iz * iz * pz
-                bv = fy * iz * py - fy * y * iz * iz * pz
-                sp2 = bu * bu + bv * bv
-                s2 = blur_k * sp2
-                cblur = s2 / (sigma_sq + s2)
-                u0, u1, u2 = -fx * iz, 0.0, fx * xb * iz
-                u3, u4, u5 = fx * xb * yb, -fx * (1.0 + xb * xb), fx * yb
-                v0, v1, v2 = 0.0, -fy * iz, fy * yb * iz
-                v3, v4, v5 = fy * (1.0 + yb * yb), -fy * xb * yb, -fy * xb
-                seen = False
-                for nb in range(n_nb):
-                    ex = local[s, 0] - nb_t[nb, q, 0]
-                    ey = local[s, 1] - nb_t[nb, q, 1]
-                    ez = local[s, 2] - nb_t[nb, q, 2]
-                    xn = nb_R[nb, q, 0, 0] * ex + nb_R[nb, q, 0, 1] * ey + nb_R[nb, q, 0, 2] * ez
-                    yn = nb_R[nb, q, 1, 0] * ex + nb_R[nb, q, 1, 1] * ey + nb_R[nb, q, 1, 2] * ez
-                    zn = nb_R[nb, q, 2, 0] * ex + nb_R[nb, q, 2, 1] * ey + nb_R[nb, q, 2, 2] * ez
-                    if _in_frustum(xn, yn, zn, nb_cam[nb]):
-                        seen = True
-                        break
-                w_uv = 1.0 / sigma_sq
-                if seen:
-                    covis[q] += 1
-                    w_uv += w_st
-                if sp2 > 0.0:
-                    inv = 1.0 / math.sqrt(sp2)
-                    nu, nv = bu * inv, bv * inv
-                else:
-                    nu, nv = 0.0, 0.0
-                wb = cblur / sigma_sq
-                j0, j1, j2 = nu * u0 + nv * v0, nu * u1 + nv * v1, nu * u2 + nv * v2
-                j3, j4, j5 = nu * u3 + nv * v3, nu * u4 + nv * v4, nu * u5 + nv * v5
-                a00 += w_uv * (u0 * u0 + v0 * v0) - wb * j0 * j0
-                a01 += w_uv * (u0 * u1 + v0 * v1) - wb * j0 * j1
-                a02 += w_uv * (u0 * u2 + v0 * v2) - wb * j0 * j2
-                a03 += w_uv * (u0 * u3 + v0 * v3) - wb * j0 * j3
-                a04 += w_uv * (u0 * u4 + v0 * v4) - wb * j0 * j4
-                a05 += w_uv * (u0 * u5 + v0 * v5) - wb * j0 * j5
-                a11 += w_uv * (u1 * u1 + v1 * v1) - wb * j1 * j1
-                a12 += w_uv * (u1 * u2 + v1 * v2) - wb * j1 * j2
-                a13 += w_uv * (u1 * u3 + v1 * v3) - wb * j1 * j3
-                a14 += w_uv * (u1 * u4 + v1 * v4) - wb * j1 * j4
-                a15 += w_uv * (u1 * u5 + v1 * v5) - wb * j1 * j5
-                a22 += w_uv * (u2 * u2 + v2 * v2) - wb * j2 * j2
-                a23 += w_uv * (u2 * u3 + v2 * v3) - wb * j2 * j3
-                a24 += w_uv * (u2 * u4 + v2 * v4) - wb * j2 * j4
-                a25 += w_uv * (u2 * u5 + v2 * v5) - wb * j2 * j5
-                a33 += w_uv * (u3 * u3 + v3 * v3) - wb * j3 * j3
-                a34 += w_uv * (u3 * u4 + v3 * v4) - wb * j3 * j4
-                a35 += w_uv * (u3 * u5 + v3 * v5) - wb * j3 * j5
-                a44 += w_uv * (u4 * u4 + v4 * v4) - wb * j4 * j4
-                a45 += w_uv * (u4 * u5 + v4 * v5) - wb * j4 * j5
-                a55 += w_uv * (u5 * u5 + v5 * v5) - wb * j5 * j5
-                if seen:
-                    # Disparity row: kd * [0, 0, -1, -y, x, 0].
-                    kd = -fxb * iz * iz
-                    Jd2, Jd3, Jd4 = -kd, -kd * y, kd * x
-                    a22 += w_d * Jd2 * Jd2
-                    a23 += w_d * Jd2 * Jd3
-                    a24 += w_d * Jd2 * Jd4
-                    a33 += w_d * Jd3 * Jd3
-                    a34 += w_d * Jd3 * Jd4
-                    a44 += w_d * Jd4 * Jd4
-            lam[q, 0, 0] = a00
-            lam[q, 0, 1] = a01
-            lam[q, 1, 0] = a01
-            lam[q, 0, 2] = a02
-            lam[q, 2, 0] = a02
-            lam[q, 0, 3] = a03
-            lam[q, 3, 0] = a03
-            lam[q, 0, 4] = a04
-            lam[q, 4, 0] = a04
-            lam[q, 0, 5] = a05
-            lam[q, 5, 0] = a05
-            lam[q, 1, 1] = a11
-            lam[q, 1, 2] = a12
-            lam[q, 2, 1] = a12
-            lam[q, 1, 3] = a13
-            lam[q, 3, 1] = a13
-            lam[q, 1, 4] = a14
-            lam[q, 4, 1] = a14
-            lam[q, 1, 5] = a15
-            lam[q, 5, 1] = a15
-            lam[q, 2, 2] = a22
-            lam[q, 2, 3] = a23
-            lam[q, 3, 2] = a23
-            lam[q, 2, 4] = a24
-            lam[q, 4, 2] = a24
-            lam[q, 2, 5] = a25
-            lam[q, 5, 2] = a25
-            lam[q, 3, 3] = a33
-            lam[q, 3, 4] = a34
-            lam[q, 4, 3] = a34
-            lam[q, 3, 5] = a35
-            lam[q, 5, 3] = a35
-            lam[q, 4, 4] = a44
-            lam[q, 4, 5] = a45
-            lam[q, 5, 4] = a45
-            lam[q, 5, 5] = a55
+            R, t = R_C_W[q], t_W_C[q]
+            nv = _visible_points(R, t, cam, cells, n_cells, ccx, ccy, ccz, crad, cell_start, cell_count, points,
+                                 cull, planes, keep, lx, ly, lz, flag, wx, wy, wz)
+            if nv == 0:
+                continue
+            vis[q] = nv
+            covis[q] = _covisible(nb_R, nb_t, nb_cam, q, nv, wx, wy, wz, seen)
+            npad = ((nv + LANES - 1) // LANES) * LANES
+            for s in range(nv, npad):  # padding one metre along the optical axis: finite, and weighted 0
+                wx[s] = t[0] + R[2, 0]
+                wy[s] = t[1] + R[2, 1]
+                wz[s] = t[2] + R[2, 2]
+                seen[s] = 0.0
+                real[s] = 0.0
+            _accumulate(npad, R, t, wx, wy, wz, seen, real, v_C[q], w_C[q], cam, noise, acc, lam[q])
+            for s in range(nv, npad):
+                real[s] = 1.0
     return lam, vis, covis
 
 
 if HAVE_NUMBA:
-    _in_frustum = numba.njit(cache=True, inline="always")(_in_frustum)
-    information_kernel = numba.njit(cache=True)(_information_kernel)
+    information_kernel = _jit()(_information_kernel)
 else:  # pragma: no cover
     information_kernel = None
+
+
+def _bounds(pts):
+    """Per-axis minimum and maximum of ``pts (n >= 1, 3)``."""
+    lo = pts[0].copy()
+    hi = pts[0].copy()
+    for p in range(1, pts.shape[0]):
+        for a in range(3):
+            lo[a] = min(lo[a], pts[p, a])
+            hi[a] = max(hi[a], pts[p, a])
+    return lo, hi
+
+
+def _grid_counting_sort(pts, lo, cell_m, dims):
+    """Points sorted by cell (a stable counting sort over the ``dims`` grid from ``lo``), with each
+    non-empty cell's start, count, and the centre and radius of the bounding box of its points."""
+    n = pts.shape[0]
+    n_keys = dims[0] * dims[1] * dims[2]
+    key = np.empty(n, dtype=np.int64)
+    count = np.zeros(n_keys, dtype=np.int64)
+    for p in range(n):
+        i = min(math.floor((pts[p, 0] - lo[0]) / cell_m), dims[0] - 1)
+        j = min(math.floor((pts[p, 1] - lo[1]) / cell_m), dims[1] - 1)
+        k = min(math.floor((pts[p, 2] - lo[2]) / cell_m), dims[2] - 1)
+        key[p] = (i * dims[1] + j) * dims[2] + k
+        count[key[p]] += 1
+    first = np.empty(n_keys, dtype=np.int64)
+    total = 0
+    n_used = 0
+    for k in range(n_keys):
+        first[k] = total
+        total += count[k]
+        n_used += count[k] > 0
+    out = np.empty((n, 3))
+    fill = first.copy()
+    for p in range(n):  # stable: points keep their input order within a cell
+        d = fill[key[p]]
+        out[d, 0], out[d, 1], out[d, 2] = pts[p, 0], pts[p, 1], pts[p, 2]
+        fill[key[p]] = d + 1
+    start = np.empty(n_used, dtype=np.int64)
+    cnt = np.empty(n_used, dtype=np.int64)
+    centre = np.empty((n_used, 3))
+    radius = np.empty(n_used)
+    c = 0
+    for k in range(n_keys):
+        if count[k] == 0:
+            continue
+        start[c], cnt[c] = first[k], count[k]
+        r2 = 0.0
+        for a in range(3):
+            blo = bhi = out[first[k], a]
+            for d in range(first[k] + 1, first[k] + count[k]):
+                blo = min(blo, out[d, a])
+                bhi = max(bhi, out[d, a])
+            centre[c, a] = (blo + bhi) / 2.0
+            r2 += (bhi - blo) ** 2
+        radius[c] = math.sqrt(r2) / 2.0
+        c += 1
+    return out, centre, radius, start, cnt
+
+
+if HAVE_NUMBA:
+    _bounds = _jit()(_bounds)
+    _grid_counting_sort_jit = _jit()(_grid_counting_sort)
+
+_MAX_GRID_KEYS = 1 << 21  # larger (sparse, huge) grids are sorted by argsort instead of counting
 
 
 def build_grid(points_W: np.ndarray, cell_m: float):
@@ -303,16 +471,19 @@ def build_grid(points_W: np.ndarray, cell_m: float):
     pts = np.ascontiguousarray(points_W, dtype=float)
     if pts.shape[0] == 0:
         return pts, np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    ijk = np.floor((pts - pts.min(axis=0)) / cell_m).astype(np.int64)
-    dims = ijk.max(axis=0) + 1
+    lo, hi = _bounds(pts) if HAVE_NUMBA else (pts.min(axis=0), pts.max(axis=0))
+    dims = np.floor((hi - lo) / cell_m).astype(np.int64) + 1
+    if HAVE_NUMBA and int(np.prod(dims)) <= _MAX_GRID_KEYS:
+        return _grid_counting_sort_jit(pts, lo, float(cell_m), dims)
+    ijk = np.minimum(np.floor((pts - lo) / cell_m).astype(np.int64), dims - 1)
     key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
     order = np.argsort(key, kind="stable")
-    pts, key = pts[order], key[order]
+    pts, key = np.ascontiguousarray(pts[order]), key[order]
     start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     count = np.diff(np.r_[start, key.size])
-    lo = np.minimum.reduceat(pts, start, axis=0)
-    hi = np.maximum.reduceat(pts, start, axis=0)
-    return (np.ascontiguousarray(pts), np.ascontiguousarray((lo + hi) / 2.0), np.linalg.norm(hi - lo, axis=1) / 2.0,
+    box_lo = np.minimum.reduceat(pts, start, axis=0)
+    box_hi = np.maximum.reduceat(pts, start, axis=0)
+    return (pts, np.ascontiguousarray((box_lo + box_hi) / 2.0), np.linalg.norm(box_hi - box_lo, axis=1) / 2.0,
             start.astype(np.int64), count.astype(np.int64))
 
 
@@ -332,7 +503,7 @@ def warm_up() -> float:
     P = 2
     eye = np.broadcast_to(np.eye(3), (P, 3, 3)).copy()
     cam = np.array([1.0, 1.0, 0.5, 0.5, 1.0, 1.0, 0.1, 10.0])
-    grid = build_grid(np.array([[0.0, 0.0, 1.0]]), 1.0)
+    grid = build_grid(np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 2.0]]), 1.0)
     information_kernel(eye, np.zeros((P, 3)), np.zeros((P, 3)), np.zeros((P, 3)), eye[None], np.zeros((1, P, 3)),
                        cam[None], *grid, cam, np.ones(6), 2, True, 1.5, 1.1)
     return time.perf_counter() - t0
