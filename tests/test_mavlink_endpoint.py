@@ -321,42 +321,30 @@ def test_malformed_wrong_target_and_bad_masks_are_ignored_and_counted(vehicle, r
 
 
 def test_default_sitl_port_numbers_when_free():
-    ports = (14540, 14550)
-    socks = []
+    """Two vehicles on PX4 SITL's own numbers: 14580/14581 -> agents on 14540/14541, GCS 18570/18571 -> 14550."""
+    from agent.offboard_client import ClientPhase, OffboardClient, OffboardClientConfig
+
+    for port in (14540, 14541, 14550, 14580, 14581, 18570, 18571):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind(("0.0.0.0", port))
+            except OSError:
+                pytest.skip(f"UDP port {port} is in use on this machine")
+    reader = GroundStationReader()  # 0.0.0.0:14550
+    clients = [OffboardClient(OffboardClientConfig(target_system=1)).start(),  # udpin:0.0.0.0:14540
+               OffboardClient(OffboardClientConfig(url="udpin:0.0.0.0:14541", target_system=2)).start()]
     try:
-        for port in ports:
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", port))
-            socks.append(s)
-        for port in (14580, 18570):
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-                probe.bind(("127.0.0.1", port))
-    except OSError:
-        pytest.skip("the default SITL ports are in use on this machine")
-    finally:
-        for s in socks:
-            s.close()
-    reader = GroundStationReader()  # binds 0.0.0.0:14550
-    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    peer.bind(("127.0.0.1", 14540))
-    peer.settimeout(0.1)
-    try:
-        with SimPx4Runner([(0.0, 0.0)]) as runner:
-            ep = runner.endpoints[0]
-            assert (ep.offboard_port, ep.gcs_port) == (14580, 18570)
+        with SimPx4Runner([(0.0, 0.0), (2.0, 0.0)]) as runner:
+            assert [(ep.offboard_port, ep.gcs_port) for ep in runner.endpoints] == [(14580, 18570), (14581, 18571)]
+            for c in clients:  # the first heartbeat arrives ~1 s after boot
+                assert c.wait_for_phase(ClientPhase.IDLE, timeout_s=4.0), c.phase
             end = time.monotonic() + 3.0
-            while True:  # the first heartbeat arrives ~1 s after boot
-                try:
-                    data, addr = peer.recvfrom(65535)
-                    break
-                except TimeoutError:
-                    assert time.monotonic() < end, "no datagram on 14540"
-            assert addr == ("127.0.0.1", 14580) and data[0] in (0xFE, 0xFD)
-            end = time.monotonic() + 3.0
-            while time.monotonic() < end and 1 not in reader.systems():
+            while time.monotonic() < end and reader.systems() != [1, 2]:
                 reader.poll()
                 time.sleep(0.02)
-            assert reader.systems() == [1]
+            assert reader.systems() == [1, 2]
+            assert all(c.counters.wrong_system == 0 for c in clients)
     finally:
-        peer.close()
+        for c in clients:
+            c.close()
         reader.close()
