@@ -31,7 +31,8 @@ floor at z = 0 unless a ``ground`` function is given). On touchdown the vehicle 
 (keeping its yaw) and stays until the thrust lifts it. Wind is a mean plus Ornstein-Uhlenbeck
 gusts acting through linear rotor drag. Integration is semi-implicit Euler at
 ``physics_rate_hz`` (>= 200 Hz) with exact exponential updates for the first-order lags and the
-rotation.
+rotation; the position and velocity loops run at ``position_rate_hz`` (default 125 Hz, every
+second physics step), the thrust and attitude loops at the physics rate.
 
 Frames: W is ENU (z up), B is FLU. Units SI. The data types (:class:`Setpoint`,
 :class:`QuadrotorParams`, :class:`QuadrotorState`) live in :mod:`sim_world.vehicle_types` and
@@ -97,6 +98,8 @@ class QuadrotorFleet:
         self._katt_yaw = params.att_gain_yaw
         self._rate_max = np.array(params.rate_max_radps)
         self._tan_tilt = math.tan(params.tilt_max_rad)
+        self._outer_every = max(1, round(params.physics_rate_hz / params.position_rate_hz))
+        self._thrust_sp = np.tile([0.0, 0.0, params.gravity_mps2], (self.n, 1))
         self._wind_mean = np.asarray(params.wind_mean_mps, dtype=float)
 
     # --- state access -----------------------------------------------------------------
@@ -182,7 +185,9 @@ class QuadrotorFleet:
 
     def _substep(self, h: float, cmd: _Command) -> None:
         P = self.params
-        f_cmd, w_cmd = self._cascade(h, cmd)
+        if self._steps % self._outer_every == 0:
+            self._outer(h * self._outer_every, cmd)
+        f_cmd, w_cmd = self._inner(cmd)
         f_cmd[~cmd.armed] = 0.0
         w_cmd[~cmd.armed] = 0.0
         # Actuators: first-order lags, discretised exactly.
@@ -208,8 +213,9 @@ class QuadrotorFleet:
             self.R = project_to_so3(self.R)
         self._ground_contact(p_prev_xy, was_on_ground)
 
-    def _cascade(self, h: float, cmd: _Command) -> tuple[np.ndarray, np.ndarray]:
-        """One evaluation of the position-velocity-attitude cascade: thrust and body-rate commands."""
+    def _outer(self, h: float, cmd: _Command) -> None:
+        """Position and velocity loops (run every ``_outer_every`` sub-steps, ``h`` apart): the
+        thrust-vector setpoint and the heading setpoint."""
         P = self.params
         g = P.gravity_mps2
         # 1. position P (+ velocity feed-forward); velocity-only axes take the velocity setpoint.
@@ -237,20 +243,24 @@ class QuadrotorFleet:
         cut = horiz > max_h
         if cut.any():
             thrust[cut, :2] *= (max_h[cut] / horiz[cut])[:, None]
+        self._thrust_sp = thrust
+        # Heading: commanded, else integrate the commanded rate, else keep; on the ground with no
+        # heading command it follows the vehicle.
+        self.yaw_sp = np.where(cmd.has_yaw, cmd.yaw,
+                               np.where(cmd.has_rate, self.yaw_sp + cmd.rate * h, self.yaw_sp))
+        follow = self.on_ground & ~cmd.has_yaw
+        self.yaw_sp[follow] = np.arctan2(self.R[follow, 1, 0], self.R[follow, 0, 0])
+
+    def _inner(self, cmd: _Command) -> tuple[np.ndarray, np.ndarray]:
+        """Thrust and attitude loops (every sub-step): collective thrust and body-rate commands."""
+        P = self.params
+        thrust = self._thrust_sp
         z_d = thrust / np.sqrt(np.einsum("ij,ij->i", thrust, thrust))[:, None]
         # Collective thrust: the desired vector projected on the current body z (as PX4 does).
         z_b = self.R[:, :, 2]
         f_cmd = np.clip(np.einsum("ij,ij->i", thrust, z_b), P.thrust_min_mps2, P.thrust_max_mps2)
         # Landed without a climb demand: idle thrust (PX4's land detector keeps the motors at idle).
-        idle = self.on_ground & (thrust[:, 2] <= g)
-        f_cmd[idle] = P.thrust_min_mps2
-        # Heading: commanded, else integrate the commanded rate, else keep; on the ground with no
-        # heading command it follows the vehicle.
-        yaw_now = np.arctan2(self.R[:, 1, 0], self.R[:, 0, 0])
-        self.yaw_sp = np.where(cmd.has_yaw, cmd.yaw,
-                               np.where(cmd.has_rate, self.yaw_sp + cmd.rate * h, self.yaw_sp))
-        follow = self.on_ground & ~cmd.has_yaw
-        self.yaw_sp[follow] = yaw_now[follow]
+        f_cmd[self.on_ground & (thrust[:, 2] <= P.gravity_mps2)] = P.thrust_min_mps2
         # 4. attitude P, tilt first (PX4 AttitudeControl): the shortest arc from the body z to the
         #    desired z, and the heading error about the body z. With PX4's yaw weight w the yaw part
         #    of its mixed setpoint is w * e_yaw at gain K_yaw / w, i.e. K_yaw * e_yaw for small
@@ -259,6 +269,7 @@ class QuadrotorFleet:
         sin_a = np.sqrt(np.einsum("ij,ij->i", axis_W, axis_W))
         angle = np.arctan2(sin_a, np.einsum("ij,ij->i", z_b, z_d))
         tilt_W = axis_W * (angle / np.maximum(sin_a, 1e-12))[:, None]
+        yaw_now = np.arctan2(self.R[:, 1, 0], self.R[:, 0, 0])
         yaw_err = (self.yaw_sp - yaw_now + math.pi) % (2 * math.pi) - math.pi
         # Heading is measured about the world z; its body-frame axis is R^T e_z (third row of R).
         e_z_B = self.R[:, 2, :]

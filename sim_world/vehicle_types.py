@@ -79,7 +79,9 @@ class QuadrotorParams:
     lags of 30 ms and 20 ms, linear rotor drag 0.3 /s. Controller: MPC_XY_P 0.95, MPC_Z_P 1.0,
     MPC_XY_VEL_P/I/D_ACC 1.8/0.4/0.2, MPC_Z_VEL_P/I/D_ACC 4.0/2.0/0.0, speeds 12 (horizontal),
     3 (up), 1.5 (down) m/s, 45 deg tilt, MC_ROLL_P/MC_PITCH_P 6.5, MC_YAW_P 2.8.
-    Wind: none by default (``gust_sigma_mps`` 0).
+    Wind: none by default (``gust_sigma_mps`` 0). The rigid body, thrust and attitude loops run
+    at ``physics_rate_hz``; the position and velocity loops at ``position_rate_hz`` (PX4 runs them
+    at its estimator's rate, 100-250 Hz).
     """
 
     gravity_mps2: float = 9.81
@@ -106,6 +108,7 @@ class QuadrotorParams:
     att_gain_roll_pitch: float = 6.5
     att_gain_yaw: float = 2.8
     physics_rate_hz: float = 250.0
+    position_rate_hz: float = 125.0
     wind_mean_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gust_sigma_mps: float = 0.0
     gust_time_constant_s: float = 2.0
@@ -127,6 +130,8 @@ class QuadrotorParams:
             require(getattr(self, name) > 0, name, "must be positive")
         require(0 < self.tilt_max_rad < math.pi / 2, "tilt_max_rad", "must be in (0, pi/2)")
         require(self.physics_rate_hz >= 200, "physics_rate_hz", "must be at least 200 Hz")
+        require(0 < self.position_rate_hz <= self.physics_rate_hz, "position_rate_hz",
+                "must be positive and at most physics_rate_hz")
         require(self.gust_sigma_mps >= 0, "gust_sigma_mps", "must be non-negative")
         require(self.gust_time_constant_s > 0, "gust_time_constant_s", "must be positive")
 
