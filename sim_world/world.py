@@ -2,8 +2,8 @@
 
 ``World(world, n_agents, seed)`` builds the environment (a name such as ``"room"``, a
 :class:`~sim_world.worlds.WorldSpec` or a built :class:`~sim_world.worlds.Environment`), puts
-``n_agents`` vehicles at the world's starts (resting on the ground, or hovering with
-``SimConfig.start_airborne``) and runs on a simulated clock in integer nanoseconds, so a run
+``n_agents`` vehicles at the world's starts (or at given ``starts``; resting on the ground, or
+hovering with ``SimConfig.start_airborne``) and runs on a simulated clock in integer nanoseconds, so a run
 is deterministic under its seed and as fast as the machine allows.
 
 Control: each vehicle follows its current command (:meth:`World.command`, or
@@ -122,7 +122,7 @@ class World:
     """The lockstep simulation core (see the module docstring)."""
 
     def __init__(self, world: str | WorldSpec | Environment, n_agents: int, seed: int = 0,
-                 config: SimConfig | None = None, *, epoch_ns: int = 0, agent_ids=None):
+                 config: SimConfig | None = None, *, epoch_ns: int = 0, agent_ids=None, starts=None, goals=None):
         self.config = cfg = config or SimConfig()
         require(n_agents >= 1, "agents", "need at least one agent")
         if isinstance(world, Environment):
@@ -142,8 +142,10 @@ class World:
         self._next_frame_ns = self._period_ns
         self._last_frame_ns = 0
         self._seq = 0
-        starts = self.env.starts(n_agents)
-        self.starts, self.goals = starts, self.env.goals(n_agents)
+        # Placements: the world's, unless given ((n, 4) [x, y, z, yaw] and (n, 3), z absolute).
+        starts = self.env.starts(n_agents) if starts is None else np.asarray(starts, dtype=float).reshape(n_agents, 4)
+        goals = self.env.goals(n_agents) if goals is None else np.asarray(goals, dtype=float).reshape(n_agents, 3)
+        self.starts, self.goals = starts, goals
         gear = cfg.vehicle.landing_gear_height_m
         ground = self.env.ground_height(starts[:, :2])
         states = [QuadrotorState.hovering([x, y, z], yaw, cfg.vehicle.gravity_mps2) if cfg.start_airborne

@@ -193,3 +193,15 @@ def test_a_scheduled_drift_fault_switches_on_at_its_time():
     t = np.array([f.t_ns for f in frames]) * 1e-9
     assert np.all(np.abs(dz[t < 0.5 - 1e-9]) < 0.05)
     np.testing.assert_allclose(dz[t >= 0.5 - 1e-9], 0.5, atol=0.05)
+
+
+def test_custom_placements_for_the_hover_experiment():
+    # Issue 8's alignment protocol: two agents hovering 0.6 m apart along x.
+    starts = np.array([[0.0, 0.0, 1.5, 0.0], [0.6, 0.0, 1.5, 0.0]])
+    w = World("wall", 2, seed=0, config=SimConfig(start_airborne=True), starts=starts, goals=starts[:, :3])
+    for i in range(2):
+        w.command(i, hover_setpoint(starts[i]), True)
+    f = w.step(2.0)[-1]
+    np.testing.assert_allclose(f.truth.T_W_B[:, :3, 3], starts[:, :3], atol=0.01)
+    assert f.truth.min_separation_m == pytest.approx(0.6, abs=0.02)
+    assert len(f.truth.covisible(0, 1)) > 20  # side by side, they see much of the same wall
