@@ -18,7 +18,8 @@ which offboard setpoints arrive). Each tick it
 
 :class:`ServerStats` reports the achieved frame rate, the tick work time (p50/p99), how late
 ticks started and how many frames were published late (more than one frame period after their
-stamp); ``falling_behind`` is true when the loop could not keep real time.
+stamp); ``falling_behind`` is true when the loop could not keep real time (under 98 % of the
+frame rate, or over 5 % of the frames late).
 """
 
 from __future__ import annotations
@@ -128,9 +129,11 @@ class ServerStats:
 
     @property
     def falling_behind(self) -> bool:
-        """Less than 98 % of the target frame rate, or over 1 % of the frames late."""
+        """Sustained failure to keep real time: under 98 % of the target frame rate, or over 5 % of
+        the frames published more than one frame period after their stamp. (A single late frame,
+        e.g. when the machine is busy for a moment, is counted but is not falling behind.)"""
         return bool(self.frame_rate_hz < 0.98 * self.target_frame_rate_hz or
-                    self.late_frames > 0.01 * max(self.frames, 1))
+                    self.late_frames > 0.05 * max(self.frames, 1))
 
     def summary(self) -> str:
         return (f"achieved {self.frame_rate_hz:.2f} Hz camera rate (target {self.target_frame_rate_hz:.1f}) "

@@ -31,6 +31,7 @@ import numpy as np
 from agent.camera import CameraConfig
 from agent.geometry import make_transform
 from protocol.config import require
+from protocol.keys import validate_ident
 from protocol.messages import DepthImage, GroundTruth, VioEstimate, VioHealth
 from sim_world.depth import DepthConfig, DepthRenderer
 from sim_world.dynamics import QuadrotorFleet, QuadrotorParams, QuadrotorState, Setpoint
@@ -136,6 +137,9 @@ class World:
         self.agents: tuple[str, ...] = tuple(agent_ids) if agent_ids is not None else tuple(
             f"a{i}" for i in range(n_agents))
         require(len(self.agents) == n_agents, "agent_ids", "one id per agent")
+        for k, a in enumerate(self.agents):
+            validate_ident(a, f"agent_ids[{k}]")
+        require(len(set(self.agents)) == n_agents, "agent_ids", "must be distinct")
         self.epoch_ns = int(epoch_ns)
         self.t_ns = 0
         self._period_ns = round(1e9 / cfg.camera_rate_hz)

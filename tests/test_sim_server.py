@@ -90,13 +90,16 @@ def test_direct_source_commands_from_another_thread_in_real_time():
 
 
 @pytest.mark.network
-def test_covis_sim_publishes_over_zenoh_and_reports_its_rate():
+@pytest.mark.parametrize("agents", [2, 8])
+def test_covis_sim_publishes_over_zenoh_and_reports_its_rate(agents):
+    # The short form of the 60 s acceptance runs (done by hand): all agents' messages arrive and
+    # the server does not fall behind.
     from protocol.transport import Transport
     from protocol.zenoh_config import TransportConfig
 
     endpoint = loopback_endpoint()
     code = ("import sys; from launch_scripts.cli import main; "
-            "sys.exit(main(['sim', '--world', 'room', '--agents', '2', '--duration-s', '4', '--vehicles', "
+            f"sys.exit(main(['sim', '--world', 'room', '--agents', '{agents}', '--duration-s', '4', '--vehicles', "
             f"'hover', '--swarm', 'simtest', '--zenoh-listen', '{endpoint}']))")
     received = {"vio": [], "depth": [], "truth": []}
     with Child(code) as child:
@@ -108,10 +111,25 @@ def test_covis_sim_publishes_over_zenoh_and_reports_its_rate():
             wait_until(lambda: len(received["truth"]) >= 20, 15, what="20 ground-truth messages")
             summary = child.expect("covis sim: achieved", timeout_s=15)
         assert child.wait(10) == 0
-    assert {m.agent for m in received["vio"]} == {"a0", "a1"}
-    assert {m.agent for m in received["depth"]} == {"a0", "a1"}
-    assert received["truth"][-1].agents == ("a0", "a1")
+    ids = {f"a{i}" for i in range(agents)}
+    assert {m.agent for m in received["vio"]} == ids
+    assert {m.agent for m in received["depth"]} == ids
+    assert received["truth"][-1].agents == tuple(sorted(ids, key=lambda a: int(a[1:])))
     assert "step time p50" in summary and "p99" in summary and "FELL BEHIND" not in summary
+
+
+def test_covis_sim_stops_cleanly_on_sigint():
+    import signal
+
+    code = ("import sys; from launch_scripts.cli import main; "
+            "sys.exit(main(['sim', '--world', 'wall', '--agents', '1', '--no-zenoh']))")
+    with Child(code) as child:
+        child.expect("covis sim: a0", timeout_s=30)
+        time.sleep(1.0)
+        child.signal(signal.SIGINT)
+        summary = child.expect("covis sim: achieved", timeout_s=15)
+        assert child.wait(10) == 0
+    assert "camera rate" in summary
 
 
 def test_covis_sim_bad_flags_are_one_line_errors():
@@ -120,3 +138,23 @@ def test_covis_sim_bad_flags_are_one_line_errors():
                               *args], capture_output=True, text=True, cwd=REPO, timeout=60)
         assert out.returncode == 2, (args, out.stderr)
         assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+
+
+def test_covis_sim_configuration_from_file_flags_and_overrides(tmp_path):
+    import argparse
+
+    from launch_scripts import cmd_sim
+    from sim_world.vio import VioFrame
+
+    cfg = tmp_path / "run.toml"
+    cfg.write_text("[sim]\nvehicle_radius_m = 0.3\n[sim.vio]\ndescriptor_confusion = 0.1\n"
+                   "[transport]\nlease_ms = 2000\n")
+    parser = argparse.ArgumentParser()
+    cmd_sim.add_arguments(parser)
+    args = parser.parse_args(["--config", str(cfg), "--set", "sim.vio.frame=world", "--camera-rate-hz", "10",
+                              "--zenoh-connect", "tcp/127.0.0.1:7447", "--mode", "client"])
+    sim, transport = cmd_sim.configs(args)
+    assert sim.vehicle_radius_m == 0.3 and sim.camera_rate_hz == 10.0
+    assert sim.vio.descriptor_confusion == 0.1 and sim.vio.frame is VioFrame.WORLD
+    assert transport.lease_ms == 2000 and transport.connect == ("tcp/127.0.0.1:7447",)
+    assert transport.mode.value == "client"
