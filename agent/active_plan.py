@@ -1,0 +1,89 @@
+"""The trajectory an agent is executing, and the setpoints it yields.
+
+An :class:`ActivePlan` is one minimum-jerk trajectory in W with its absolute start time, yaw
+policy and kind: a plan chosen by the planner, a brake to hover, or a hold at a point. It is
+immutable; the agent swaps the whole object when it replans, so the 50 Hz setpoint thread
+always samples a consistent plan.
+
+Setpoints are produced in the vehicle's local ENU frame L (see
+:class:`agent.agent_config.VehicleFrame`): ``p_L = T_L_W @ p_W``, velocity and acceleration
+rotated by ``R_L_W``, yaw turned by the heading of ``R_L_W``.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.attitude import yaw_along
+from agent.geometry import wrap_angle, yaw_of
+from agent.mavlink_frames import TrackingSetpoint
+from agent.primitives import MinJerkTrajectory
+from protocol.messages import TrajectoryPlan, YawPolicy
+
+
+class PlanKind(enum.Enum):
+    PLANNED = "planned"  # chosen by the planner
+    BRAKE = "brake"  # no feasible candidate: stop along the current motion
+    HOLD = "hold"  # hover at a point (goal reached, waiting, taking off or landing)
+
+
+@dataclass(frozen=True, eq=False)
+class ActivePlan:
+    trajectory: MinJerkTrajectory  # n == 1, in W
+    t_start_ns: int
+    yaw_policy: YawPolicy
+    yaw_rad: float
+    seq: int
+    kind: PlanKind
+    min_yaw_speed_mps: float = 0.3
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.trajectory.duration_s[0])
+
+    @property
+    def end_ns(self) -> int:
+        return self.t_start_ns + round(self.duration_s * 1e9)
+
+    def elapsed_s(self, now_ns: int) -> float:
+        return (now_ns - self.t_start_ns) * 1e-9
+
+    def reference(self, now_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """``(p_W, v_W, a_W, yaw_rad)`` at ``now_ns``, held at rest after the end."""
+        t = self.elapsed_s(now_ns)
+        p, v, a = self.trajectory.sample_clamped(t)
+        psi, _ = yaw_along(self.trajectory, np.array([min(max(t, 0.0), self.duration_s)]), self.yaw_policy,
+                           self.yaw_rad, self.min_yaw_speed_mps)
+        return p[0], v[0], a[0], float(psi[0, 0])
+
+    def remaining(self, now_ns: int, min_remaining_s: float) -> MinJerkTrajectory | None:
+        """The part still ahead (re-timed to start now), or None if less than ``min_remaining_s`` is left."""
+        t = self.elapsed_s(now_ns)
+        if t < 0.0 or self.duration_s - t < max(min_remaining_s, 1e-3):
+            return None
+        return self.trajectory.tail(t)
+
+    def to_message(self, agent: str) -> TrajectoryPlan:
+        return self.trajectory.to_plan_message(agent, self.seq, self.t_start_ns, self.yaw_policy, self.yaw_rad)
+
+    def setpoint(self, now_ns: int, T_L_W: np.ndarray) -> TrackingSetpoint:
+        """The setpoint at ``now_ns`` in the vehicle frame L."""
+        p, v, a, psi = self.reference(now_ns)
+        return to_vehicle_frame(p, v, a, psi, T_L_W)
+
+
+def to_vehicle_frame(p_W, v_W, a_W, yaw_W_rad: float, T_L_W: np.ndarray) -> TrackingSetpoint:
+    """A W-frame reference state as a setpoint in the vehicle frame L."""
+    R = T_L_W[:3, :3]
+    yaw_L = float(wrap_angle(yaw_W_rad + yaw_of(R)))
+    return TrackingSetpoint(p_W=R @ p_W + T_L_W[:3, 3], v_W=R @ v_W, a_W=R @ a_W, yaw_rad=yaw_L)
+
+
+def hold_plan(p_W, yaw_rad: float, t_start_ns: int, seq: int, duration_s: float) -> ActivePlan:
+    """Hover at ``p_W`` facing ``yaw_rad``: a constant trajectory (zero coefficients)."""
+    z = np.zeros((1, 3))
+    traj = MinJerkTrajectory(np.reshape(p_W, (1, 3)), z, z, z, z, z, np.array([duration_s]))
+    return ActivePlan(traj, t_start_ns, YawPolicy.HOLD, float(yaw_rad), seq, PlanKind.HOLD)

@@ -1,0 +1,109 @@
+"""Configuration of one agent: loops, behaviour, and the planner/alignment it runs.
+
+Loadable from TOML (``covis agent --config FILE``; every table is optional)::
+
+    [loops]       comm_rate_hz, plan_period_s, plan_budget_s, setpoint_rate_hz, status_rate_hz
+    [behaviour]   goal_tolerance_m, hover_before_land_s, tracking_error_threshold_m, ...
+    [planner]     see agent.planner_config.PlannerConfig
+    [alignment]   see agent.alignment_types.AlignmentConfig
+    [correction]  see agent.persistent_correction.CorrectionConfig
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+from agent.alignment_types import AlignmentConfig
+from agent.persistent_correction import CorrectionConfig
+from agent.planner_config import PlannerConfig
+from protocol.config import require
+
+
+class VehicleFrame(enum.Enum):
+    """Which frame the autopilot controls in, i.e. how setpoints in W are handed to it.
+
+    ``VIO``: the autopilot fuses this agent's VIO (PX4 with external-vision fusion, and the
+    simulated vehicles): its local frame is the VIO frame V, so a setpoint ``p_W`` is sent as
+    ``T_V_W @ p_W`` through the current persistent correction, and alignment corrections move
+    the vehicle physically. ``FIXED``: the autopilot has its own estimator (e.g. PX4 SITL with
+    simulated GPS): its local frame is fixed in W (``local_origin_W_m``, ``local_yaw_rad``).
+    """
+
+    VIO = "vio"
+    FIXED = "fixed"
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The agent's clocks (each loop runs on its own schedule).
+
+    ``comm_rate_hz``: publish the own map and align (10 Hz, as the paper's communication
+    step). ``plan_period_s``: receding horizon (0.1 s: execute 0.1 s, then replan).
+    ``plan_budget_s``: a planning step that takes longer is discarded and logged, and the
+    previous trajectory continues. ``setpoint_rate_hz``: MAVLink setpoint stream.
+    ``status_rate_hz``: AgentStatus messages.
+    """
+
+    comm_rate_hz: float = 10.0
+    plan_period_s: float = 0.1
+    plan_budget_s: float = 0.1
+    setpoint_rate_hz: float = 50.0
+    status_rate_hz: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("comm_rate_hz", "plan_period_s", "plan_budget_s", "setpoint_rate_hz", "status_rate_hz"):
+            require(getattr(self, name) > 0.0, name, "must be positive")
+
+
+@dataclass(frozen=True)
+class BehaviourConfig:
+    """What the agent does between and around planning steps.
+
+    ``goal_tolerance_m``: the goal is reached when the agent's own corrected estimate is this
+    close. ``hover_before_land_s``: hover at the goal this long, then land.
+    ``tracking_error_threshold_m``: replans start from the current trajectory's reference
+    state at the replan time, unless the measured (corrected) position is farther than this
+    from it; then from the measured state. ``switch_margin``: hysteresis: a new plan replaces
+    the current one only if its objective exceeds that of the current trajectory's remaining
+    part by this much (objective units, i.e. m/s of goal progress); ``min_remaining_s``: a
+    remaining part shorter than this is not defended. ``neighbour_timeout_s``: a neighbour
+    not heard from for this long drops out of alignment and covisibility. ``vio_timeout_s`` /
+    ``depth_timeout_s``: older inputs are not planned on (the agent brakes and holds).
+    ``share_maps``: use neighbours' maps for planning and alignment (False: own map only,
+    the no-sharing baseline). ``max_shared_features``: cap of the published map (the nearest
+    features are kept). ``takeoff_altitude_m``: climb to this height above the start.
+    """
+
+    goal_tolerance_m: float = 0.25
+    hover_before_land_s: float = 2.0
+    tracking_error_threshold_m: float = 0.3
+    switch_margin: float = 0.05
+    min_remaining_s: float = 0.3
+    neighbour_timeout_s: float = 1.0
+    vio_timeout_s: float = 0.5
+    depth_timeout_s: float = 0.5
+    share_maps: bool = True
+    max_shared_features: int = 1500
+    takeoff_altitude_m: float = 1.5
+    hover_plan_duration_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("goal_tolerance_m", "tracking_error_threshold_m", "neighbour_timeout_s", "vio_timeout_s",
+                     "depth_timeout_s", "takeoff_altitude_m", "hover_plan_duration_s"):
+            require(getattr(self, name) > 0.0, name, "must be positive")
+        for name in ("hover_before_land_s", "switch_margin", "min_remaining_s"):
+            require(getattr(self, name) >= 0.0, name, "must be non-negative")
+        require(self.max_shared_features >= 1, "max_shared_features", "must be at least 1")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Everything one agent process runs on."""
+
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    behaviour: BehaviourConfig = field(default_factory=BehaviourConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    correction: CorrectionConfig = field(default_factory=CorrectionConfig)
+    vehicle_frame: VehicleFrame = VehicleFrame.VIO

@@ -1,0 +1,463 @@
+"""One agent's decision logic: what it does with its inputs on each of its clocks.
+
+:class:`AgentCore` holds everything an agent knows (its VIO, depth image, persistent
+correction, neighbours, the trajectory it flies, its mode) and exposes one method per loop:
+:meth:`communicate` (10 Hz: align, share the map), :meth:`propose_plan` / :meth:`commit`
+(every 0.1 s: plan), :meth:`setpoint` (50 Hz: what the vehicle should track) and
+:meth:`status` (1 Hz). It does no I/O and reads no clock: time comes in as ``now_ns``. The
+process runtime (:mod:`agent.runtime`) drives it from Zenoh and MAVLink on wall-clock time; the
+batch evaluator drives the very same object in lockstep with the simulated world.
+
+Replanning (issue 7's three user requests):
+
+* **Never wait for neighbours**: planning needs only the agent's own VIO and depth image;
+  neighbours' maps and plans are used when present.
+* **Start state**: a replan starts from the current trajectory's reference state at the
+  replan time (smooth setpoints), unless the measured (corrected) position is farther than
+  ``tracking_error_threshold_m`` from that reference; then from the measured state.
+* **Hysteresis**: the planner's best candidate replaces the current trajectory only if its
+  objective exceeds that of the current trajectory's remaining part, scored by the same
+  objective on the same inputs, by ``switch_margin``, and the remaining part still passes
+  every check (a new depth image or a neighbour's new plan can invalidate it). Two nearly
+  equal choices therefore cannot alternate.
+
+If no candidate is feasible the agent keeps its current trajectory when that is still valid,
+else brakes to hover (and says so in its status and records).
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agent.active_plan import ActivePlan, PlanKind, hold_plan, to_vehicle_frame
+from agent.agent_config import AgentConfig, VehicleFrame
+from agent.alignment import align
+from agent.alignment_types import AgentMapInput, AlignmentResult, AlignmentStatus
+from agent.collision import DepthView
+from agent.feasibility import InputFeasibility, input_feasibility
+from agent.geometry import invert_transform, transform_points, yaw_of
+from agent.mavlink_frames import TrackingSetpoint
+from agent.neighbours import NeighbourTable
+from agent.persistent_correction import PersistentCorrection
+from agent.planner import Neighbour, PlannerInputs, PlanResult, check_trajectories, plan, score_trajectories
+from agent.primitives import MinJerkTrajectory
+from protocol.messages import (
+    AgentMode,
+    AgentStatus,
+    DepthImage,
+    FeatureMap,
+    HealthFlags,
+    TrajectoryPlan,
+    VioEstimate,
+    VioHealth,
+    YawPolicy,
+)
+
+_VIO_HISTORY = 64  # VIO poses kept to pair depth images with the pose they were taken at
+
+
+class Decision(enum.Enum):
+    NEW = "new"  # adopt the planner's choice
+    KEEP = "keep"  # the current trajectory stays (hysteresis, or nothing better that is feasible)
+    BRAKE = "brake"  # nothing feasible and the current trajectory is invalid: brake to hover
+    HOLD = "hold"  # not flying freely (goal reached, landing, inputs missing): hold position
+    SKIP = "skip"  # not planning in this mode
+
+
+@dataclass(frozen=True, eq=False)
+class PlanProposal:
+    """The outcome of :meth:`AgentCore.propose_plan`, to be committed or discarded."""
+
+    now_ns: int
+    decision: Decision
+    plan: ActivePlan | None
+    record: dict[str, Any]
+    result: PlanResult | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class CommOutcome:
+    feature_map: FeatureMap | None
+    alignment: AlignmentResult | None
+    record: dict[str, Any]
+
+
+@dataclass
+class _Own:
+    vio: VioEstimate | None = None
+    vio_rx_ns: int = 0
+    depth: DepthImage | None = None
+    depth_rx_ns: int = 0
+    poses: collections.OrderedDict = field(default_factory=collections.OrderedDict)  # stamp -> T_V_B
+
+
+class AgentCore:
+    """See the module docstring. ``T_W_V0``: the VIO frame's initial placement in W."""
+
+    def __init__(self, agent_id: str, goal_W, config: AgentConfig | None = None, *,
+                 rng: np.random.Generator, T_W_V0: np.ndarray | None = None,
+                 T_W_L: np.ndarray | None = None):
+        self.id = agent_id
+        self.goal_W = np.array(goal_W, dtype=float).reshape(3)
+        self.config = config or AgentConfig()
+        self.rng = rng
+        self.correction = PersistentCorrection(self.config.correction, T_W_V0)
+        self._T_W_L_fixed = np.eye(4) if T_W_L is None else np.array(T_W_L, dtype=float)
+        self.neighbours = NeighbourTable(agent_id, self.config.behaviour.neighbour_timeout_s)
+        self.mode = AgentMode.INIT
+        self.active: ActivePlan | None = None
+        self._own = _Own()
+        self._map_W = np.zeros((0, 3))
+        self._last_alignment: AlignmentResult | None = None
+        self._seq = collections.Counter()
+        self._hover_since_ns: int | None = None
+        self.health = HealthFlags.NONE
+        self.counters: collections.Counter[str] = collections.Counter()
+
+    # --- inputs ----------------------------------------------------------------------------
+
+    def on_vio(self, msg: VioEstimate, now_ns: int) -> bool:
+        own = self._own
+        if msg.agent != self.id:
+            self.counters["vio_foreign"] += 1
+            return False
+        if own.vio is not None and (msg.stamp_ns, msg.seq) <= (own.vio.stamp_ns, own.vio.seq):
+            self.counters["vio_out_of_order"] += 1
+            return False
+        own.vio, own.vio_rx_ns = msg, now_ns
+        own.poses[msg.stamp_ns] = msg.T_V_B
+        while len(own.poses) > _VIO_HISTORY:
+            own.poses.popitem(last=False)
+        return True
+
+    def on_depth(self, msg: DepthImage, now_ns: int) -> bool:
+        own = self._own
+        if msg.agent != self.id:
+            self.counters["depth_foreign"] += 1
+            return False
+        if own.depth is not None and (msg.stamp_ns, msg.seq) <= (own.depth.stamp_ns, own.depth.seq):
+            self.counters["depth_out_of_order"] += 1
+            return False
+        own.depth, own.depth_rx_ns = msg, now_ns
+        return True
+
+    def on_feature_map(self, msg: FeatureMap, now_ns: int) -> bool:
+        return self.neighbours.ingest_map(msg, now_ns)
+
+    def on_trajectory(self, msg: TrajectoryPlan, now_ns: int) -> bool:
+        return self.neighbours.ingest_plan(msg, now_ns)
+
+    def on_presence(self, agent: str, present: bool) -> None:
+        if present:
+            self.neighbours.joined(agent)
+        else:
+            self.neighbours.left(agent)
+
+    # --- vehicle phases (told by the runtime, which owns the vehicle link) -----------------
+
+    @property
+    def ready_to_fly(self) -> bool:
+        """VIO and depth have arrived: the vehicle may take off."""
+        return self._own.vio is not None and self._own.depth is not None
+
+    def takeoff_started(self) -> None:
+        if self.mode is AgentMode.INIT:
+            self.mode = AgentMode.TAKEOFF
+
+    def airborne(self, now_ns: int) -> None:
+        """The vehicle is in the air and tracking our setpoints: start planning."""
+        if self.mode in (AgentMode.INIT, AgentMode.TAKEOFF):
+            self.mode = AgentMode.FLYING
+            est = self.estimate(now_ns)
+            if est is not None:
+                self.active = hold_plan(est[0], yaw_of(est[2][:3, :3]), now_ns, self._next_seq("plan"), 0.5)
+
+    @property
+    def wants_to_land(self) -> bool:
+        return self.mode is AgentMode.LANDING
+
+    def landed(self) -> None:
+        self.mode = AgentMode.LANDED
+
+    # --- state ----------------------------------------------------------------------------
+
+    def estimate(self, now_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(p_W, v_W, T_W_B, cov_W)`` from the latest VIO through the correction, the position
+        extrapolated to ``now_ns`` with the estimated velocity."""
+        vio = self._own.vio
+        if vio is None:
+            return None
+        T_W_B, cov = self.correction.pose_in_world(vio.T_V_B, vio.pose_cov, vio.stamp_ns)
+        v_W = self.correction.T_W_V[:3, :3] @ vio.v_V
+        age_s = min(max((now_ns - vio.stamp_ns) * 1e-9, 0.0), self.config.behaviour.vio_timeout_s)
+        return T_W_B[:3, 3] + v_W * age_s, v_W, T_W_B, cov
+
+    def T_L_W(self) -> np.ndarray:
+        """Vehicle frame from W (see :class:`agent.agent_config.VehicleFrame`)."""
+        if self.config.vehicle_frame is VehicleFrame.VIO:
+            return invert_transform(self.correction.T_W_V)
+        return invert_transform(self._T_W_L_fixed)
+
+    def _next_seq(self, kind: str) -> int:
+        s = self._seq[kind]
+        self._seq[kind] += 1
+        return s
+
+    def _fresh(self, now_ns: int) -> tuple[bool, bool]:
+        b = self.config.behaviour
+        own = self._own
+        vio_ok = own.vio is not None and now_ns - own.vio_rx_ns <= b.vio_timeout_s * 1e9
+        depth_ok = own.depth is not None and now_ns - own.depth_rx_ns <= b.depth_timeout_s * 1e9
+        return vio_ok, depth_ok
+
+    # --- communication step ---------------------------------------------------------------
+
+    def _own_map_input(self) -> AgentMapInput | None:
+        vio = self._own.vio
+        if vio is None:
+            return None
+        T_W_B, cov = self.correction.pose_in_world(vio.T_V_B, vio.pose_cov, vio.stamp_ns)
+        return AgentMapInput(self.id, T_W_B, cov, vio.descriptors, vio.points_B, vio.point_cov_B,
+                             vio.landmark_ids, vio.seq, vio.stamp_ns)
+
+    def communicate(self, now_ns: int) -> CommOutcome:
+        """Align with the live neighbours' latest maps, update the correction, share our map."""
+        b = self.config.behaviour
+        dropped = self.neighbours.prune(now_ns)
+        own = self._own_map_input()
+        record: dict[str, Any] = {"t_ns": now_ns, "dropped_neighbours": dropped}
+        if own is None:
+            return CommOutcome(None, None, {**record, "skipped": "no_vio"})
+        result = None
+        maps = self.neighbours.live_maps(now_ns) if b.share_maps else []
+        if maps:
+            inputs = [own] + [AgentMapInput.from_feature_map(m) for m in maps]
+            result = align(inputs, self.config.alignment)
+            vio = self._own.vio
+            applied = self.correction.apply(result, self.id, vio_cov=vio.pose_cov, stamp_ns=vio.stamp_ns)
+            self._last_alignment = result
+            self._map_W = np.ascontiguousarray(result.union.points_W)
+            mine = result.agent(self.id)
+            aligned = mine.status is AlignmentStatus.ALIGNED
+            self._set_health(HealthFlags.ALIGNED, aligned)
+            self.counters["alignments"] += 1
+            self.counters["alignments_applied"] += int(applied)
+            record.update(
+                neighbours=[m.agent for m in maps], status=mine.status.value, applied=applied,
+                xi=mine.xi, n_union=len(result.union), n_fused=result.n_fused,
+                edges=[{"agents": e.agents, "status": e.status.value, "inliers": e.n_inliers} for e in result.edges],
+                iterations=result.solver.iterations, error=result.error,
+            )
+        else:
+            self._set_health(HealthFlags.ALIGNED, False)
+            self._map_W = transform_points(own.T_W_B, own.points_B) if len(own.points_B) else np.zeros((0, 3))
+            record.update(neighbours=[], status="alone", n_union=int(self._map_W.shape[0]))
+        T_W_V = self.correction.T_W_V
+        record["T_W_V_translation_m"] = T_W_V[:3, 3]
+        record["T_W_V_yaw_rad"] = float(yaw_of(T_W_V[:3, :3]))
+        return CommOutcome(self._feature_map_message(), result, record)
+
+    def _feature_map_message(self) -> FeatureMap:
+        vio = self._own.vio
+        T_W_B, cov = self.correction.pose_in_world(vio.T_V_B, vio.pose_cov, vio.stamp_ns)
+        keep = slice(None)
+        m = vio.descriptors.shape[0]
+        cap = self.config.behaviour.max_shared_features
+        if m > cap:  # keep the nearest features: the best-measured and most likely shared
+            keep = np.sort(np.argsort(np.linalg.norm(vio.points_B, axis=1), kind="stable")[:cap])
+        ids = None if vio.landmark_ids is None else vio.landmark_ids[keep]
+        return FeatureMap(agent=self.id, seq=self._next_seq("features"), stamp_ns=vio.stamp_ns, T_W_B=T_W_B,
+                          pose_cov=cov, descriptors=vio.descriptors[keep], points_B=vio.points_B[keep],
+                          point_cov_B=vio.point_cov_B[keep], landmark_ids=ids)
+
+    # --- planning step --------------------------------------------------------------------
+
+    def _neighbour_inputs(self, now_ns: int) -> tuple[Neighbour, ...]:
+        out = []
+        for msg in self.neighbours.live_plans(now_ns):
+            try:
+                out.append(Neighbour.from_plan_message(msg, now_ns, self.config.planner.camera))
+            except ValueError:
+                self.counters["plan_unusable"] += 1
+        return tuple(out)
+
+    def _depth_view(self) -> DepthView | None:
+        depth = self._own.depth
+        if depth is None:
+            return None
+        T_V_B = self._own.poses.get(depth.stamp_ns)
+        if T_V_B is None:  # no VIO pose at exactly that stamp: use the nearest one
+            if not self._own.poses:
+                return None
+            stamps = np.fromiter(self._own.poses.keys(), dtype=np.int64)
+            T_V_B = self._own.poses[int(stamps[np.argmin(np.abs(stamps - depth.stamp_ns))])]
+            self.counters["depth_pose_nearest"] += 1
+        return DepthView.from_message(depth, self.correction.T_W_V @ T_V_B)
+
+    def _goal_reached(self, p_W: np.ndarray) -> bool:
+        return float(np.linalg.norm(p_W - self.goal_W)) <= self.config.behaviour.goal_tolerance_m
+
+    def propose_plan(self, now_ns: int) -> PlanProposal:
+        """Run one planning step at ``now_ns``; the caller commits or discards the proposal."""
+        b = self.config.behaviour
+        record: dict[str, Any] = {"t_ns": now_ns, "mode": self.mode.value}
+        est = self.estimate(now_ns)
+        if self.mode in (AgentMode.HOVER, AgentMode.LANDING):
+            return self._hover_proposal(now_ns, record)
+        if self.mode is not AgentMode.FLYING or est is None:
+            return PlanProposal(now_ns, Decision.SKIP, None, record)
+        p_est, v_est, T_W_B, _ = est
+        record["p_W"] = p_est
+        if self._goal_reached(p_est):
+            self.mode = AgentMode.HOVER
+            self._hover_since_ns = now_ns
+            record["goal_reached"] = True
+            return self._hover_proposal(now_ns, record)
+        vio_ok, depth_ok = self._fresh(now_ns)
+        self._set_health(HealthFlags.DEPTH_STALE, not depth_ok)
+        if not vio_ok:  # flying blind: stop where the current plan would be now
+            return self._brake_or_hold(now_ns, record, reason="vio_stale")
+        # Start state: the reference of the current trajectory, or the measurement if far off.
+        start, tracking_err = "measured", float("nan")
+        p0, v0, a0, yaw0 = p_est, v_est, np.zeros(3), float(yaw_of(T_W_B[:3, :3]))
+        if self.active is not None:
+            rp, rv, ra, ryaw = self.active.reference(now_ns)
+            tracking_err = float(np.linalg.norm(p_est - rp))
+            if tracking_err <= b.tracking_error_threshold_m:
+                start, p0, v0, a0, yaw0 = "reference", rp, rv, ra, ryaw
+        record.update(start=start, tracking_error_m=tracking_err)
+        inputs = PlannerInputs(p0_W=p0, v0_W=v0, a0_W=a0, yaw0_rad=yaw0, T_W_B=T_W_B, goal_W=self.goal_W,
+                               points_W=self._map_W, depth=self._depth_view() if depth_ok else None,
+                               neighbours=self._neighbour_inputs(now_ns))
+        result = plan(inputs, self.config.planner, self.rng)
+        record.update(status=result.status.value, n_map=int(inputs.points_W.shape[0]),
+                      n_neighbours=len(inputs.neighbours), counters=result.counters)
+        current = self._current_tail(now_ns, inputs)
+        if result.ok:
+            best = float(result.scores.total[result.index])
+            record.update(r_goal=float(result.scores.r_goal[result.index]),
+                          r_perc=float(result.scores.r_perc[result.index]), total=best,
+                          visible=result.visible_counts, covisible=result.covisible_counts)
+            if current is not None and best <= current[1] + b.switch_margin:
+                record.update(decision=Decision.KEEP.value, current_total=current[1])
+                return PlanProposal(now_ns, Decision.KEEP, None, record, result)
+            new = ActivePlan(result.trajectory, now_ns, result.yaw_policy, result.yaw_rad, self._next_seq("plan"),
+                             PlanKind.PLANNED, self.config.planner.min_yaw_speed_mps)
+            record.update(decision=Decision.NEW.value, current_total=None if current is None else current[1])
+            return PlanProposal(now_ns, Decision.NEW, new, record, result)
+        if current is not None:
+            record.update(decision=Decision.KEEP.value, current_total=current[1])
+            return PlanProposal(now_ns, Decision.KEEP, None, record, result)
+        return self._brake_or_hold(now_ns, record, reason=result.status.value, result=result)
+
+    def _current_tail(self, now_ns: int, inputs: PlannerInputs) -> tuple[MinJerkTrajectory, float] | None:
+        """The current trajectory's remaining part and its objective, if it still passes every check."""
+        if self.active is None or self.active.kind is not PlanKind.PLANNED:
+            return None
+        tail = self.active.remaining(now_ns, self.config.behaviour.min_remaining_s)
+        if tail is None:
+            return None
+        checks = check_trajectories(tail, inputs, self.config.planner)
+        passes = checks["dynamic"][0] == int(InputFeasibility.FEASIBLE) and all(
+            bool(checks[k][0]) for k in ("position", "static", "inter_agent"))
+        if not passes:
+            return None
+        scores = score_trajectories(tail, inputs, self.config.planner, self.active.yaw_policy, self.active.yaw_rad)
+        return tail, float(scores.total[0])
+
+    def _brake_or_hold(self, now_ns: int, record: dict, *, reason: str, result: PlanResult | None = None):
+        """No valid trajectory: stop along the current reference motion (a brake), then hold."""
+        self._set_health(HealthFlags.NO_FEASIBLE_PLAN, True)
+        record.update(decision=Decision.BRAKE.value, reason=reason)
+        self.counters[f"brake_{reason}"] += 1
+        if self.active is not None and self.active.kind is PlanKind.BRAKE and now_ns < self.active.end_ns:
+            record["decision"] = Decision.KEEP.value  # already braking
+            return PlanProposal(now_ns, Decision.KEEP, None, record, result)
+        if self.active is not None:
+            p, v, a, yaw = self.active.reference(now_ns)
+        else:
+            est = self.estimate(now_ns)
+            p, v, a, yaw = est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
+        new = ActivePlan(brake(p, v, a, self.config), now_ns, YawPolicy.HOLD, yaw, self._next_seq("plan"),
+                         PlanKind.BRAKE)
+        return PlanProposal(now_ns, Decision.BRAKE, new, record, result)
+
+    def _hover_proposal(self, now_ns: int, record: dict) -> PlanProposal:
+        """At the goal: hold there, and after ``hover_before_land_s`` ask to land."""
+        b = self.config.behaviour
+        if self.mode is AgentMode.HOVER and now_ns - (self._hover_since_ns or now_ns) >= b.hover_before_land_s * 1e9:
+            self.mode = AgentMode.LANDING
+        yaw = self.active.reference(now_ns)[3] if self.active is not None else 0.0
+        new = hold_plan(self.goal_W, yaw, now_ns, self._next_seq("plan"), b.hover_plan_duration_s)
+        record.update(decision=Decision.HOLD.value, mode=self.mode.value)
+        return PlanProposal(now_ns, Decision.HOLD, new, record)
+
+    def commit(self, proposal: PlanProposal) -> TrajectoryPlan | None:
+        """Adopt a proposal; returns the plan to publish (the current one when kept)."""
+        if proposal.plan is not None:
+            self.active = proposal.plan
+            if proposal.decision is Decision.NEW:
+                self._set_health(HealthFlags.NO_FEASIBLE_PLAN, False)
+        self.counters[f"plan_{proposal.decision.value}"] += 1
+        self._set_health(HealthFlags.PLAN_OVERRUN, False)
+        return None if self.active is None else self.active.to_message(self.id)
+
+    def discard(self, proposal: PlanProposal) -> TrajectoryPlan | None:
+        """A proposal that came too late: the previous trajectory continues."""
+        self.counters["plan_overrun"] += 1
+        self._set_health(HealthFlags.PLAN_OVERRUN, True)
+        return None if self.active is None else self.active.to_message(self.id)
+
+    # --- execution and status -------------------------------------------------------------
+
+    def setpoint(self, now_ns: int) -> TrackingSetpoint | None:
+        """What the vehicle should track now, in its own frame L; None before there is a plan."""
+        plan_ = self.active
+        if plan_ is None:
+            return None
+        return plan_.setpoint(now_ns, self.T_L_W())
+
+    def hold_setpoint(self, now_ns: int) -> TrackingSetpoint | None:
+        """Hold the current estimated position (used before the first plan)."""
+        est = self.estimate(now_ns)
+        if est is None:
+            return None
+        return to_vehicle_frame(est[0], np.zeros(3), np.zeros(3), float(yaw_of(est[2][:3, :3])), self.T_L_W())
+
+    def _set_health(self, flag: HealthFlags, on: bool) -> None:
+        self.health = (self.health | flag) if on else (self.health & ~flag)
+
+    def status(self, now_ns: int, extra_counters: dict[str, int] | None = None,
+               extra_health: HealthFlags = HealthFlags.NONE) -> AgentStatus:
+        est = self.estimate(now_ns)
+        vio = self._own.vio
+        health = self.health & ~(HealthFlags.VIO_OK | HealthFlags.VIO_DEGRADED | HealthFlags.VIO_FAILED)
+        if vio is not None:
+            health |= {VioHealth.OK: HealthFlags.VIO_OK, VioHealth.DEGRADED: HealthFlags.VIO_DEGRADED,
+                       VioHealth.FAILED: HealthFlags.VIO_FAILED}[vio.health]
+        counters = {**{k: int(v) for k, v in self.counters.items()},
+                    **{f"neighbours_{k}": int(v) for k, v in self.neighbours.counters.items()},
+                    **(extra_counters or {})}
+        return AgentStatus(agent=self.id, seq=self._next_seq("status"), stamp_ns=now_ns, mode=self.mode,
+                           goal_W=self.goal_W, p_W=np.zeros(3) if est is None else est[0],
+                           health=int(health | extra_health), counters=counters)
+
+
+def brake(p_W, v_W, a_W, config: AgentConfig) -> MinJerkTrajectory:
+    """A trajectory to rest from ``(p, v, a)``: zero end velocity and acceleration, ending where
+    a uniform deceleration would (``p + v T / 2``), with the shortest duration on a 0.1 s grid
+    from 0.5 s that is input feasible (the longest one if none is)."""
+    durations = np.arange(0.5, 4.01, 0.1)
+    n = durations.size
+    p = np.broadcast_to(np.asarray(p_W, dtype=float), (n, 3))
+    v = np.broadcast_to(np.asarray(v_W, dtype=float), (n, 3))
+    a = np.broadcast_to(np.asarray(a_W, dtype=float), (n, 3))
+    traj = MinJerkTrajectory.from_boundary(p, v, a, p + v * durations[:, None] / 2.0, durations,
+                                           vf=np.zeros((n, 3)), af=np.zeros((n, 3)))
+    ok = input_feasibility(traj, config.planner.limits) == int(InputFeasibility.FEASIBLE)
+    return traj.take(int(np.argmax(ok)) if ok.any() else n - 1)

@@ -1,0 +1,129 @@
+"""What an agent knows about its neighbours: their latest maps and plans, and whether they live.
+
+Ordering. Each sender stamps its messages on its own clock; a message older than the newest
+one accepted from the same sender and kind (by ``(stamp, seq)``) is out of order and dropped.
+A repeat of the newest (same stamp and seq) is a duplicate: it proves the sender is alive but
+changes nothing. Ordering is by stamp first so that a neighbour that restarted (its ``seq``
+starts again at 0, its clock does not go back) is accepted at once.
+
+Liveness. A neighbour is live while its liveliness token exists (when presence is known) and
+it was heard from within ``timeout_s`` (local arrival time): a process that hangs keeps its
+token but stops talking. A neighbour that leaves is forgotten entirely, so one that comes back
+starts clean. Trajectories whose end lies more than ``timeout_s`` in the past are stale.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+from protocol.messages import FeatureMap, TrajectoryPlan
+
+
+@dataclass
+class NeighbourState:
+    agent: str
+    feature_map: FeatureMap | None = None
+    map_key: tuple[int, int] = (-1, -1)
+    plan: TrajectoryPlan | None = None
+    plan_key: tuple[int, int] = (-1, -1)
+    last_heard_ns: int = 0
+    present: bool | None = None  # liveliness: None until the presence watch reports
+
+
+class NeighbourTable:
+    """Latest map and plan per neighbour, with ordering, duplicates and liveness (see module doc)."""
+
+    def __init__(self, own_id: str, timeout_s: float):
+        self.own_id = own_id
+        self.timeout_ns = int(timeout_s * 1e9)
+        self._table: dict[str, NeighbourState] = {}
+        self.counters: Counter[str] = Counter()
+
+    def _state(self, agent: str) -> NeighbourState:
+        st = self._table.get(agent)
+        if st is None:
+            st = self._table[agent] = NeighbourState(agent)
+        return st
+
+    def _admit(self, agent: str, old_key: tuple[int, int], key: tuple[int, int], kind: str, now_ns: int) -> bool:
+        if agent == self.own_id:
+            self.counters[f"{kind}_own_echo"] += 1
+            return False
+        st = self._state(agent)
+        st.last_heard_ns = max(st.last_heard_ns, now_ns)
+        if key == old_key:
+            self.counters[f"{kind}_duplicate"] += 1
+            return False
+        if key < old_key:
+            self.counters[f"{kind}_out_of_order"] += 1
+            return False
+        self.counters[f"{kind}_accepted"] += 1
+        return True
+
+    def ingest_map(self, msg: FeatureMap, now_ns: int) -> bool:
+        """Store a neighbour's map; False if it was dropped (own, duplicate, out of order)."""
+        old = self._table[msg.agent].map_key if msg.agent in self._table else (-1, -1)
+        key = (msg.stamp_ns, msg.seq)
+        if not self._admit(msg.agent, old, key, "map", now_ns):
+            return False
+        st = self._table[msg.agent]
+        st.feature_map, st.map_key = msg, key
+        return True
+
+    def ingest_plan(self, msg: TrajectoryPlan, now_ns: int) -> bool:
+        """Store a neighbour's trajectory; False if it was dropped."""
+        old = self._table[msg.agent].plan_key if msg.agent in self._table else (-1, -1)
+        key = (msg.t_start_ns, msg.seq)
+        if not self._admit(msg.agent, old, key, "plan", now_ns):
+            return False
+        st = self._table[msg.agent]
+        st.plan, st.plan_key = msg, key
+        return True
+
+    def joined(self, agent: str) -> None:
+        if agent != self.own_id:
+            self._state(agent).present = True
+
+    def left(self, agent: str) -> None:
+        """A neighbour's liveliness token went away: forget everything about it."""
+        if self._table.pop(agent, None) is not None:
+            self.counters["left"] += 1
+
+    def prune(self, now_ns: int) -> list[str]:
+        """Forget neighbours not heard from within the timeout; returns who was dropped."""
+        gone = [a for a, st in self._table.items() if now_ns - st.last_heard_ns > self.timeout_ns]
+        for a in gone:
+            del self._table[a]
+            self.counters["timed_out"] += 1
+        return gone
+
+    def live(self, now_ns: int) -> list[NeighbourState]:
+        """Neighbours heard within the timeout and not known to be absent, in id order."""
+        return [
+            st for a, st in sorted(self._table.items())
+            if st.present is not False and now_ns - st.last_heard_ns <= self.timeout_ns
+        ]
+
+    def live_maps(self, now_ns: int) -> list[FeatureMap]:
+        return [st.feature_map for st in self.live(now_ns) if st.feature_map is not None]
+
+    def live_plans(self, now_ns: int) -> list[TrajectoryPlan]:
+        """Live neighbours' plans, minus those that ended more than the timeout ago."""
+        out = []
+        for st in self.live(now_ns):
+            p = st.plan
+            if p is None:
+                continue
+            end_ns = p.t_start_ns + int(p.duration_s * 1e9)
+            if now_ns - end_ns > self.timeout_ns:
+                self.counters["plan_stale"] += 1
+                continue
+            out.append(p)
+        return out
+
+    def __len__(self) -> int:
+        return len(self._table)
+
+    def ids(self) -> list[str]:
+        return sorted(self._table)

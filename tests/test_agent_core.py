@@ -1,0 +1,237 @@
+"""The agent's decision logic: ordering, start state, hysteresis, braking, goal, frames, alignment."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agent.active_plan import PlanKind
+from agent.agent_config import AgentConfig, BehaviourConfig, VehicleFrame
+from agent.camera import CameraConfig
+from agent.core import AgentCore, Decision, brake
+from agent.descriptors import random_descriptors
+from agent.feasibility import InputFeasibility, input_feasibility
+from agent.geometry import invert_transform, make_transform, rot_z, transform_points
+from agent.neighbours import NeighbourTable
+from protocol.messages import AgentMode, DepthImage, FeatureMap, TrajectoryPlan, VioEstimate, VioHealth
+
+CAM = CameraConfig()
+S = 1_000_000_000  # ns per second
+
+
+class WallScene:
+    """Landmarks on a wall at x = 6 m (y in [-4, 4], z in [0, 3]), seen by a forward camera."""
+
+    def __init__(self, seed=0, n=600):
+        rng = np.random.default_rng(seed)
+        self.points_W = np.column_stack([np.full(n, 6.0), rng.uniform(-4, 4, n), rng.uniform(0.2, 3.0, n)])
+        self.desc = random_descriptors(n, rng)
+
+    def vio(self, agent, T_W_B, stamp_ns, seq, *, drift=None, v_W=None):
+        """A VIO message from true pose ``T_W_B``, the estimate being ``drift @ T_W_B`` (V = W)."""
+        drift = np.eye(4) if drift is None else drift
+        v_W = np.zeros(3) if v_W is None else v_W
+        T_B_W = invert_transform(T_W_B)
+        p_B = transform_points(T_B_W, self.points_W)
+        p_C = transform_points(invert_transform(CAM.T_B_C), p_B)
+        vis = np.flatnonzero(CAM.in_frustum(p_C))
+        est = drift @ T_W_B
+        return VioEstimate(agent=agent, seq=seq, stamp_ns=stamp_ns, T_V_B=est, v_V=drift[:3, :3] @ v_W,
+                           pose_cov=np.diag([1e-4] * 3 + [1e-6] * 3), health=VioHealth.OK,
+                           descriptors=self.desc[vis], points_B=p_B[vis],
+                           point_cov_B=np.tile(np.eye(3) * 1e-4, (vis.size, 1, 1)), landmark_ids=vis)
+
+    @staticmethod
+    def free_depth(agent, stamp_ns, seq, depth_m=10.0):
+        small = CAM.scaled(64, 48)
+        return DepthImage(agent=agent, seq=seq, stamp_ns=stamp_ns, fx_px=small.fx_px, fy_px=small.fy_px,
+                          cx_px=small.cx_px, cy_px=small.cy_px, max_range_m=10.0, T_B_C=CAM.T_B_C,
+                          depth_m=np.full((48, 64), depth_m, np.float32))
+
+
+def pose(x, y, z, yaw=0.0):
+    return make_transform(rot_z(yaw), [x, y, z])
+
+
+def flying_core(scene, goal=(4.0, 0.0, 1.5), config=None, seed=1, at=(0.0, 0.0, 1.5), t0=S):
+    core = AgentCore("a0", goal, config or AgentConfig(), rng=np.random.default_rng(seed))
+    core.on_vio(scene.vio("a0", pose(*at), t0, 0), t0)
+    core.on_depth(scene.free_depth("a0", t0, 0), t0)
+    assert core.ready_to_fly
+    core.takeoff_started()
+    core.airborne(t0)
+    assert core.mode is AgentMode.FLYING
+    return core
+
+
+def step(core, scene, t_ns, seq, T_W_B=None, **kw):
+    """Feed a VIO estimate at the current reference (perfect tracking) and plan."""
+    if T_W_B is None:
+        p, v, _, yaw = core.active.reference(t_ns)
+        T_W_B, kw = pose(*p, yaw), {**kw, "v_W": v}
+    core.on_vio(scene.vio("a0", T_W_B, t_ns, seq, **kw), t_ns)
+    core.on_depth(scene.free_depth("a0", t_ns, seq), t_ns)
+    prop = core.propose_plan(t_ns)
+    core.commit(prop)
+    return prop
+
+
+# --- neighbour table ------------------------------------------------------------------------
+
+def _plan(agent, seq, t_start_ns, duration_s=1.0):
+    z = np.zeros(3)
+    return TrajectoryPlan(agent=agent, seq=seq, t_start_ns=t_start_ns, duration_s=duration_s, p0=z, v0=z, a0=z,
+                          alpha=z, beta=z, gamma=z, yaw_policy="hold", yaw_rad=0.0)
+
+
+def test_neighbour_ordering_duplicates_restart_and_timeouts():
+    nt = NeighbourTable("a0", timeout_s=1.0)
+    assert nt.ingest_plan(_plan("a1", 5, 10 * S), now_ns=10 * S)
+    assert not nt.ingest_plan(_plan("a1", 5, 10 * S), now_ns=10 * S)  # duplicate
+    assert not nt.ingest_plan(_plan("a1", 4, 9 * S), now_ns=10 * S)  # out of order
+    assert nt.ingest_plan(_plan("a1", 0, 11 * S), now_ns=11 * S)  # restarted sender: seq reset, later stamp
+    assert not nt.ingest_plan(_plan("a0", 9, 12 * S), now_ns=12 * S)  # our own echo
+    assert nt.counters["plan_duplicate"] == 1 and nt.counters["plan_out_of_order"] == 1
+    assert [p.seq for p in nt.live_plans(11 * S)] == [0]
+    # ended more than the timeout ago: stale, although the sender is still heard from
+    nt.ingest_map(FeatureMap(agent="a1", seq=0, stamp_ns=13 * S, T_W_B=np.eye(4), pose_cov=np.eye(6),
+                             descriptors=np.zeros((0, 32), np.uint8), points_B=np.zeros((0, 3)),
+                             point_cov_B=np.zeros((0, 3, 3))), now_ns=13 * S)
+    assert nt.live_plans(13_500_000_000) == []
+    assert len(nt.live_maps(13 * S)) == 1
+    assert nt.prune(14_100_000_000) == ["a1"]
+    nt.ingest_plan(_plan("a2", 0, 20 * S), now_ns=20 * S)
+    nt.joined("a2")
+    nt.left("a2")
+    assert nt.live(20 * S) == [] and len(nt) == 0
+
+
+# --- planning -------------------------------------------------------------------------------
+
+def test_plans_alone_and_starts_from_the_reference_when_tracking():
+    scene = WallScene()
+    core = flying_core(scene)
+    first = step(core, scene, 2 * S, 1)
+    assert first.decision is Decision.NEW and core.active.kind is PlanKind.PLANNED
+    nxt = step(core, scene, 2 * S + S // 10, 2)
+    assert nxt.record["start"] == "reference"
+    assert nxt.record["tracking_error_m"] < 1e-6
+
+
+def test_starts_from_the_measured_state_when_tracking_error_is_large():
+    scene = WallScene()
+    core = flying_core(scene)
+    step(core, scene, 2 * S, 1)
+    p, *_ = core.active.reference(2 * S + S // 10)
+    off = pose(p[0], p[1] + 0.5, p[2])
+    prop = step(core, scene, 2 * S + S // 10, 2, T_W_B=off)
+    assert prop.record["start"] == "measured"
+    assert prop.record["tracking_error_m"] == pytest.approx(0.5, abs=0.05)
+    if prop.decision is Decision.NEW:
+        np.testing.assert_allclose(core.active.trajectory.p0[0], off[:3, 3], atol=0.06)
+
+
+def test_hysteresis_keeps_the_current_trajectory_unless_clearly_beaten():
+    """The rule, checked on a real step: NEW iff best > current remaining part + margin."""
+    scene = WallScene(seed=3)
+    core = flying_core(scene, goal=(4.5, 2.0, 1.5), seed=7)
+    steps = [step(core, scene, 2 * S + k * S // 10, k + 1) for k in range(8)]
+    assert steps[0].decision is Decision.NEW
+    kept = [p for p in steps[1:] if p.decision is Decision.KEEP]
+    assert kept and all(p.record["current_total"] is not None for p in kept)  # defended, not forced
+    # Find a step where a candidate beat a still-valid current trajectory, then replay that
+    # step from the same state with margins just below and just above the difference.
+    for k in range(8, 40):
+        t = 2 * S + k * S // 10
+        p, v, _, yaw = core.active.reference(t)
+        core.on_vio(scene.vio("a0", pose(*p, yaw), t, k + 1, v_W=v), t)
+        core.on_depth(scene.free_depth("a0", t, k + 1), t)
+        probe = copy.deepcopy(core).propose_plan(t)
+        current = probe.record.get("current_total")
+        gap = None if current is None else probe.record["total"] - current
+        if gap is not None and gap > 1e-6:
+            break
+        core.commit(core.propose_plan(t))
+    else:
+        pytest.fail("no step where a candidate beat the current trajectory")
+    for margin, expected in ((gap - 1e-7, Decision.NEW), (gap + 1e-7, Decision.KEEP)):
+        c = copy.deepcopy(core)
+        c.config = replace(c.config, behaviour=replace(c.config.behaviour, switch_margin=margin))
+        assert c.propose_plan(t).decision is expected
+
+
+def test_brakes_to_rest_when_nothing_is_free():
+    scene = WallScene()
+    core = flying_core(scene)
+    core.on_depth(scene.free_depth("a0", S, 1, depth_m=0.3), S)  # a wall right in front
+    core.active = None
+    core.on_vio(scene.vio("a0", pose(0, 0, 1.5), 2 * S, 1, v_W=np.array([1.0, 0, 0])), 2 * S)
+    core.on_depth(scene.free_depth("a0", 2 * S, 2, depth_m=0.3), 2 * S)
+    prop = core.propose_plan(2 * S)
+    assert prop.decision is Decision.BRAKE
+    core.commit(prop)
+    traj = core.active.trajectory
+    _, v, a = traj.sample_clamped(np.array([traj.duration_s[0]]))
+    np.testing.assert_allclose(v[0, 0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(a[0, 0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(traj.v0[0], [1.0, 0, 0])
+    assert core.status(2 * S).health & 128  # NO_FEASIBLE_PLAN
+
+
+def test_brake_is_the_shortest_feasible_stop():
+    cfg = AgentConfig()
+    traj = brake(np.zeros(3), np.array([3.0, 0, 0]), np.zeros(3), cfg)
+    assert input_feasibility(traj, cfg.planner.limits)[0] == int(InputFeasibility.FEASIBLE)
+    shorter = brake(np.zeros(3), np.array([3.0, 0, 0]), np.zeros(3),
+                    replace(cfg, planner=replace(cfg.planner, limits=replace(cfg.planner.limits, f_max_mps2=12.0))))
+    assert shorter.duration_s[0] > traj.duration_s[0]  # weaker limits need longer to stop
+
+
+def test_goal_reached_then_hover_then_land():
+    scene = WallScene()
+    cfg = AgentConfig(behaviour=BehaviourConfig(hover_before_land_s=1.0))
+    core = flying_core(scene, goal=(0.1, 0.0, 1.5), config=cfg)
+    prop = step(core, scene, 2 * S, 1, T_W_B=pose(0.05, 0, 1.5))
+    assert prop.decision is Decision.HOLD and core.mode is AgentMode.HOVER
+    np.testing.assert_allclose(core.active.trajectory.p0[0], [0.1, 0, 1.5])
+    step(core, scene, 3 * S + S // 10, 2, T_W_B=pose(0.1, 0, 1.5))
+    assert core.wants_to_land
+
+
+def test_setpoints_go_to_the_vehicle_frame():
+    scene = WallScene()
+    core = flying_core(scene)
+    step(core, scene, 2 * S, 1)
+    p, v, _, yaw = core.active.reference(2 * S + S // 20)
+    # VIO frame: the vehicle's frame is V; T_W_V is the persistent correction
+    T_W_V = pose(1.0, 2.0, 0.0, 0.3)
+    core.correction._state = replace(core.correction._state, T_W_V=T_W_V)
+    sp = core.setpoint(2 * S + S // 20)
+    T_V_W = invert_transform(T_W_V)
+    np.testing.assert_allclose(sp.p_W, transform_points(T_V_W, p[None])[0], atol=1e-12)
+    np.testing.assert_allclose(sp.v_W, T_V_W[:3, :3] @ v, atol=1e-12)
+    assert sp.yaw_rad == pytest.approx(yaw - 0.3)
+    fixed = AgentCore("a0", (1, 0, 1), replace(AgentConfig(), vehicle_frame=VehicleFrame.FIXED),
+                      rng=np.random.default_rng(0), T_W_L=pose(5.0, 0, 0))
+    fixed.active = core.active
+    np.testing.assert_allclose(fixed.setpoint(2 * S + S // 20).p_W, p - [5.0, 0, 0], atol=1e-12)
+
+
+def test_alignment_with_a_drifted_neighbour_moves_the_correction():
+    scene = WallScene(n=800)
+    core = flying_core(scene, at=(0.0, -0.3, 1.5))
+    # the neighbour, 0.6 m to the side, believes itself 0.4 m off along x
+    drift = pose(0.4, 0.0, 0.0)
+    nb_vio = scene.vio("a1", pose(0.0, 0.3, 1.5), S, 0, drift=drift)
+    nb_map = FeatureMap(agent="a1", seq=0, stamp_ns=S, T_W_B=nb_vio.T_V_B, pose_cov=nb_vio.pose_cov,
+                        descriptors=nb_vio.descriptors, points_B=nb_vio.points_B, point_cov_B=nb_vio.point_cov_B)
+    assert core.on_feature_map(nb_map, S)
+    out = core.communicate(S)
+    assert out.record["status"] == "aligned"
+    assert out.feature_map is not None and out.feature_map.agent == "a0"
+    # equal priors: each agent takes half of the relative offset (agent a0 moves +0.2 m along x)
+    np.testing.assert_allclose(core.correction.T_W_V[:3, 3], [0.2, 0.0, 0.0], atol=0.02)
+    assert out.record["n_fused"] > 50
