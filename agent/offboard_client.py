@@ -32,15 +32,12 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import enum
 import logging
 import math
 import select
-import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 
 import numpy as np
 from pymavlink import mavutil
@@ -56,236 +53,25 @@ from agent.mavlink_frames import (
     setpoint_to_ned,
     vector_from_ned,
 )
+from agent.mavlink_link import CommandSender, MavlinkTransport
 from agent.mavlink_wire import MavlinkCodec, WireCounters
-from protocol.config import require
+from agent.offboard_types import (
+    ClientCounters,
+    ClientEvent,
+    ClientPhase,
+    EventKind,
+    OffboardClientConfig,
+    ReclaimPolicy,
+    SetpointProvider,
+    VehicleTelemetry,
+)
 
 log = logging.getLogger("covis.offboard")
-
-SetpointProvider = Callable[[float], TrackingSetpoint | None]
-"""Called in the I/O thread at each tick with the client clock (s); returns the setpoint to send."""
 
 _PX4_OFFBOARD_MAIN_MODE = 6
 _MODE_FLAG_CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _ARMED_FLAG = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 _PREARM_BIT = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
-
-
-class ClientPhase(enum.Enum):
-    DISCONNECTED = "disconnected"
-    IDLE = "idle"
-    PRESTREAM = "prestream"
-    SET_OFFBOARD = "set_offboard"
-    ARMING = "arming"
-    TAKEOFF = "takeoff"
-    TRACKING = "tracking"
-    LANDING = "landing"
-    LANDED = "landed"
-    OVERRIDDEN = "overridden"
-    FAILED = "failed"
-
-
-class ReclaimPolicy(enum.Enum):
-    """When the client switches the vehicle back to OFFBOARD after it left it.
-
-    ``NEVER``: never (a pilot or fail-safe owns it). ``AFTER_LINK_LOSS``: only when the client
-    itself saw the link drop (the vehicle's offboard-loss fail-safe is then the client's fault
-    to repair), else as NEVER. ``ALWAYS``: whenever it is not in OFFBOARD (simulation only).
-    """
-
-    NEVER = "never"
-    AFTER_LINK_LOSS = "after_link_loss"
-    ALWAYS = "always"
-
-
-class EventKind(enum.Enum):
-    CONNECTED = "connected"
-    LINK_LOST = "link_lost"
-    LINK_RESTORED = "link_restored"
-    PHASE = "phase"
-    COMMAND_FAILED = "command_failed"
-    STATUSTEXT = "statustext"
-    OVERRIDDEN = "overridden"
-    RECLAIM = "reclaim"
-
-
-@dataclass(frozen=True)
-class ClientEvent:
-    kind: EventKind
-    stamp_s: float
-    text: str
-
-
-@dataclass(frozen=True)
-class OffboardClientConfig:
-    """How to reach and fly one PX4 vehicle. Defaults follow PX4 SITL instance 0.
-
-    ``url``: pymavlink connection string (``udpin:0.0.0.0:14540``, ``udpout:host:port``,
-    ``tcp:host:port``, ``/dev/ttyACM0``); ``serial_baud`` for serial devices.
-    ``target_system`` / ``target_component``: the autopilot (PX4 instance i: i+1 / 1).
-    ``source_system`` / ``source_component``: this client (255 / 191, an onboard computer).
-    ``local_origin_W`` (m, ENU) and ``local_yaw_rad``: where PX4's local NED origin is in the
-    world W and how its north is turned (see :class:`~agent.mavlink_frames.LocalFrame`).
-    Timing: ``setpoint_rate_hz`` (PX4 needs > 2 Hz), ``heartbeat_rate_hz``, ``link_timeout_s``
-    (no vehicle heartbeat -> link lost), ``prestream_s`` (stream before asking for OFFBOARD),
-    ``command_timeout_s`` per attempt and ``command_retries`` resends, ``rejected_retry_s``
-    between retries of a TEMPORARILY_REJECTED command, ``arm_timeout_s`` to keep trying to arm
-    (pre-arm checks may take seconds after boot), ``mode_grace_s`` after an accepted mode
-    change before heartbeats are trusted (they are 1 Hz), ``setpoint_stale_s`` after which a
-    slot setpoint that was not refreshed is replaced by a hold at its position.
-    Flight: ``takeoff_altitude_m`` above the start point, climbing at ``takeoff_speed_mps``,
-    done within ``takeoff_tolerance_m``. ``telemetry_rates_hz``: SET_MESSAGE_INTERVAL requests
-    sent on connection (empty: keep the vehicle's rates).
-    """
-
-    url: str = "udpin:0.0.0.0:14540"
-    serial_baud: int = 921600
-    target_system: int = 1
-    target_component: int = 1
-    source_system: int = 255
-    source_component: int = 191
-    local_origin_W: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    local_yaw_rad: float = 0.0
-    setpoint_rate_hz: float = 50.0
-    heartbeat_rate_hz: float = 1.0
-    link_timeout_s: float = 3.0
-    prestream_s: float = 1.0
-    command_timeout_s: float = 0.5
-    command_retries: int = 5
-    rejected_retry_s: float = 1.0
-    arm_timeout_s: float = 20.0
-    mode_grace_s: float = 2.5
-    setpoint_stale_s: float = 0.5
-    takeoff_altitude_m: float = 1.5
-    takeoff_speed_mps: float = 1.0
-    takeoff_tolerance_m: float = 0.15
-    reclaim: ReclaimPolicy = ReclaimPolicy.AFTER_LINK_LOSS
-    telemetry_rates_hz: tuple[tuple[str, float], ...] = (("LOCAL_POSITION_NED", 30.0), ("ATTITUDE_QUATERNION", 50.0))
-
-    def __post_init__(self):
-        require(bool(self.url), "url", "must not be empty")
-        for name in ("target_system", "source_system"):
-            require(1 <= getattr(self, name) <= 255, name, "must be in 1..255")
-        for name in ("target_component", "source_component"):
-            require(0 <= getattr(self, name) <= 255, name, "must be in 0..255")
-        require(self.setpoint_rate_hz > 2.0, "setpoint_rate_hz", "must exceed 2 Hz (PX4's offboard minimum)")
-        for name in ("heartbeat_rate_hz", "link_timeout_s", "command_timeout_s", "rejected_retry_s", "arm_timeout_s",
-                     "setpoint_stale_s", "takeoff_altitude_m", "takeoff_speed_mps", "takeoff_tolerance_m"):
-            require(getattr(self, name) > 0, name, "must be positive")
-        for name in ("prestream_s", "mode_grace_s"):
-            require(getattr(self, name) >= 0, name, "must be non-negative")
-        require(self.command_retries >= 0, "command_retries", "must be non-negative")
-        require(len(self.local_origin_W) == 3, "local_origin_W", "must have 3 values")
-        for msg, rate in self.telemetry_rates_hz:
-            require(hasattr(mavlink2, f"MAVLINK_MSG_ID_{msg}"), "telemetry_rates_hz", f"unknown message {msg!r}")
-            require(rate > 0, "telemetry_rates_hz", f"rate of {msg} must be positive")
-
-
-@dataclass(frozen=True)
-class VehicleTelemetry:
-    """What the client knows about the vehicle, in W (ENU/FLU). Stamps are client-clock seconds;
-    None where nothing has arrived yet."""
-
-    stamp_s: float
-    link_ok: bool
-    heartbeat_age_s: float | None
-    armed: bool
-    mode: str  # PX4 mode name as pymavlink reports it ("OFFBOARD", "LOITER", "POSCTL", ...)
-    custom_mode: int
-    landed_state: int  # MAV_LANDED_STATE
-    prearm_ok: bool | None  # PX4's MAV_SYS_STATUS_PREARM_CHECK health bit (None: not reported)
-    p_W: np.ndarray | None
-    v_W: np.ndarray | None
-    position_stamp_s: float | None
-    R_W_B: np.ndarray | None
-    q_xyzw: np.ndarray | None
-    omega_B: np.ndarray | None
-    attitude_stamp_s: float | None
-    home_W: np.ndarray | None
-
-
-@dataclass
-class ClientCounters:
-    setpoints_sent: int = 0
-    heartbeats_sent: int = 0
-    late_ticks: int = 0  # setpoint ticks that started more than one period late
-    provider_errors: int = 0
-    stale_holds: int = 0  # times a stale slot setpoint was replaced by a hold
-    wrong_system: int = 0  # messages from another system (ignored)
-    link_losses: int = 0
-    commands_sent: int = 0  # including resends
-    command_failures: int = 0
-    link_errors: int = 0  # OS errors reading or writing the link
-
-    def as_dict(self) -> dict[str, int]:
-        return asdict(self)
-
-
-@dataclass
-class _Command:
-    command: int
-    params: tuple[float, ...]
-    on_done: Callable[[int | None], None]  # MAV_RESULT, or None after the last timeout
-    attempts: int = 0
-    sent_at: float = -math.inf
-    not_before: float = -math.inf
-
-
-class _Transport:
-    """A pymavlink connection used for its transport only (framing is :class:`MavlinkCodec`'s).
-
-    On UDP the client answers only its vehicle: with ``udpin`` the peer is the address the
-    target's heartbeat came from (pymavlink would send to every address it ever heard from).
-    """
-
-    def __init__(self, cfg: OffboardClientConfig):
-        self.conn = mavutil.mavlink_connection(cfg.url, baud=cfg.serial_baud, source_system=cfg.source_system,
-                                               source_component=cfg.source_component, autoreconnect=True)
-        self.udp = isinstance(self.conn, mavutil.mavudp)
-        self.listening = self.udp and self.conn.udp_server
-        self.peer: tuple[str, int] | None = None
-        if self.udp and not self.listening:
-            host, port = self.conn.destination_addr
-            self.peer = (socket.gethostbyname(host), port)
-
-    @property
-    def local_port(self) -> int | None:
-        """The bound UDP port (useful with ``udpin:host:0``)."""
-        return self.conn.port.getsockname()[1] if self.udp else None
-
-    def fileno(self) -> int | None:
-        port = getattr(self.conn, "port", None)
-        try:
-            return port.fileno() if hasattr(port, "fileno") else self.conn.fd
-        except (OSError, ValueError):
-            return None
-
-    def read(self) -> list[tuple[bytes, tuple[str, int] | None]]:
-        chunks = []
-        for _ in range(256):
-            if self.udp:
-                try:
-                    data, addr = self.conn.port.recvfrom(65535)
-                except (BlockingIOError, InterruptedError):
-                    break
-                except ConnectionRefusedError:  # ICMP from an earlier send: nothing to read
-                    continue
-                chunks.append((data, addr))
-            else:
-                data = self.conn.recv(4096)
-                if not data:
-                    break
-                chunks.append((data if isinstance(data, bytes) else bytes(data, "latin-1"), None))
-        return chunks
-
-    def write(self, data: bytes) -> None:
-        if self.udp:
-            if self.peer is not None:
-                self.conn.port.sendto(data, self.peer)
-        else:
-            self.conn.write(data)
-
-    def close(self) -> None:
-        self.conn.close()
 
 
 class OffboardClient:
@@ -309,7 +95,7 @@ class OffboardClient:
         self._changed = threading.Condition(self._lock)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._transport: _Transport | None = None
+        self._transport: MavlinkTransport | None = None
         self._t0 = clock()
         # requests from the owner (under the lock)
         self._fly_requested = False
@@ -336,8 +122,9 @@ class OffboardClient:
         self._R_t: float | None = None
         self._home: np.ndarray | None = None
         # flight-phase memory (I/O thread only)
-        self._commands: collections.deque[_Command] = collections.deque()
-        self._inflight: _Command | None = None
+        self._commands = CommandSender(self._send_command_long, source_system=cfg.source_system,
+                                       timeout_s=cfg.command_timeout_s, retries=cfg.command_retries,
+                                       rejected_retry_s=cfg.rejected_retry_s)
         self._hold: TrackingSetpoint | None = None
         self._takeoff: tuple[float, np.ndarray, float, float | None] | None = None  # t0, start p, target z, yaw
         self._arm_deadline = math.inf
@@ -353,7 +140,9 @@ class OffboardClient:
         """Open the link and start the I/O thread."""
         if self._thread is not None:
             return self
-        self._transport = _Transport(self.config)
+        cfg = self.config
+        self._transport = MavlinkTransport(cfg.url, baud=cfg.serial_baud, source_system=cfg.source_system,
+                                           source_component=cfg.source_component)
         self._thread = threading.Thread(target=self._run, name=f"offboard-{self.config.target_system}", daemon=True)
         self._thread.start()
         return self
@@ -551,7 +340,7 @@ class OffboardClient:
         elif kind == "HOME_POSITION":
             self._home = position_from_ned(self.frame, np.array([msg.x, msg.y, msg.z]))
         elif kind == "COMMAND_ACK":
-            self._on_ack(msg, now)
+            self._commands.on_ack(msg, now)
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode("utf-8", "replace")
             chunk_id = getattr(msg, "id", 0)
@@ -567,26 +356,6 @@ class OffboardClient:
             log.info("vehicle %d: %s", cfg.target_system, text)
             self._event(EventKind.STATUSTEXT, now, text)
         return False
-
-    def _on_ack(self, msg, now: float) -> None:
-        cmd = self._inflight
-        if cmd is None or msg.command != cmd.command:
-            return
-        # MAVLink 1 ACKs carry no target; MAVLink 2 ones must be for us (or broadcast).
-        if getattr(msg, "target_system", 0) not in (0, self.config.source_system):
-            return
-        result = int(msg.result)
-        if result == mavlink2.MAV_RESULT_IN_PROGRESS:
-            cmd.sent_at = now  # PX4 is working on it: keep waiting
-            return
-        if result == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED and cmd.attempts <= self.config.command_retries:
-            cmd.not_before = now + self.config.rejected_retry_s
-            cmd.sent_at = -math.inf
-            self._commands.appendleft(cmd)
-            self._inflight = None
-            return
-        self._inflight = None
-        cmd.on_done(result)
 
     def _request_rates(self) -> None:
         for name, rate in self.config.telemetry_rates_hz:
@@ -615,31 +384,16 @@ class OffboardClient:
             self._event(EventKind.LINK_LOST, now, f"no heartbeat for {now - self._hb_t:.1f} s; still streaming")
 
     def _queue_command(self, command: int, params: tuple[float, ...], on_done: Callable[[int | None], None]) -> None:
-        self._commands.append(_Command(command, tuple(params) + (0.0,) * (7 - len(params)), on_done))
+        self._commands.queue(command, params, on_done)
 
     def _step_commands(self, now: float) -> None:
-        cfg = self.config
-        if not self._link_ok:
-            return  # frozen while the link is down: no resends, no timeouts
-        cmd = self._inflight
-        if cmd is not None and now - cmd.sent_at >= cfg.command_timeout_s:
-            if cmd.attempts > cfg.command_retries:
-                self._inflight = None
-                cmd.on_done(None)
-            else:
-                self._send_command(cmd, now)
-            return
-        if cmd is None and self._commands and self._commands[0].not_before <= now:
-            self._inflight = self._commands.popleft()
-            self._send_command(self._inflight, now)
+        if self._link_ok:  # frozen while the link is down: no resends, no timeouts
+            self._commands.step(now)
 
-    def _send_command(self, cmd: _Command, now: float) -> None:
+    def _send_command_long(self, command: int, confirmation: int, params: tuple[float, ...]) -> None:
         cfg = self.config
-        p = cmd.params
-        self._send(self._codec.mav.command_long_encode(cfg.target_system, cfg.target_component, cmd.command,
-                                                       min(cmd.attempts, 255), *p))
-        cmd.attempts += 1
-        cmd.sent_at = now
+        self._send(self._codec.mav.command_long_encode(cfg.target_system, cfg.target_component, command,
+                                                       confirmation, *params))
         self.counters.commands_sent += 1
 
     def _set_phase(self, phase: ClientPhase, now: float, why: str = "") -> None:
@@ -728,7 +482,7 @@ class OffboardClient:
         self._queue_command(mavlink2.MAV_CMD_DO_SET_MODE, (_MODE_FLAG_CUSTOM, _PX4_OFFBOARD_MAIN_MODE, 0), done)
 
     def _step_arming(self, now: float) -> None:
-        if self._inflight is not None or self._commands:
+        if self._commands.busy:
             return
         if self._armed:
             self._begin_takeoff(now)

@@ -1,7 +1,7 @@
 """``covis bench mavlink``: the offboard client's setpoint stream and the vehicle's message rate.
 
 Setpoint stream: the agent's :class:`~agent.offboard_client.OffboardClient` flies a simulated PX4
-(:class:`~sim_world.mavlink_endpoint.SimPx4Runner`, in this process) and holds a hover while its
+(:class:`~sim_world.px4_runner.SimPx4Runner`, in a child process) and holds a hover while its
 I/O thread streams SET_POSITION_TARGET_LOCAL_NED at ``--rate-hz``. The achieved rate and the
 send-interval jitter (p50/p99/max) are measured per condition:
 
@@ -36,7 +36,8 @@ from agent.offboard_client import ClientPhase, OffboardClient, OffboardClientCon
 from launch_scripts.bench_report import BenchReport, Table, summarize_ms
 from protocol.errors import ConfigError
 from sim_world.dynamics import QuadrotorState
-from sim_world.mavlink_endpoint import EndpointConfig, LinkAddresses, SimPx4Runner, SimVehicleEndpoint
+from sim_world.mavlink_endpoint import EndpointConfig, LinkAddresses, SimVehicleEndpoint
+from sim_world.px4_runner import SimPx4Runner
 from sim_world.px4_vehicle import Px4VehicleConfig
 
 _FAST_VEHICLE = Px4VehicleConfig(boot_time_s=0.1, prearm_delay_s=0.3, spoolup_time_s=0.3, takeoff_ramp_s=0.5)

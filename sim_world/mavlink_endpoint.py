@@ -13,7 +13,7 @@ addressed to another system or component are ignored and counted, as are malform
 refused type masks and unsupported frames. Nothing received can raise out of :meth:`poll`.
 
 The endpoint does not own the vehicle's dynamics: the host (the world server, or
-:class:`SimPx4Runner` below, for tests and benchmarks) calls, once per control step,
+:class:`sim_world.px4_runner.SimPx4Runner` for tests and benchmarks) calls, once per control step,
 ``command = endpoint.step(now_s, state, on_ground)`` and steps its dynamics with
 ``command.setpoint`` and ``command.armed``. ``now_s`` is any monotonic clock in seconds; the
 endpoint's sockets are non-blocking and it never sleeps, so one thread can host many.
@@ -22,10 +22,7 @@ endpoint's sockets are non-blocking and it never sleeps, so one thread can host 
 from __future__ import annotations
 
 import math
-import select
 import socket
-import threading
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
@@ -57,7 +54,7 @@ from agent.mavlink_frames import (
 )
 from agent.mavlink_wire import MavlinkCodec, WireCounters
 from protocol.config import require
-from sim_world.dynamics import QuadrotorFleet, QuadrotorParams, QuadrotorState, Setpoint
+from sim_world.dynamics import QuadrotorState, Setpoint
 from sim_world.px4_modes import float_param_to_u8, unpack_custom_mode
 from sim_world.px4_telemetry import GeodeticOrigin, Px4Parameters, TelemetryFrame
 from sim_world.px4_vehicle import (
@@ -593,81 +590,3 @@ def _param_name(param_id) -> str:
     if isinstance(param_id, bytes):
         param_id = param_id.decode("ascii", errors="replace")
     return str(param_id).rstrip("\x00")
-
-
-class SimPx4Runner:
-    """A real-time host for simulated PX4 vehicles: dynamics and endpoints in one thread.
-
-    What a world server does for its vehicles, without the world: for tests, benchmarks and
-    trying a client against simulated vehicles. Vehicle ``i`` starts resting at ``starts_W[i]``
-    (x, y in W; z is put on the ground), its local NED origin there.
-    """
-
-    def __init__(self, starts_W, config: EndpointConfig | None = None, *,
-                 addresses: list[LinkAddresses] | None = None, quad_params=None, rate_hz: float = 100.0,
-                 clock: Callable[[], float] | None = None):
-        require(rate_hz >= 20, "rate_hz", "must be at least 20 Hz")
-        self._clock = clock or time.monotonic
-        self.config = config or EndpointConfig()
-        params = quad_params or QuadrotorParams()
-        starts = [np.asarray(s, dtype=float).reshape(-1) for s in starts_W]
-        states = [QuadrotorState.at_rest([s[0], s[1], params.landing_gear_height_m]) for s in starts]
-        self.fleet = QuadrotorFleet(params, states)
-        t0 = self._clock()
-        self.endpoints = [
-            SimVehicleEndpoint(i, self.config, frame=LocalFrame(tuple(self.fleet.p[i])), start_s=t0,
-                               addresses=None if addresses is None else addresses[i])
-            for i in range(len(states))
-        ]
-        self.period_s = 1.0 / rate_hz
-        self.lock = threading.Lock()
-        self.steps = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sim-px4", daemon=True)
-        self._last = t0
-
-    def __enter__(self) -> SimPx4Runner:
-        self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
-        for ep in self.endpoints:
-            ep.close()
-
-    def states(self) -> list[QuadrotorState]:
-        with self.lock:
-            return [self.fleet.state(i) for i in range(self.fleet.n)]
-
-    def _run(self) -> None:
-        fds = [fd for ep in self.endpoints for fd in ep.fileno_list()]
-        next_t = self._clock()
-        while not self._stop.is_set():
-            now = self._clock()
-            with self.lock:
-                commands = [ep.step(now, self.fleet.state(i), bool(self.fleet.on_ground[i]))
-                            for i, ep in enumerate(self.endpoints)]
-                dt = min(max(now - self._last, 0.0), 0.05)
-                self._last = now
-                self.fleet.step(dt, [c.setpoint for c in commands], [c.armed for c in commands])
-                self.steps += 1
-            next_t = max(next_t + self.period_s, now)
-            # Wait for the next tick, answering requests as they arrive rather than a tick late.
-            while not self._stop.is_set():
-                remaining = next_t - self._clock()
-                if remaining <= 0:
-                    break
-                ready, _, _ = select.select(fds, [], [], remaining)
-                if ready:
-                    with self.lock:
-                        t = self._clock()
-                        for ep in self.endpoints:
-                            ep.poll(t)

@@ -21,6 +21,43 @@ from sim_world.px4_vehicle import Px4VehicleConfig
 pytestmark = pytest.mark.network
 
 
+class _Ack:
+    def __init__(self, command, result, target_system=255):
+        self.command, self.result, self.target_system = command, result, target_system
+
+
+def test_command_sender_resends_retries_and_reports():
+    from agent.mavlink_link import CommandSender
+
+    sent, done = [], []
+    cs = CommandSender(lambda c, conf, p: sent.append((c, conf)), source_system=255, timeout_s=0.5, retries=2,
+                       rejected_retry_s=1.0)
+    cs.queue(400, (1.0,), done.append)
+    cs.queue(176, (1, 6, 0), done.append)
+    cs.step(0.0)
+    assert sent == [(400, 0)] and cs.busy
+    cs.step(0.4)  # not yet timed out
+    cs.step(0.5)  # no ACK: resent with confirmation 1
+    assert sent[-1] == (400, 1)
+    cs.on_ack(_Ack(400, 0, target_system=7), 0.6)  # for another system: ignored
+    cs.on_ack(_Ack(176, 0), 0.6)  # for another command: ignored
+    cs.on_ack(_Ack(400, 5), 0.6)  # IN_PROGRESS: keep waiting
+    cs.step(1.0)
+    assert len(sent) == 2
+    cs.on_ack(_Ack(400, 1), 1.05)  # TEMPORARILY_REJECTED: retried after rejected_retry_s
+    cs.step(1.5)
+    assert len(sent) == 2
+    cs.step(2.1)
+    assert sent[-1] == (400, 2)
+    cs.on_ack(_Ack(400, 0), 2.2)
+    assert done == [0]
+    cs.step(2.2)  # the next command goes out
+    assert sent[-1] == (176, 0)
+    for t in (2.7, 3.2, 3.7):  # no ACK at all: two resends, then given up
+        cs.step(t)
+    assert done == [0, None] and not cs.busy and [c for c, _ in sent].count(176) == 3
+
+
 def _client(start_W, **overrides) -> OffboardClient:
     """A client on an ephemeral port for a vehicle that rests at ``start_W`` (x, y) in W."""
     origin = (float(start_W[0]), float(start_W[1]), 0.05)  # PX4's origin: where it booted (landing gear height)

@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from test_mavlink_support import LOCAL, RawPeer, free_udp_port, make_runner
 
 from sim_world.gcs_reader import GroundStationReader
-from sim_world.mavlink_endpoint import SimPx4Runner
+from sim_world.px4_runner import SimPx4Runner
 from sim_world.px4_telemetry import PREARM_CHECK_BIT
 
 pytestmark = pytest.mark.network

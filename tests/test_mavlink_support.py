@@ -11,7 +11,8 @@ import threading
 import time
 
 from agent.mavlink_wire import MavlinkCodec
-from sim_world.mavlink_endpoint import EndpointConfig, LinkAddresses, SimPx4Runner
+from sim_world.mavlink_endpoint import EndpointConfig, LinkAddresses
+from sim_world.px4_runner import SimPx4Runner
 from sim_world.px4_vehicle import Px4VehicleConfig
 
 LOCAL = "127.0.0.1"
