@@ -253,7 +253,11 @@ class OffboardClient:
                 if now - next_tick > period:
                     self.counters.late_ticks += 1
                     next_tick = now
-                self._tick(now)
+                try:
+                    self._tick(now)
+                except Exception:  # a bug must not stop the stream: log it, count it, keep ticking
+                    self.counters.internal_errors += 1
+                    log.exception("offboard client tick failed")
                 next_tick += period
             wait = min(next_tick, next_hb) - self._clock()
             self._receive(max(wait, 0.0))
@@ -283,8 +287,12 @@ class OffboardClient:
                 now = self._clock()
                 with self._changed:
                     for msg in msgs:
-                        if self._handle(msg, now) and transport.listening:
-                            transport.peer = addr  # the vehicle's address: answer it only
+                        try:
+                            if self._handle(msg, now) and transport.listening:
+                                transport.peer = addr  # the vehicle's address: answer it only
+                        except Exception:  # a message the handlers choke on is dropped, never fatal
+                            self.counters.internal_errors += 1
+                            log.exception("offboard client: handling %s failed", msg.get_type())
                     self._changed.notify_all()
 
     def _send(self, msg) -> None:
@@ -322,12 +330,19 @@ class OffboardClient:
             self._mode = mavutil.interpret_px4_mode(msg.base_mode, msg.custom_mode)
             return True
         elif kind == "LOCAL_POSITION_NED":
-            self._p = position_from_ned(self.frame, np.array([msg.x, msg.y, msg.z]))
-            self._v = vector_from_ned(self.frame, np.array([msg.vx, msg.vy, msg.vz]))
+            pv = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz])
+            if not np.all(np.isfinite(pv)):
+                self.counters.bad_values += 1
+                return False
+            self._p = position_from_ned(self.frame, pv[:3])
+            self._v = vector_from_ned(self.frame, pv[3:])
             self._p_t = now
         elif kind == "ATTITUDE_QUATERNION":
             q_wxyz = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
-            if np.all(np.isfinite(q_wxyz)) and np.linalg.norm(q_wxyz) > 0.5:
+            rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
+            if not (np.all(np.isfinite(q_wxyz)) and np.all(np.isfinite(rates)) and np.linalg.norm(q_wxyz) > 0.5):
+                self.counters.bad_values += 1
+            else:
                 self._R = attitude_from_ned(self.frame, q_wxyz)
                 self._q = quat_xyzw_from_matrix(self._R)
                 self._w = np.array([msg.rollspeed, -msg.pitchspeed, -msg.yawspeed])  # FRD -> FLU rates
@@ -338,7 +353,11 @@ class OffboardClient:
             if msg.onboard_control_sensors_present & _PREARM_BIT:
                 self._prearm = bool(msg.onboard_control_sensors_health & _PREARM_BIT)
         elif kind == "HOME_POSITION":
-            self._home = position_from_ned(self.frame, np.array([msg.x, msg.y, msg.z]))
+            home = np.array([msg.x, msg.y, msg.z])
+            if np.all(np.isfinite(home)):
+                self._home = position_from_ned(self.frame, home)
+            else:
+                self.counters.bad_values += 1
         elif kind == "COMMAND_ACK":
             self._commands.on_ack(msg, now)
         elif kind == "STATUSTEXT":

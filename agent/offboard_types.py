@@ -168,6 +168,8 @@ class ClientCounters:
     commands_sent: int = 0  # including resends
     command_failures: int = 0
     link_errors: int = 0  # OS errors reading or writing the link
+    bad_values: int = 0  # telemetry with NaN/inf fields (ignored)
+    internal_errors: int = 0  # exceptions caught in the I/O thread (logged; the stream goes on)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)

@@ -184,7 +184,10 @@ class GroundStationReader:
             n += 1
             now = self._clock()
             for msg in self.codec.decode_datagram(data):
-                self._handle(msg, addr, now)
+                try:
+                    self._handle(msg, addr, now)
+                except Exception:  # never let one message stop the world server
+                    self.ignored_messages += 1
         self._send_due(self._clock())
         return n
 
@@ -205,13 +208,18 @@ class GroundStationReader:
             v.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
             v.mode = mavutil.interpret_px4_mode(msg.base_mode, msg.custom_mode)
         elif kind == "LOCAL_POSITION_NED":
+            pv = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz])
+            if not np.all(np.isfinite(pv)):
+                self.ignored_messages += 1
+                return
             frame = self.frame(sysid)
-            v.p_W = position_from_ned(frame, np.array([msg.x, msg.y, msg.z]))
-            v.v_W = vector_from_ned(frame, np.array([msg.vx, msg.vy, msg.vz]))
+            v.p_W = position_from_ned(frame, pv[:3])
+            v.v_W = vector_from_ned(frame, pv[3:])
             v.p_t = now
         elif kind == "ATTITUDE_QUATERNION":
             q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
-            if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
+            rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
+            if np.all(np.isfinite(q)) and np.all(np.isfinite(rates)) and np.linalg.norm(q) > 0.5:
                 v.R_W_B = attitude_from_ned(self.frame(sysid), q)
                 v.omega_B = np.array([msg.rollspeed, -msg.pitchspeed, -msg.yawspeed])
                 v.R_t = now

@@ -21,6 +21,7 @@ endpoint's sockets are non-blocking and it never sleeps, so one thread can host 
 
 from __future__ import annotations
 
+import logging
 import math
 import socket
 from collections.abc import Callable
@@ -64,6 +65,8 @@ from sim_world.px4_vehicle import (
     Px4VehicleConfig,
     VehicleCommand,
 )
+
+log = logging.getLogger("covis.sim.mavlink")
 
 COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
 _MAX_DATAGRAM = 1400  # bytes per outgoing datagram (frames are packed like PX4 does, under the MTU)
@@ -153,6 +156,7 @@ class EndpointCounters:
     ignored_messages: int = 0  # valid messages the endpoint has no use for
     before_boot: int = 0  # datagrams that arrived before the simulated autopilot was up
     send_errors: int = 0
+    handler_errors: int = 0  # exceptions caught while handling a message (logged)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -383,7 +387,11 @@ class SimVehicleEndpoint:
                     if handler is None:
                         self.counters.ignored_messages += 1
                         continue
-                    handler(link, msg, now_s)
+                    try:
+                        handler(link, msg, now_s)
+                    except Exception:  # a message a handler chokes on is dropped, never fatal to the host
+                        self.counters.handler_errors += 1
+                        log.exception("vehicle %d: handling %s failed", self.system_id, msg.get_type())
             link.flush(self.counters)
         return n
 

@@ -261,6 +261,23 @@ def test_client_ignores_and_counts_bad_input(rng):
             assert client._thread.is_alive() and client.phase is ClientPhase.IDLE
             assert client.telemetry().link_ok and client.telemetry().heartbeat_age_s < 1.5
             assert client.wire_counters().malformed_datagrams > 500
+            # Well-formed messages "from the vehicle" with absurd values: dropped or harmless.
+            spoof = RawPeer(system_id=1, component_id=1)
+            spoof.dest = target
+            m = spoof.mav
+            nan, inf = math.nan, math.inf
+            for msg in (m.local_position_ned_encode(0, nan, 0, 0, 0, 0, 0),
+                        m.local_position_ned_encode(0, inf, 0, 0, 0, 0, 0),
+                        m.attitude_quaternion_encode(0, 0, 0, 0, 0, 0, 0, 0, [0] * 4),
+                        m.attitude_quaternion_encode(0, nan, 0, 0, 0, 0, 0, 0, [0] * 4),
+                        m.home_position_encode(0, 0, 0, nan, 0, 0, [1, 0, 0, 0], 0, 0, 0),
+                        m.extended_sys_state_encode(255, 255), m.command_ack_encode(400, 255, 255, 0, 255, 191),
+                        m.statustext_encode(6, b"x" * 50, 7, 0), m.statustext_encode(6, bytes(range(1, 50)), 0, 0)):
+                spoof.send(msg)
+            time.sleep(0.3)
+            assert client.counters.bad_values == 5 and client.counters.internal_errors == 0
+            assert np.all(np.isfinite(client.telemetry().p_W))
+            spoof.close()
             # The client answers only its vehicle, not every address that wrote to it.
             intruder.settimeout(0.3)
             with pytest.raises(TimeoutError):
