@@ -40,7 +40,7 @@ from typing import Any
 import zenoh
 
 from protocol.codec import decode, encode
-from protocol.errors import InputError, KeyExprError, ProtocolError
+from protocol.errors import ConfigError, InputError, KeyExprError, ProtocolError
 from protocol.keys import (
     agent_key,
     agent_topic_wildcard,
@@ -71,6 +71,12 @@ def _close_open_transports() -> None:
             transport.close()
         except Exception:  # exiting anyway; one broken session must not keep the others open
             log.exception("closing a transport at exit failed")
+
+
+def _first_line(err: Exception) -> str:
+    """Zenoh's message without the Rust source locations it appends ("... at file.rs:61.")."""
+    text = str(err).splitlines()[0] if str(err) else type(err).__name__
+    return text.split(" at /")[0].rstrip(".:[ ") or text
 
 
 class PublishOutcome(enum.Enum):
@@ -147,8 +153,11 @@ class Transport:
         self._dropped: defaultdict[str, defaultdict[str, int]] = defaultdict(lambda: defaultdict(int))
         self._logged: set[tuple[str, str]] = set()
         self._closed = False
-        self.session = zenoh.open(build_zenoh_config(self.config))
-        """The underlying Zenoh session, for tools that need raw Zenoh (covis code uses this class)."""
+        try:
+            self.session = zenoh.open(build_zenoh_config(self.config))
+            """The underlying Zenoh session, for tools that need raw Zenoh (covis code uses this class)."""
+        except zenoh.ZError as err:  # e.g. a listen endpoint that is taken or not on this host
+            raise ConfigError("transport.listen", f"cannot open the Zenoh session: {_first_line(err)}") from None
         _OPEN.add(self)
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -278,37 +287,38 @@ class Transport:
 
     def _admit(self, kind: MessageKind, sample: zenoh.Sample) -> Message | None:
         if sample.kind != zenoh.SampleKind.PUT:
-            self._drop(kind, "delete", "a DELETE sample on a covis data key")
+            self._drop(kind.value, "delete", "a DELETE sample on a covis data key")
             return None
         key = str(sample.key_expr)
         try:
             parsed = parse_key(key)
             if len(sample.payload) > self.config.decode_limits.max_bytes:  # refuse before copying
-                return self._drop(kind, "LimitError:payload", f"{len(sample.payload)} bytes on {key}")
+                return self._drop(kind.value, "LimitError:payload", f"{len(sample.payload)} bytes on {key}")
             msg = decode(sample.payload.to_bytes(), self.config.decode_limits)
         except ProtocolError as err:
-            return self._drop(kind, err.reason, f"on {key}: {err}")
+            return self._drop(kind.value, err.reason, f"on {key}: {err}")
         if msg.KIND is not kind:
-            return self._drop(kind, "kind_mismatch", f"a {msg.KIND.value} message on {key}")
+            return self._drop(kind.value, "kind_mismatch", f"a {msg.KIND.value} message on {key}")
         if parsed.swarm != self.swarm:  # cannot happen through our own key expressions
-            return self._drop(kind, "swarm_mismatch", f"swarm {parsed.swarm!r} on {key}")
+            return self._drop(kind.value, "swarm_mismatch", f"swarm {parsed.swarm!r} on {key}")
         if kind is not MessageKind.TRUTH and msg.agent != parsed.agent:
-            return self._drop(kind, "agent_mismatch", f"agent {msg.agent!r} published on {key}")
+            return self._drop(kind.value, "agent_mismatch", f"agent {msg.agent!r} published on {key}")
         with self._lock:
             self._counts["received"][kind.value] += 1
         return msg
 
-    def _drop(self, kind: MessageKind, reason: str, detail: str) -> None:
+    def _drop(self, label: str, reason: str, detail: str) -> None:
+        """Count a dropped sample under ``label`` (a kind, or "presence") and its reason; log the first."""
         with self._lock:
-            reasons = self._dropped[kind.value]
+            reasons = self._dropped[label]
             if reason not in reasons and len(reasons) >= MAX_REASONS_PER_KIND:
                 reason = "other"
             reasons[reason] += 1
-            first = (kind.value, reason) not in self._logged
-            self._logged.add((kind.value, reason))
+            first = (label, reason) not in self._logged
+            self._logged.add((label, reason))
         if first:
             log.warning("dropped a %s sample (%s) %s; further drops for this reason are only counted",
-                        kind.value, reason, detail)
+                        label, reason, detail)
 
     def _count_once(self, table: str, kind: str, text: str, *, exc_info: bool = False) -> None:
         with self._lock:
@@ -397,7 +407,7 @@ class PresenceWatch:
             if parsed.kind != "alive" or parsed.agent is None:
                 raise KeyExprError("key", f"{sample.key_expr} is not a liveliness key")
         except InputError as err:
-            self._transport._drop(MessageKind.STATUS, "presence_key", str(err))
+            self._transport._drop("presence", "KeyExprError:key", str(err))
             return
         agent, joined = parsed.agent, sample.kind == zenoh.SampleKind.PUT
         with self._lock:

@@ -94,7 +94,10 @@ class Child:
             try:
                 line = self.lines.get(timeout=min(remaining, 0.2))
             except queue.Empty:
-                if self.proc.poll() is not None and self.lines.empty():
+                if self.proc.poll() is not None:
+                    self._pumps[0].join(2.0)  # the child is gone: wait until its last lines are queued
+                    if not self.lines.empty():
+                        continue
                     raise RuntimeError(f"child exited ({self.proc.returncode}) before printing {prefix!r};"
                                        f" stderr:\n{self.stderr[-3000:]}") from None
                 continue

@@ -270,7 +270,7 @@ def test_locators_come_from_the_admin_space():
     with Transport(SWARM, TransportConfig(listen=(endpoint,), admin_space=True)) as t:
         assert endpoint in t.locators()
     with Transport(SWARM, TransportConfig(listen=("tcp/127.0.0.1:0",))) as t:
-        assert t.locators() == [] and len(t.zid) == 32
+        assert t.locators() == [] and 0 < int(t.zid, 16) < 2**128  # hex, leading zeros dropped
 
 
 def test_subscribers_see_the_same_arrays_the_publisher_sent(pair, rng):
@@ -282,3 +282,17 @@ def test_subscribers_see_the_same_arrays_the_publisher_sent(pair, rng):
     last = got.items[-1]
     np.testing.assert_array_equal(last.point_cov_B, fmap.point_cov_B)
     assert last.landmark_ids.dtype == np.int64 and not last.points_B.flags.writeable
+
+
+def test_a_taken_listen_port_is_a_config_error():
+    import socket
+
+    from protocol.errors import ConfigError
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        with pytest.raises(ConfigError, match="Address already in use") as info:
+            Transport(SWARM, TransportConfig(listen=(endpoint,)))
+    assert info.value.field == "transport.listen" and "\n" not in str(info.value)

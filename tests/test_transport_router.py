@@ -22,7 +22,7 @@ def test_clients_talk_through_the_router_which_stops_cleanly_on_sigterm(rng):
     endpoint = loopback_endpoint()
     with Child(RUN_CLI, "router", "--listen", endpoint) as router:
         zid = router.expect("covis router: zid").split()[-1]
-        assert len(zid) == 32
+        assert 0 < int(zid, 16) < 2**128
         assert router.expect("covis router: listening on").split()[-1] == endpoint
         client = TransportConfig(mode=Mode.CLIENT, connect=(endpoint,))
         with Transport("r1", client) as a, Transport("r1", client) as b:
