@@ -485,8 +485,8 @@ class Px4Vehicle:
                         yaw_rad=self._hold_yaw)
 
     def _rtl_setpoint(self) -> Setpoint | None:
-        if self._rtl_phase_landing:
-            return self._landing_setpoint()
+        if self._rtl_phase_landing or self.landed:
+            return self._landing_setpoint()  # idle once landed
         home = self.home_W if self.home_W is not None else self._p
         z = self._hold_p[2] if self._hold_p is not None else self._p[2]
         d = home[:2] - self._p[:2]
