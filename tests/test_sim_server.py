@@ -9,12 +9,12 @@ import time
 
 import numpy as np
 import pytest
+from netutil import REPO, Child, loopback_endpoint, wait_until
 
 from protocol.messages import MessageKind
 from sim_world.dynamics import Setpoint
 from sim_world.server import DirectSource, HoverSource, IdleSource, WorldServer
 from sim_world.world import SimConfig, World
-from tests.netutil import REPO, Child, loopback_endpoint, wait_until
 
 
 class FakeClock:
