@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.camera import CameraConfig
-from agent.geometry import make_transform
+from agent.geometry import invert_transform, make_transform, wrap_angle, yaw_of
 from protocol.config import require
 from protocol.keys import validate_ident
 from protocol.messages import DepthImage, GroundTruth, VioEstimate, VioHealth
@@ -158,6 +158,7 @@ class World:
         self.fleet = QuadrotorFleet(cfg.vehicle, states, np.random.default_rng([self.seed, 0, _RNG_WIND]),
                                     ground=self.env.ground_height)
         self._setpoints: list[Setpoint | None] = [None] * n_agents
+        self._vio_setpoints: list[Setpoint | None] = [None] * n_agents  # see command_vio
         self._armed = np.zeros(n_agents, dtype=bool)
         self._external: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.collided = np.zeros(n_agents, dtype=bool)
@@ -193,12 +194,43 @@ class World:
     # --- commands and states ----------------------------------------------------------------
 
     def command(self, i: int, setpoint: Setpoint | None, armed: bool) -> None:
-        """Set vehicle ``i``'s setpoint (None: hold / idle) and armed flag until changed."""
+        """Set vehicle ``i``'s setpoint in the true world (None: hold / idle) and armed flag until changed."""
         self._setpoints[i] = setpoint
+        self._vio_setpoints[i] = None
         self._armed[i] = bool(armed)
 
     def set_setpoint(self, i: int, setpoint: Setpoint | None) -> None:
         self._setpoints[i] = setpoint
+        self._vio_setpoints[i] = None
+
+    def command_vio(self, i: int, setpoint_V: Setpoint | None, armed: bool) -> None:
+        """Command vehicle ``i`` in its VIO frame V, as an autopilot that fuses the VIO does.
+
+        The vehicle's controller then sees its state through its VIO estimate: it holds the
+        point where the *estimate* equals the setpoint, so drift moves the true vehicle. The
+        setpoint is mapped to the true world at every control step through the current
+        estimate error (``E^-1 T_W_V``, with ``T~_W_B = E T_W_B``), which is the same as closing
+        the loop on the estimate while the drift changes slowly (it changes at camera frames).
+        """
+        self._vio_setpoints[i] = setpoint_V
+        self._armed[i] = bool(armed)
+
+    def estimate_error(self, i: int) -> np.ndarray:
+        """``E (4, 4)`` of vehicle ``i``: its VIO estimate in W is ``E @ T_W_B`` (drift and injected fault)."""
+        return self.drift.D_inj[i] @ self.drift.D[i]
+
+    def vio_state(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(T_V_B, v_V)``: vehicle ``i``'s current VIO estimate without frame jitter, at the
+        control rate (what an autopilot fusing the VIO reports as its local position)."""
+        T_W_B, v_W = self._true_poses()
+        E = self.estimate_error(i)
+        T_V_W = invert_transform(self._T_W_V[i])
+        return T_V_W @ E @ T_W_B[i], T_V_W[:3, :3] @ E[:3, :3] @ v_W[i]
+
+    def _resolve_vio_setpoints(self) -> None:
+        for i, sp in enumerate(self._vio_setpoints):
+            if sp is not None:
+                self._setpoints[i] = transform_setpoint(sp, invert_transform(self.estimate_error(i)) @ self._T_W_V[i])
 
     def arm(self, i: int, armed: bool = True) -> None:
         self._armed[i] = bool(armed)
@@ -269,6 +301,7 @@ class World:
             return
         dt = (t_target_ns - self.t_ns) * 1e-9
         if len(self._external) < self.n:  # vehicles with external poses need no integration
+            self._resolve_vio_setpoints()
             self.fleet.step(dt, self._setpoints, self._armed & ~self.crashed)
         self.t_ns = t_target_ns
         self._check_collisions()
@@ -339,6 +372,18 @@ class World:
             return GroundTruth(seq=self._seq, stamp_ns=self.stamp_ns, agents=self.agents, T_W_B=T, v_W=v)
         return GroundTruth(seq=frame.seq, stamp_ns=frame.stamp_ns, agents=self.agents, T_W_B=frame.truth.T_W_B,
                            v_W=frame.truth.v_W)
+
+
+def transform_setpoint(sp: Setpoint, T_A_B: np.ndarray) -> Setpoint:
+    """A setpoint given in frame B, expressed in frame A (a NaN entry spreads to the axes it rotates into)."""
+    R, t = T_A_B[:3, :3], T_A_B[:3, 3]
+    vec = lambda x: None if x is None else R @ np.asarray(x, dtype=float)  # noqa: E731
+    return Setpoint(
+        p_W=None if sp.p_W is None else R @ np.asarray(sp.p_W, dtype=float) + t,
+        v_W=vec(sp.v_W), a_W=vec(sp.a_W),
+        yaw_rad=None if sp.yaw_rad is None else float(wrap_angle(sp.yaw_rad + yaw_of(R))),
+        yaw_rate_radps=sp.yaw_rate_radps,
+    )
 
 
 def hover_setpoint(start_xyzyaw: np.ndarray) -> Setpoint:
