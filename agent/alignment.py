@@ -43,7 +43,8 @@ from agent.alignment_types import (
 )
 from agent.descriptors import DESCRIPTOR_BYTES
 from agent.geometry import se3_exp, se3_log, skew
-from agent.matching import VerificationStatus, match_descriptors, verify_rigid
+from agent.matching import VerificationStatus, verify_rigid
+from agent.spatial_matching import match_pair
 from agent.tracks import PairMatches, build_tracks
 
 _RIGID_TOLERANCE = 1e-6
@@ -161,21 +162,25 @@ def _examine_pair(a: _Agent, b: _Agent, cfg: AlignmentConfig):
     """Match, verify and gate one pair. Returns the edge report and the verified matches (or None)."""
     ids = (a.inp.agent, b.inp.agent)
     nan = float("nan")
-    matches = match_descriptors(a.desc, b.desc, cfg.matching)
+    gm = match_pair(a.desc, a.p_W, b.desc, b.p_W, cfg.spatial_gate, cfg.matching, cfg.backend)
+    matches = gm.matches
     n = len(matches)
+    extra = {"n_candidates": gm.n_candidates, "ungated": gm.ungated}
+    if not gm.overlap and not gm.ungated:
+        return EdgeReport(ids, EdgeStatus.NO_OVERLAP, 0, 0, nan, nan, nan, nan, **extra), None
     if n < cfg.verification.min_inliers:
-        return EdgeReport(ids, EdgeStatus.TOO_FEW_MATCHES, n, 0, nan, nan, nan, nan), None
+        return EdgeReport(ids, EdgeStatus.TOO_FEW_MATCHES, n, 0, nan, nan, nan, nan, **extra), None
     rng = np.random.default_rng(pair_seed(cfg.seed, *ids))
     ver = verify_rigid(a.p_W[matches.idx_a], b.p_W[matches.idx_b], a.cov_W[matches.idx_a],
                        b.cov_W[matches.idx_b], cfg.verification, rng)
     if ver.status is not VerificationStatus.OK:
-        return EdgeReport(ids, _VERIFY_TO_EDGE[ver.status], n, 0, nan, nan, nan, nan), None
+        return EdgeReport(ids, _VERIFY_TO_EDGE[ver.status], n, 0, nan, nan, nan, nan, **extra), None
     T_ab = np.eye(4)
     T_ab[:3, :3], T_ab[:3, 3] = ver.R_ab, ver.t_ab
     centroid = b.p_W[matches.idx_b[ver.inliers]].mean(axis=0)
     ok, shift, angle, chi2 = _gate(T_ab, ver.fit_cov, a, b, centroid, cfg)
     status = EdgeStatus.ACCEPTED if ok else EdgeStatus.INCONSISTENT
-    report = EdgeReport(ids, status, n, ver.n_inliers, ver.rms_m, shift, angle, chi2)
+    report = EdgeReport(ids, status, n, ver.n_inliers, ver.rms_m, shift, angle, chi2, **extra)
     if not ok:
         return report, None
     return report, (matches.idx_a[ver.inliers], matches.idx_b[ver.inliers])

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.alignment_jit import Backend, use_kernels
+from agent.alignment_kernel import KernelOps
 from agent.geometry import skew
 from agent.se3_jacobian import se3_exp_and_left_jacobian
 from protocol.config import require
@@ -325,14 +327,53 @@ def initial_landmarks(prob: AlignmentProblem) -> np.ndarray:
     return out / np.maximum(counts, 1)[:, None]
 
 
+class _NumpyOps:
+    """The solver's steps on the numpy reference path (the same interface as
+    :class:`agent.alignment_kernel.KernelOps`)."""
+
+    def __init__(self, prob: AlignmentProblem, config: SolverConfig):
+        self.st = _Structure(prob)
+        self.cfg = config
+        self.order, self.prior_info = self.st.order, self.st.prior_info
+        self.N, self.K, self.M = self.st.N, self.st.K, self.st.M
+
+    def evaluate(self, xi: np.ndarray, p: np.ndarray) -> _Evaluation:
+        return _Evaluation(self.st, self.cfg, xi, p)
+
+    def linearize(self, ev: _Evaluation) -> _Linearization:
+        return _Linearization(self.st, ev)
+
+    def reduce(self, lin: _Linearization, lam: float):
+        S, b, Hpp_inv, Y, Dp = _reduced_system(self.st, lin, lam)
+        return S, b, (Hpp_inv, Y, Dp)
+
+    def back_substitute(self, lin: _Linearization, red, ddelta: np.ndarray) -> np.ndarray:
+        return _back_substitute(self.st, lin, red[0], ddelta)
+
+    def landmark_cov(self, lin: _Linearization, red, cov_d: np.ndarray) -> np.ndarray:
+        Hpp_inv, Y = red[0], red[1]
+        return Hpp_inv + np.swapaxes(Y, 1, 2) @ cov_d @ Y
+
+
+def make_ops(prob: AlignmentProblem, config: SolverConfig, backend: Backend = Backend.COMPILED):
+    """The solver steps for ``prob``: compiled kernels or the numpy reference."""
+    if use_kernels(backend):
+        return KernelOps(prob, config.loss.value, config.loss_scale)
+    return _NumpyOps(prob, config)
+
+
 def solve_alignment(
-    prob: AlignmentProblem, config: SolverConfig, landmarks0: np.ndarray | None = None
+    prob: AlignmentProblem, config: SolverConfig, landmarks0: np.ndarray | None = None, *,
+    backend: Backend = Backend.COMPILED,
 ) -> SolverResult:
-    """Solve ``prob`` from ``xi = 0`` and ``landmarks0`` (default :func:`initial_landmarks`)."""
-    st = _Structure(prob)
-    N = st.N
+    """Solve ``prob`` from ``xi = 0`` and ``landmarks0`` (default :func:`initial_landmarks`).
+
+    ``backend``: the compiled kernels (default) or the numpy reference; one loop drives both.
+    """
+    ops = make_ops(prob, config, backend)
+    N = ops.N
     p0 = initial_landmarks(prob) if landmarks0 is None else np.array(landmarks0, dtype=float)
-    ev = _Evaluation(st, config, np.zeros((N, 6)), p0)
+    ev = ops.evaluate(np.zeros((N, 6)), p0)
     initial_cost = ev.cost
     lam, nu = config.initial_lambda, 2.0
     status = SolverStatus.MAX_ITERATIONS
@@ -342,23 +383,23 @@ def solve_alignment(
     try:
         while iterations < config.max_iterations:
             if lin is None:
-                lin = _Linearization(st, ev)
+                lin = ops.linearize(ev)
             iterations += 1
-            S, b, Hpp_inv, Y, Dp = _reduced_system(st, lin, lam)
-            last = (lin, S, Hpp_inv, Y) if lam == 0.0 else None
+            S, b, red = ops.reduce(lin, lam)
+            last = (lin, S, red) if lam == 0.0 else None
             dxi = np.linalg.solve(S, -b).reshape(N, 6)
             ddelta = np.einsum("nij,nj->ni", lin.J, dxi)
-            dp = _back_substitute(st, lin, Hpp_inv, ddelta)
+            dp = ops.back_substitute(lin, red, ddelta)
             if not (np.all(np.isfinite(dxi)) and np.all(np.isfinite(dp))):
                 raise np.linalg.LinAlgError("non-finite step")
             step = np.sqrt(np.sum(dxi * dxi) + np.sum(dp * dp))
             size = np.sqrt(np.sum(ev.xi * ev.xi) + np.sum(ev.p * ev.p))
             small = step <= config.step_tolerance * (size + config.step_tolerance)
-            trial = _Evaluation(st, config, ev.xi + dxi, ev.p + dp)
+            trial = ops.evaluate(ev.xi + dxi, ev.p + dp)
             # Decrease predicted by the damped quadratic model (cost = 2 x scipy's, gradient 2 g).
-            g_xi = np.einsum("nji,nj->ni", lin.J, lin.gx) + np.einsum("nij,nj->ni", st.prior_info, ev.xi)
+            g_xi = np.einsum("nji,nj->ni", lin.J, lin.gx) + np.einsum("nij,nj->ni", ops.prior_info, ev.xi)
             pred = -(np.sum(g_xi * dxi) + np.sum(lin.gp * dp)) + lam * (
-                np.sum(lin.Dx * ddelta * ddelta) + np.sum(Dp * dp * dp)
+                np.sum(lin.Dx * ddelta * ddelta) + np.sum(red[2] * dp * dp)
             )
             actual = ev.cost - trial.cost
             # Below ~1e-12 of the cost, the change is lost in rounding: the ratio cannot judge
@@ -382,33 +423,33 @@ def solve_alignment(
         # After a converged undamped step the last system is the one at the solution to within
         # the step tolerance: reuse it for the covariances instead of linearising once more.
         reuse = last if status is SolverStatus.CONVERGED else None
-        return _finish(st, ev, initial_cost, iterations, status, reuse)
+        return _finish(ops, ev, initial_cost, iterations, status, reuse)
     except np.linalg.LinAlgError:
-        return _failure(st, prob, p0, initial_cost, iterations)
+        return _failure(ops, prob, p0, initial_cost, iterations)
 
 
-def _finish(st: _Structure, ev: _Evaluation, initial_cost: float, iterations: int, status: SolverStatus,
-            reuse=None):
+def _finish(ops, ev, initial_cost: float, iterations: int, status: SolverStatus, reuse=None):
     """Marginal covariances from the undamped reduced system at the solution."""
-    N = st.N
+    N = ops.N
     if reuse is None:
-        lin = _Linearization(st, ev)
-        S, _, Hpp_inv, Y, _ = _reduced_system(st, lin, 0.0)
+        lin = ops.linearize(ev)
+        S, _, red = ops.reduce(lin, 0.0)
     else:
-        lin, S, Hpp_inv, Y = reuse
+        lin, S, red = reuse
     L = np.linalg.cholesky(S)  # raises LinAlgError if S is not positive definite
     Linv = np.linalg.solve(L, np.eye(6 * N))
     cov = Linv.T @ Linv
     cov = 0.5 * (cov + cov.T)
-    cov_d = lin.Jb @ cov @ lin.Jb.T  # over delta: the left perturbation of the corrected pose
+    Jb = _block_diag(np.asarray(lin.J))
+    cov_d = Jb @ cov @ Jb.T  # over delta: the left perturbation of the corrected pose
     blocks = cov.reshape(N, 6, N, 6).transpose(0, 2, 1, 3)
     blocks_d = cov_d.reshape(N, 6, N, 6).transpose(0, 2, 1, 3)
     xi_cov = blocks[np.arange(N), np.arange(N)].copy()
     pose_cov = blocks_d[np.arange(N), np.arange(N)].copy()
     # Landmark marginals: Hpp^-1 + Y_k^T cov_delta Y_k (the landmark follows the poses through
     # dp = -Hpp^-1 Z^T ddelta).
-    lm_cov = Hpp_inv + np.swapaxes(Y, 1, 2) @ cov_d @ Y
-    inv_order = np.argsort(st.order)
+    lm_cov = ops.landmark_cov(lin, red, cov_d)
+    inv_order = np.argsort(ops.order)
     T = np.zeros((N, 4, 4))
     T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = ev.R, ev.t, 1.0
     return SolverResult(
@@ -419,13 +460,13 @@ def _finish(st: _Structure, ev: _Evaluation, initial_cost: float, iterations: in
     )
 
 
-def _failure(st: _Structure, prob: AlignmentProblem, p0: np.ndarray, initial_cost: float, iterations: int):
-    N, K = st.N, st.K
+def _failure(ops, prob: AlignmentProblem, p0: np.ndarray, initial_cost: float, iterations: int):
+    N, K, M = ops.N, ops.K, ops.M
     nan6 = np.full((N, 6, 6), np.nan)
     return SolverResult(
         xi=np.zeros((N, 6)), T_W_B=np.array(prob.T_W_B, dtype=float), landmarks_W=p0, xi_cov=nan6, pose_cov=nan6.copy(),
         xi_cov_joint=np.full((6 * N, 6 * N), np.nan), landmark_cov=np.full((K, 3, 3), np.nan),
-        residuals_B=np.full((st.M, 3), np.nan), chi2=np.full(st.M, np.nan), weights=np.ones(st.M),
+        residuals_B=np.full((M, 3), np.nan), chi2=np.full(M, np.nan), weights=np.ones(M),
         iterations=iterations, initial_cost=initial_cost, final_cost=float("nan"),
         status=SolverStatus.NUMERICAL_FAILURE,
     )

@@ -13,8 +13,10 @@ from typing import Any
 
 import numpy as np
 
+from agent.alignment_jit import Backend
 from agent.alignment_solver import SolverConfig, SolverStatus
 from agent.matching import MatchingConfig, VerificationConfig
+from agent.spatial_matching import SpatialGateConfig
 from protocol.config import require
 
 
@@ -32,6 +34,7 @@ class EdgeStatus(enum.Enum):
     """Outcome of one candidate pair."""
 
     ACCEPTED = "accepted"
+    NO_OVERLAP = "no_overlap"  # the mapped extents do not come within the spatial gate: nothing to match
     TOO_FEW_MATCHES = "too_few_matches"
     TOO_FEW_INLIERS = "too_few_inliers"
     DEGENERATE = "degenerate"
@@ -66,14 +69,18 @@ class GateConfig:
 class AlignmentConfig:
     """Everything :func:`agent.alignment.align` can be tuned by (TOML table ``[alignment]``).
 
+    ``spatial_gate``: which features may be compared at all (:mod:`agent.spatial_matching`).
     ``point_sigma_floor_m`` is added in quadrature to every feature covariance and
     ``pose_sigma_floor_m`` / ``pose_sigma_floor_rad`` to every prior pose covariance, so that
     zero (noise-free simulation) or singular covariances stay invertible. ``seed`` seeds
     RANSAC; each pair's generator is derived from it and the two agent ids only (see
     :func:`agent.alignment.pair_seed`), so every agent draws the same samples for a pair.
+    ``backend``: compiled kernels (default) or the numpy reference; they agree to rounding
+    (integer results exactly), so all agents of a swarm should use the same one.
     """
 
     matching: MatchingConfig = field(default_factory=MatchingConfig)
+    spatial_gate: SpatialGateConfig = field(default_factory=SpatialGateConfig)
     verification: VerificationConfig = field(default_factory=VerificationConfig)
     gate: GateConfig = field(default_factory=GateConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
@@ -81,6 +88,7 @@ class AlignmentConfig:
     pose_sigma_floor_m: float = 1e-4
     pose_sigma_floor_rad: float = 1e-5
     seed: int = 0
+    backend: Backend = Backend.COMPILED
 
     def __post_init__(self) -> None:
         require(self.point_sigma_floor_m >= 0.0, "point_sigma_floor_m", "must be non-negative")
@@ -147,7 +155,9 @@ class EdgeReport:
     size of the relative correction RANSAC found; ``gate_chi2``: its chi-square against the
     priors (always computed). After the solve, for accepted edges: ``residual_rms_m`` (body
     frame) and ``residual_chi2_per_dof`` of the observations the edge shares (``nan``
-    otherwise)."""
+    otherwise). ``n_candidates``: descriptor pairs compared (within the spatial gate);
+    ``ungated``: the out-of-gate probe found the pair's matches beyond the gate, so it was
+    matched without it (see :mod:`agent.spatial_matching`)."""
 
     agents: tuple[str, str]
     status: EdgeStatus
@@ -159,6 +169,8 @@ class EdgeReport:
     gate_chi2: float
     residual_rms_m: float = float("nan")
     residual_chi2_per_dof: float = float("nan")
+    n_candidates: int = 0
+    ungated: bool = False
 
 
 @dataclass(frozen=True, eq=False)

@@ -108,21 +108,34 @@ class DescriptorMatches:
         return int(self.idx_a.shape[0])
 
 
+# Distance standing for "not a candidate" (excluded by a mask): above any real distance (<= 256).
+EXCLUDED = np.iinfo(np.uint16).max
+
+
 def _second_smallest(d: np.ndarray, axis: int) -> np.ndarray:
-    """Second smallest value along ``axis`` (inf where the axis has one entry)."""
+    """Second smallest value along ``axis`` (inf where the axis has one candidate)."""
     if d.shape[axis] < 2:
         return np.full(d.shape[1 - axis], np.inf)
-    return np.partition(d, 1, axis=axis).take(1, axis=axis).astype(float)
+    out = np.partition(d, 1, axis=axis).take(1, axis=axis).astype(float)
+    out[out >= EXCLUDED] = np.inf
+    return out
 
 
-def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, config: MatchingConfig) -> DescriptorMatches:
+def match_descriptors(
+    desc_a: np.ndarray, desc_b: np.ndarray, config: MatchingConfig, allowed: np.ndarray | None = None
+) -> DescriptorMatches:
     """Match ``desc_a (m, 32)`` against ``desc_b (n, 32)`` (uint8, 256-bit).
 
     A pair (i, j) is a match when j is i's nearest neighbour (and, with ``mutual``, i is j's),
     the distance is at most ``max_hamming`` and strictly below ``ratio`` times the second
-    best distance of i's row and of j's column.
+    best distance of i's row and of j's column. ``allowed (m, n) bool`` (optional) restricts
+    the candidates: nearest and second nearest neighbours are taken over the allowed pairs
+    only (the definition that :mod:`agent.spatial_matching` computes without the dense
+    matrix).
     """
     d = hamming_distances(desc_a, desc_b)
+    if allowed is not None:
+        d[~np.asarray(allowed, dtype=bool)] = EXCLUDED
     empty = np.zeros(0, dtype=np.int64)
     if d.size == 0:
         return DescriptorMatches(empty, empty.copy(), empty.copy())

@@ -77,8 +77,8 @@ def make_scene(
     (``T_est = D T_true`` with ``D`` a yaw and a translation in W). Features are the true
     body-frame points plus isotropic ``noise_m`` noise; their covariance is
     ``cov_sigma_m^2 I`` (default ``noise_m``). ``outlier_fraction`` of each pair's matches are
-    wrong: features carrying the descriptor of another agent's private landmark at a random
-    place.
+    wrong: features carrying the descriptor of another agent's private landmark, 0.2-1.5 m
+    from it (within the spatial gate, so only verification can reject them).
     """
     N = n_agents
     radius = 0.3 + 0.3 * N
@@ -123,7 +123,10 @@ def make_scene(
         for g in groups:
             i, j = g[0], g[1]
             for k in private[i][:n_out]:
-                wrong = landmarks[rng.choice(L)] + rng.uniform(-1.5, 1.5, 3)
+                # A look-alike 0.2-1.5 m from the landmark whose descriptor it carries: inside the
+                # spatial gate, so matching keeps it and RANSAC has to reject it.
+                step = rng.normal(size=3)
+                wrong = landmarks[k] + rng.uniform(0.2, 1.5) * step / np.linalg.norm(step)
                 feats[j].append((-1, wrong, k))
 
     maps = []

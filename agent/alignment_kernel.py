@@ -1,0 +1,404 @@
+"""Compiled (numba) inner loops of the joint alignment solve: the same model as the numpy path.
+
+:mod:`agent.alignment_solver` runs one Levenberg-Marquardt loop over an "ops" object; its
+numpy ops are the reference (batched numpy over observations, a dense landmark-coupling
+matrix and one BLAS product for the Schur complement). :class:`KernelOps` here does each step
+in one kernel call, looping over observations once:
+
+* :func:`_evaluate`: residuals ``r = R^T (p - t) - z`` in the body frame, their whitened
+  squares, the robust weights and the total cost (priors included);
+* :func:`_linearize`: per observation ``W_o = R Lw R^T`` (its information in W) and the
+  weighted residual in W, accumulated into the pose blocks ``Hxx``, ``gx`` (over the left
+  increment, ``G = [I, -S(p)]``) and the landmark blocks ``Hpp``, ``gp``; the coupling blocks
+  ``Hxp_o = -G^T W_o`` are kept per observation;
+* :func:`_reduce`: per landmark, the 3x3 inverse of its (damped) block and
+  ``S_ab -= Hxp_a Hpp^-1 Hxp_b^T`` for every pair of its observers: the Schur complement
+  touches only blocks that exist, ``sum_k n_k^2`` of them, instead of a dense ``6N x 3K``
+  product; then ``S = J^T S J + Lp`` in xi coordinates;
+* :func:`_back_substitute` and :func:`_landmark_covariances`.
+
+All loops run in a fixed order without fast-math, so results are deterministic and equal the
+numpy path to rounding (tests: 1e-12 relative on the systems, steps and costs).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agent.alignment_jit import jit
+
+_SERIES_ANGLE = 0.1  # as agent.se3_jacobian: Taylor series below 0.1 rad
+LOSS_CODES = {"none": 0, "huber": 1, "cauchy": 2}
+
+
+@jit()
+def _exp_and_jacobian(xi, R0, t0, R, t, J, want_j):
+    """``R, t = exp(xi) (R0, t0)`` per agent, and the left Jacobian ``J`` of exp at xi (if ``want_j``)."""
+    for n in range(xi.shape[0]):
+        rx, ry, rz = xi[n, 0], xi[n, 1], xi[n, 2]
+        px, py, pz = xi[n, 3], xi[n, 4], xi[n, 5]
+        th = math.sqrt(px * px + py * py + pz * pz)
+        if th < _SERIES_ANGLE:
+            s2 = th * th
+            s4, s6, s8 = s2 * s2, s2 * s2 * s2, s2 * s2 * s2 * s2
+            a = 1 - s2 / 6 + s4 / 120 - s6 / 5040 + s8 / 362880
+            b = 0.5 - s2 / 24 + s4 / 720 - s6 / 40320 + s8 / 3628800
+            c = 1 / 6 - s2 / 120 + s4 / 5040 - s6 / 362880
+            d = 1 / 24 - s2 / 720 + s4 / 40320 - s6 / 3628800
+            e = 1 / 120 - s2 / 2520 + s4 / 120960 - s6 / 9979200
+        else:
+            sn, cs = math.sin(th), math.cos(th)
+            a, b, c = sn / th, (1 - cs) / th**2, (th - sn) / th**3
+            d, e = (th * th + 2 * cs - 2) / (2 * th**4), (2 * th - 3 * sn + th * cs) / (2 * th**5)
+        P = np.array([[0.0, -pz, py], [pz, 0.0, -px], [-py, px, 0.0]])
+        PP = P @ P
+        Re = np.eye(3) + a * P + b * PP
+        Jl = np.eye(3) + b * P + c * PP
+        te = Jl @ np.array([rx, ry, rz])
+        R[n] = Re @ R0[n]
+        t[n] = Re @ t0[n] + te
+        if want_j:
+            Rh = np.array([[0.0, -rz, ry], [rz, 0.0, -rx], [-ry, rx, 0.0]])
+            PR, RP = P @ Rh, Rh @ P
+            PRP = PR @ P
+            Q = 0.5 * Rh + c * (PR + RP + PRP) + d * (P @ PR + RP @ P - 3 * PRP) + e * (PRP @ P + P @ PRP)
+            J[n] = 0.0
+            J[n, :3, :3] = Jl
+            J[n, 3:, 3:] = Jl
+            J[n, :3, 3:] = Q
+
+
+@jit()
+def _evaluate(R, t, agent, landmark, z, info, p, xi, prior_info, loss, c, r, Lr, s, w):
+    """Fill ``r, Lr = info r, s = r^T Lr, w`` (robust weight) per observation; return the cost."""
+    cost = 0.0
+    for n in range(xi.shape[0]):
+        for i in range(6):
+            acc = 0.0
+            for j in range(6):
+                acc += prior_info[n, i, j] * xi[n, j]
+            cost += xi[n, i] * acc
+    rho_sum = 0.0
+    for o in range(agent.shape[0]):
+        a, k = agent[o], landmark[o]
+        d0, d1, d2 = p[k, 0] - t[a, 0], p[k, 1] - t[a, 1], p[k, 2] - t[a, 2]
+        for i in range(3):
+            r[o, i] = R[a, 0, i] * d0 + R[a, 1, i] * d1 + R[a, 2, i] * d2 - z[o, i]
+        so = 0.0
+        for i in range(3):
+            Lr[o, i] = info[o, i, 0] * r[o, 0] + info[o, i, 1] * r[o, 1] + info[o, i, 2] * r[o, 2]
+            so += r[o, i] * Lr[o, i]
+        s[o] = so
+        if loss == 0:
+            w[o] = 1.0
+            rho_sum += so
+        elif loss == 1:
+            rn = math.sqrt(so)
+            if rn <= c:
+                w[o] = 1.0
+                rho_sum += so
+            else:
+                w[o] = c / max(rn, 1e-300)
+                rho_sum += 2 * c * rn - c * c
+        else:
+            c2 = c * c
+            w[o] = 1.0 / (1.0 + so / c2)
+            rho_sum += c2 * math.log1p(so / c2)
+    return cost + rho_sum
+
+
+@jit()
+def _linearize(R, agent, landmark, p, info, w, Lr, Hxx, gx, Hpp, gp, Hxp, eps_W):
+    """Accumulate the normal-equation blocks (module docstring); outputs are zeroed first.
+
+    ``Hxp (M, 6, 3)`` and the weighted residuals in W ``eps_W (M, 3)`` are kept per observation
+    for the reduction."""
+    Hxx[:] = 0.0
+    gx[:] = 0.0
+    Hpp[:] = 0.0
+    gp[:] = 0.0
+    CW = np.empty((3, 3))
+    T1 = np.empty((3, 3))
+    for o in range(agent.shape[0]):
+        a, k = agent[o], landmark[o]
+        wo = w[o]
+        eps = eps_W[o]
+        for i in range(3):  # T1 = R (w info)
+            for j in range(3):
+                T1[i, j] = wo * (R[a, i, 0] * info[o, 0, j] + R[a, i, 1] * info[o, 1, j] + R[a, i, 2] * info[o, 2, j])
+        for i in range(3):  # CW = T1 R^T, eps = R (w Lr)
+            for j in range(3):
+                CW[i, j] = T1[i, 0] * R[a, j, 0] + T1[i, 1] * R[a, j, 1] + T1[i, 2] * R[a, j, 2]
+            eps[i] = wo * (R[a, i, 0] * Lr[o, 0] + R[a, i, 1] * Lr[o, 1] + R[a, i, 2] * Lr[o, 2])
+        x, y, zz = p[k, 0], p[k, 1], p[k, 2]
+        # S(p) rows: (0, -z, y), (z, 0, -x), (-y, x, 0). Hxp = -[CW; S CW].
+        for j in range(3):
+            Hxp[o, 0, j] = -CW[0, j]
+            Hxp[o, 1, j] = -CW[1, j]
+            Hxp[o, 2, j] = -CW[2, j]
+            Hxp[o, 3, j] = -(-zz * CW[1, j] + y * CW[2, j])
+            Hxp[o, 4, j] = -(zz * CW[0, j] - x * CW[2, j])
+            Hxp[o, 5, j] = -(-y * CW[0, j] + x * CW[1, j])
+        for i in range(6):  # Hxx_o = [-Hxp, Hxp S(p)]
+            h0, h1, h2 = Hxp[o, i, 0], Hxp[o, i, 1], Hxp[o, i, 2]
+            Hxx[a, i, 0] -= h0
+            Hxx[a, i, 1] -= h1
+            Hxx[a, i, 2] -= h2
+            Hxx[a, i, 3] += h1 * zz - h2 * y
+            Hxx[a, i, 4] += -h0 * zz + h2 * x
+            Hxx[a, i, 5] += h0 * y - h1 * x
+        gx[a, 0] -= eps[0]
+        gx[a, 1] -= eps[1]
+        gx[a, 2] -= eps[2]
+        gx[a, 3] -= -zz * eps[1] + y * eps[2]
+        gx[a, 4] -= zz * eps[0] - x * eps[2]
+        gx[a, 5] -= -y * eps[0] + x * eps[1]
+        for i in range(3):
+            gp[k, i] += eps[i]
+            for j in range(3):
+                Hpp[k, i, j] += CW[i, j]
+
+
+@jit()
+def _inverse3(H, out):
+    """Inverse of a symmetric 3x3 by cofactors (as the numpy path); False if not positive definite."""
+    a, b, c = H[0, 0], H[0, 1], H[0, 2]
+    d, e, f = H[1, 1], H[1, 2], H[2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A + b * B + c * C
+    if not (det > 0.0 and np.isfinite(det)):
+        return False
+    out[0, 0], out[0, 1], out[0, 2] = A / det, B / det, C / det
+    out[1, 0], out[1, 1], out[1, 2] = B / det, D / det, E / det
+    out[2, 0], out[2, 1], out[2, 2] = C / det, E / det, F / det
+    return True
+
+
+@jit()
+def _reduce(Hxp, eps_W, p, gp, Hpp, agent, starts, J, prior_info, xi, lam, Dx, Dp, S, b, Hinv, Y):
+    """Damped Schur complement in xi coordinates into ``S (6N, 6N)``, ``b (6N,)``; False if singular.
+
+    Each landmark's net contribution, its observations' own pose blocks minus their Schur
+    terms, is formed first and then summed: the two nearly cancel (a landmark seen by two
+    agents informs only their relative pose), so summing the small nets keeps the weakly
+    constrained common-motion directions accurate. Also fills ``Dp`` (the landmark damping
+    diagonal), ``Hinv`` (damped landmark inverses) and ``Y_o = Hxp_o Hinv_k``.
+    """
+    N, K = J.shape[0], Hpp.shape[0]
+    Sd = np.zeros((6 * N, 6 * N))
+    bd = np.zeros(6 * N)
+    for n in range(N):
+        for i in range(6):
+            Sd[6 * n + i, 6 * n + i] = lam * Dx[n, i]
+    H = np.empty((3, 3))
+    blk = np.empty((6, 6))
+    for k in range(K):
+        for i in range(3):
+            Dp[k, i] = max(Hpp[k, i, i], 1e-12)
+            for j in range(3):
+                H[i, j] = Hpp[k, i, j]
+            H[i, i] += lam * Dp[k, i]
+        if not _inverse3(H, Hinv[k]):
+            return False
+        x, y, zz = p[k, 0], p[k, 1], p[k, 2]
+        for o in range(starts[k], starts[k + 1]):
+            for i in range(6):
+                for j in range(3):
+                    Y[o, i, j] = (Hxp[o, i, 0] * Hinv[k, 0, j] + Hxp[o, i, 1] * Hinv[k, 1, j]
+                                  + Hxp[o, i, 2] * Hinv[k, 2, j])
+        for o1 in range(starts[k], starts[k + 1]):
+            r1 = 6 * agent[o1]
+            e0, e1, e2 = eps_W[o1, 0], eps_W[o1, 1], eps_W[o1, 2]
+            g = (-e0, -e1, -e2, -(-zz * e1 + y * e2), -(zz * e0 - x * e2), -(-y * e0 + x * e1))  # -G^T eps
+            for i in range(6):
+                bd[r1 + i] += g[i] - (Y[o1, i, 0] * gp[k, 0] + Y[o1, i, 1] * gp[k, 1] + Y[o1, i, 2] * gp[k, 2])
+            for o2 in range(starts[k], starts[k + 1]):
+                r2 = 6 * agent[o2]
+                for i in range(6):
+                    for j in range(6):
+                        blk[i, j] = -(Y[o1, i, 0] * Hxp[o2, j, 0] + Y[o1, i, 1] * Hxp[o2, j, 1]
+                                      + Y[o1, i, 2] * Hxp[o2, j, 2])
+                if o1 == o2:  # the observation's own pose block G^T W G = [-Hxp, Hxp S(p)]
+                    for i in range(6):
+                        h0, h1, h2 = Hxp[o1, i, 0], Hxp[o1, i, 1], Hxp[o1, i, 2]
+                        blk[i, 0] -= h0
+                        blk[i, 1] -= h1
+                        blk[i, 2] -= h2
+                        blk[i, 3] += h1 * zz - h2 * y
+                        blk[i, 4] += -h0 * zz + h2 * x
+                        blk[i, 5] += h0 * y - h1 * x
+                for i in range(6):
+                    for j in range(6):
+                        Sd[r1 + i, r2 + j] += blk[i, j]
+    # S = J^T Sd J + Lp, b = J^T bd + Lp xi (J block-diagonal).
+    T = np.empty((6, 6))
+    for n1 in range(N):
+        for n2 in range(N):
+            for i in range(6):
+                for j in range(6):
+                    acc = 0.0
+                    for q in range(6):
+                        acc += Sd[6 * n1 + i, 6 * n2 + q] * J[n2, q, j]
+                    T[i, j] = acc
+            for i in range(6):
+                for j in range(6):
+                    acc = 0.0
+                    for q in range(6):
+                        acc += J[n1, q, i] * T[q, j]
+                    S[6 * n1 + i, 6 * n2 + j] = acc + (prior_info[n1, i, j] if n1 == n2 else 0.0)
+        for i in range(6):
+            acc = 0.0
+            for q in range(6):
+                acc += J[n1, q, i] * bd[6 * n1 + q] + prior_info[n1, i, q] * xi[n1, q]
+            b[6 * n1 + i] = acc
+    return True
+
+
+@jit()
+def _back_substitute(Hinv, gp, Hxp, agent, starts, ddelta, dp):
+    """Landmark steps ``dp_k = -Hinv_k (gp_k + sum_o Hxp_o^T ddelta_a)``."""
+    rhs = np.empty(3)
+    for k in range(Hinv.shape[0]):
+        for j in range(3):
+            rhs[j] = gp[k, j]
+        for o in range(starts[k], starts[k + 1]):
+            a = agent[o]
+            for j in range(3):
+                acc = 0.0
+                for i in range(6):
+                    acc += Hxp[o, i, j] * ddelta[a, i]
+                rhs[j] += acc
+        for i in range(3):
+            dp[k, i] = -(Hinv[k, i, 0] * rhs[0] + Hinv[k, i, 1] * rhs[1] + Hinv[k, i, 2] * rhs[2])
+
+
+@jit()
+def _landmark_covariances(Hinv, Y, agent, starts, cov_d, out):
+    """``out_k = Hinv_k + sum_{o1, o2 in k} Y_o1^T cov_d[a1, a2] Y_o2`` (the landmark marginals)."""
+    T = np.empty((6, 3))
+    for k in range(Hinv.shape[0]):
+        for i in range(3):
+            for j in range(3):
+                out[k, i, j] = Hinv[k, i, j]
+        for o2 in range(starts[k], starts[k + 1]):
+            c2 = 6 * agent[o2]
+            for o1 in range(starts[k], starts[k + 1]):
+                c1 = 6 * agent[o1]
+                for i in range(6):  # T = cov_d[a1, a2] Y_o2
+                    for j in range(3):
+                        acc = 0.0
+                        for q in range(6):
+                            acc += cov_d[c1 + i, c2 + q] * Y[o2, q, j]
+                        T[i, j] = acc
+                for i in range(3):
+                    for j in range(3):
+                        acc = 0.0
+                        for q in range(6):
+                            acc += Y[o1, q, i] * T[q, j]
+                        out[k, i, j] += acc
+
+
+# --- the ops object the solver's loop drives ---------------------------------------------------
+
+
+class _KernelEvaluation:
+    """Residuals and cost at one point (the kernel twin of ``alignment_solver._Evaluation``)."""
+
+    __slots__ = ("Lr", "R", "cost", "p", "r", "s", "t", "w", "xi")
+
+
+class _KernelLinearization:
+    __slots__ = ("Dx", "Hpp", "Hxp", "Hxx", "J", "eps", "gp", "gx", "p", "xi")
+
+
+class KernelOps:
+    """The solver's steps for one problem, each one kernel call (see the module docstring).
+
+    Observations are sorted by landmark once (``order``); ``starts (K + 1,)`` delimit each
+    landmark's observations.
+    """
+
+    def __init__(self, prob, loss: str, loss_scale: float):
+        landmark = np.asarray(prob.obs_landmark, dtype=np.int64)
+        self.order = np.argsort(landmark, kind="stable")
+        self.agent = np.ascontiguousarray(np.asarray(prob.obs_agent, dtype=np.int64)[self.order])
+        self.landmark = np.ascontiguousarray(landmark[self.order])
+        self.z = np.ascontiguousarray(np.asarray(prob.obs_p_B, dtype=float)[self.order])
+        self.info = np.ascontiguousarray(np.asarray(prob.obs_info, dtype=float)[self.order])
+        self.N, self.K, self.M = prob.n_agents, int(prob.n_landmarks), int(self.agent.shape[0])
+        counts = np.bincount(self.landmark, minlength=self.K)
+        if self.K and counts.min() == 0:
+            raise ValueError("obs_landmark: every landmark needs at least one observation")
+        self.starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        T0 = np.asarray(prob.T_W_B, dtype=float)
+        self.prior_R, self.prior_t = np.ascontiguousarray(T0[:, :3, :3]), np.ascontiguousarray(T0[:, :3, 3])
+        self.prior_info = np.ascontiguousarray(np.asarray(prob.prior_info, dtype=float))
+        self.loss, self.loss_scale = LOSS_CODES[loss], float(loss_scale)
+        self._J_unused = np.empty((self.N, 6, 6))
+
+    def evaluate(self, xi: np.ndarray, p: np.ndarray) -> _KernelEvaluation:
+        ev = _KernelEvaluation()
+        ev.xi, ev.p = xi, np.ascontiguousarray(p)
+        ev.R, ev.t = np.empty((self.N, 3, 3)), np.empty((self.N, 3))
+        _exp_and_jacobian(np.ascontiguousarray(xi), self.prior_R, self.prior_t, ev.R, ev.t, self._J_unused, False)
+        M = self.M
+        ev.r, ev.Lr, ev.s, ev.w = np.empty((M, 3)), np.empty((M, 3)), np.empty(M), np.empty(M)
+        ev.cost = float(_evaluate(ev.R, ev.t, self.agent, self.landmark, self.z, self.info, ev.p,
+                                  np.ascontiguousarray(xi), self.prior_info, self.loss, self.loss_scale,
+                                  ev.r, ev.Lr, ev.s, ev.w))
+        return ev
+
+    def linearize(self, ev: _KernelEvaluation) -> _KernelLinearization:
+        N, K, M = self.N, self.K, self.M
+        lin = _KernelLinearization()
+        lin.xi, lin.p = ev.xi, ev.p
+        lin.J = np.empty((N, 6, 6))
+        R, t = np.empty((N, 3, 3)), np.empty((N, 3))
+        _exp_and_jacobian(np.ascontiguousarray(ev.xi), self.prior_R, self.prior_t, R, t, lin.J, True)
+        lin.Hxx, lin.gx = np.empty((N, 6, 6)), np.empty((N, 6))
+        lin.Hpp, lin.gp, lin.Hxp = np.empty((K, 3, 3)), np.empty((K, 3)), np.empty((M, 6, 3))
+        lin.eps = np.empty((M, 3))
+        _linearize(ev.R, self.agent, self.landmark, ev.p, self.info, ev.w, ev.Lr, lin.Hxx, lin.gx, lin.Hpp, lin.gp,
+                   lin.Hxp, lin.eps)
+        lin.Dx = np.maximum(np.diagonal(lin.Hxx, axis1=1, axis2=2), 1e-12)
+        return lin
+
+    def reduce(self, lin: _KernelLinearization, lam: float):
+        """``S, b`` of the damped reduced system and what back-substitution needs."""
+        N, K = self.N, self.K
+        S, b = np.empty((6 * N, 6 * N)), np.empty(6 * N)
+        Dp, Hinv, Y = np.empty((K, 3)), np.empty((K, 3, 3)), np.empty((self.M, 6, 3))
+        ok = _reduce(lin.Hxp, lin.eps, lin.p, lin.gp, lin.Hpp, self.agent, self.starts, lin.J, self.prior_info,
+                     np.ascontiguousarray(lin.xi), float(lam), lin.Dx, Dp, S, b, Hinv, Y)
+        if not ok:
+            raise np.linalg.LinAlgError("landmark block is singular")
+        return S, b, (Hinv, Y, Dp)
+
+    def back_substitute(self, lin: _KernelLinearization, red, ddelta: np.ndarray) -> np.ndarray:
+        dp = np.empty((self.K, 3))
+        _back_substitute(red[0], lin.gp, lin.Hxp, self.agent, self.starts, np.ascontiguousarray(ddelta), dp)
+        return dp
+
+    def landmark_cov(self, lin: _KernelLinearization, red, cov_d: np.ndarray) -> np.ndarray:
+        out = np.empty((self.K, 3, 3))
+        _landmark_covariances(red[0], red[1], self.agent, self.starts, np.ascontiguousarray(cov_d), out)
+        return out
+
+
+def warm_up_solver() -> None:
+    """Compile (or load) the solver kernels on a one-landmark problem."""
+    from types import SimpleNamespace
+
+    prob = SimpleNamespace(
+        obs_agent=np.array([0, 1]), obs_landmark=np.array([0, 0]), obs_p_B=np.ones((2, 3)),
+        obs_info=np.broadcast_to(np.eye(3), (2, 3, 3)).copy(), n_agents=2, n_landmarks=1,
+        T_W_B=np.broadcast_to(np.eye(4), (2, 4, 4)).copy(), prior_info=np.broadcast_to(np.eye(6), (2, 6, 6)).copy())
+    for loss in LOSS_CODES:
+        ops = KernelOps(prob, loss, 1.0)
+        lin = ops.linearize(ops.evaluate(np.full((2, 6), 0.2), np.zeros((1, 3))))
+        _, _, red = ops.reduce(lin, 0.1)
+        ops.back_substitute(lin, red, np.zeros((2, 6)))
+        ops.landmark_cov(lin, red, np.eye(12))
