@@ -73,6 +73,7 @@ class BehaviourConfig:
     ``share_maps``: use neighbours' maps for planning and alignment (False: own map only,
     the no-sharing baseline). ``max_shared_features``: cap of the published map (the nearest
     features are kept). ``takeoff_altitude_m``: climb to this height above the start.
+    ``recovery_turn_rad``: when nothing is feasible at rest, turn in place by this much (0: never).
     """
 
     goal_tolerance_m: float = 0.25
@@ -87,12 +88,13 @@ class BehaviourConfig:
     max_shared_features: int = 1500
     takeoff_altitude_m: float = 1.5
     hover_plan_duration_s: float = 1.0
+    recovery_turn_rad: float = 0.785
 
     def __post_init__(self) -> None:
         for name in ("goal_tolerance_m", "tracking_error_threshold_m", "neighbour_timeout_s", "vio_timeout_s",
                      "depth_timeout_s", "takeoff_altitude_m", "hover_plan_duration_s"):
             require(getattr(self, name) > 0.0, name, "must be positive")
-        for name in ("hover_before_land_s", "switch_margin", "min_remaining_s"):
+        for name in ("hover_before_land_s", "switch_margin", "min_remaining_s", "recovery_turn_rad"):
             require(getattr(self, name) >= 0.0, name, "must be non-negative")
         require(self.max_shared_features >= 1, "max_shared_features", "must be at least 1")
 

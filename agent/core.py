@@ -22,7 +22,9 @@ Replanning (issue 7's three user requests):
   equal choices therefore cannot alternate.
 
 If no candidate is feasible the agent keeps its current trajectory when that is still valid,
-else brakes to hover (and says so in its status and records).
+else brakes to hover (and says so in its status and records); once at rest with still nothing
+feasible in view it turns in place towards the goal's side, since candidates can only be
+sampled in, and checked against, what the camera and depth image currently see.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from agent.alignment import align
 from agent.alignment_types import AgentMapInput, AlignmentResult, AlignmentStatus
 from agent.collision import DepthView
 from agent.feasibility import InputFeasibility, input_feasibility
-from agent.geometry import invert_transform, transform_points, yaw_of
+from agent.geometry import invert_transform, transform_points, wrap_angle, yaw_of
 from agent.mavlink_frames import TrackingSetpoint
 from agent.neighbours import NeighbourTable
 from agent.persistent_correction import PersistentCorrection
@@ -66,6 +68,7 @@ class Decision(enum.Enum):
     KEEP = "keep"  # the current trajectory stays (hysteresis, or nothing better that is feasible)
     BRAKE = "brake"  # nothing feasible and the current trajectory is invalid: brake to hover
     HOLD = "hold"  # not flying freely (goal reached, landing, inputs missing): hold position
+    TURN = "turn"  # at rest with nothing feasible in view: turn in place to look elsewhere
     SKIP = "skip"  # not planning in this mode
 
 
@@ -116,6 +119,7 @@ class AgentCore:
         self._last_alignment: AlignmentResult | None = None
         self._seq = collections.Counter()
         self._hover_since_ns: int | None = None
+        self._turn_sign = 0.0  # direction of an ongoing recovery turn (0: none)
         self.health = HealthFlags.NONE
         self.counters: collections.Counter[str] = collections.Counter()
 
@@ -371,21 +375,43 @@ class AgentCore:
         return tail, float(scores.total[0])
 
     def _brake_or_hold(self, now_ns: int, record: dict, *, reason: str, result: PlanResult | None = None):
-        """No valid trajectory: stop along the current reference motion (a brake), then hold."""
+        """No valid trajectory. Moving: brake to rest along the current motion. At rest: turn in
+        place (``recovery_turn_rad`` towards the goal's side) so the camera and the depth image
+        see somewhere else: candidates are sampled in, and checked against, the current view."""
+        b = self.config.behaviour
         self._set_health(HealthFlags.NO_FEASIBLE_PLAN, True)
-        record.update(decision=Decision.BRAKE.value, reason=reason)
-        self.counters[f"brake_{reason}"] += 1
-        if self.active is not None and self.active.kind is PlanKind.BRAKE and now_ns < self.active.end_ns:
-            record["decision"] = Decision.KEEP.value  # already braking
+        self.counters[f"no_plan_{reason}"] += 1
+        record.update(reason=reason)
+        active = self.active
+        if active is not None and active.kind is PlanKind.BRAKE and now_ns < active.end_ns:
+            record["decision"] = Decision.KEEP.value  # still braking
             return PlanProposal(now_ns, Decision.KEEP, None, record, result)
-        if self.active is not None:
-            p, v, a, yaw = self.active.reference(now_ns)
+        est = self.estimate(now_ns)
+        if active is not None:
+            p, v, a, yaw = active.reference(now_ns)
         else:
-            est = self.estimate(now_ns)
             p, v, a, yaw = est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
-        new = ActivePlan(brake(p, v, a, self.config), now_ns, YawPolicy.HOLD, yaw, self._next_seq("plan"),
-                         PlanKind.BRAKE)
-        return PlanProposal(now_ns, Decision.BRAKE, new, record, result)
+        if active is None or active.kind is PlanKind.PLANNED or float(np.linalg.norm(v)) > 0.05:
+            new = ActivePlan(brake(p, v, a, self.config), now_ns, YawPolicy.HOLD, yaw, self._next_seq("plan"),
+                             PlanKind.BRAKE)
+            record["decision"] = Decision.BRAKE.value
+            self.counters["brakes"] += 1
+            return PlanProposal(now_ns, Decision.BRAKE, new, record, result)
+        if reason == "vio_stale" or b.recovery_turn_rad == 0.0:
+            record["decision"] = Decision.KEEP.value  # hold where we are
+            return PlanProposal(now_ns, Decision.KEEP, None, record, result)
+        measured_yaw = float(yaw_of(est[2][:3, :3]))
+        if abs(float(wrap_angle(measured_yaw - yaw))) > 0.2:  # still turning to the last target
+            record["decision"] = Decision.KEEP.value
+            return PlanProposal(now_ns, Decision.KEEP, None, record, result)
+        if self._turn_sign == 0.0:  # a new recovery: start towards the goal's side, then keep that way round
+            to_goal = float(np.arctan2(*(self.goal_W[1::-1] - p[1::-1])))
+            self._turn_sign = 1.0 if wrap_angle(to_goal - yaw) >= 0.0 else -1.0
+        new = hold_plan(p, float(wrap_angle(yaw + self._turn_sign * b.recovery_turn_rad)), now_ns,
+                        self._next_seq("plan"), b.hover_plan_duration_s)
+        record["decision"] = Decision.TURN.value
+        self.counters["recovery_turns"] += 1
+        return PlanProposal(now_ns, Decision.TURN, new, record, result)
 
     def _hover_proposal(self, now_ns: int, record: dict) -> PlanProposal:
         """At the goal: hold there, and after ``hover_before_land_s`` ask to land."""
@@ -403,6 +429,7 @@ class AgentCore:
             self.active = proposal.plan
             if proposal.decision is Decision.NEW:
                 self._set_health(HealthFlags.NO_FEASIBLE_PLAN, False)
+                self._turn_sign = 0.0
         self.counters[f"plan_{proposal.decision.value}"] += 1
         self._set_health(HealthFlags.PLAN_OVERRUN, False)
         return None if self.active is None else self.active.to_message(self.id)

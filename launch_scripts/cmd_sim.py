@@ -9,8 +9,9 @@ truth on ``covis/<swarm>/sim/truth``; agents are named ``a0``, ``a1``, ... The v
 their setpoints from ``--vehicles``: ``idle`` (motors off, the default until an autopilot link
 drives them), ``hover`` (take off to the start pose and hold it: a self-contained demo and
 load test), ``mavlink`` (one simulated PX4-like MAVLink endpoint per vehicle on UDP 14540+i,
-ground-station stream to 14550) or ``px4`` (real PX4 SITL instances fly the vehicles: the world
-reads vehicle i's pose from the ground-station stream on UDP 14550, system id i+1, and only
+ground-station stream to 14550; the simulated autopilot fuses the VIO, like PX4 with
+external vision: its local frame is the VIO frame V and drift moves the true vehicle) or
+``px4`` (real PX4 SITL instances fly the vehicles: the world reads vehicle i's pose from the ground-station stream on UDP 14550, system id i+1, and only
 renders the perception; PX4 instance i must be spawned at the world's start i, its local
 origin there with its axes along W's). It runs until ``--duration-s`` or SIGINT /
 SIGTERM and prints at exit the achieved camera rate and the step time p50/p99.
@@ -111,12 +112,14 @@ def _sources(kind: str, world):
             from sim_world.gcs_reader import GroundStationReader
     except ModuleNotFoundError:
         raise InputError("--vehicles", f"{kind} is not available in this build") from None
-    # PX4's local origin: where vehicle i boots, on the ground at its start, axes along W's.
+    if kind == "mavlink":
+        # The simulated autopilots fuse their VIO (PX4 with external vision): their local frame
+        # is the VIO frame V (identity LocalFrame: the server hands them their state in V).
+        endpoints = [SimVehicleEndpoint(i, frame=LocalFrame()) for i in range(world.n)]
+        return endpoints, {}, [], [ep.close for ep in endpoints]
+    # PX4 SITL's local origin: where vehicle i boots, on the ground at its start, axes along W's.
     frames = {i + 1: LocalFrame(p_W_origin=tuple(float(v) for v in world.vehicle_state(i).p_W))
               for i in range(world.n)}
-    if kind == "mavlink":
-        endpoints = [SimVehicleEndpoint(i, frame=frames[i + 1]) for i in range(world.n)]
-        return endpoints, {}, [], [ep.close for ep in endpoints]
     reader = GroundStationReader(frames=frames)
     return idle, {i: reader.pose_source(i + 1) for i in range(world.n)}, [lambda _t: reader.poll()], [reader.close]
 
@@ -142,7 +145,8 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        options = {"control_rate_hz": args.control_rate_hz, "pose_sources": pose_sources, "hooks": hooks}
+        options = {"control_rate_hz": args.control_rate_hz, "pose_sources": pose_sources, "hooks": hooks,
+                   "vio_coupled": args.vehicles == "mavlink"}
         if args.no_zenoh:
             stats = WorldServer(world, None, sources, **options).run(args.duration_s, stop)
         else:

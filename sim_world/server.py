@@ -154,7 +154,7 @@ class WorldServer:
                  control_rate_hz: float = 50.0, pose_sources: dict[int, PoseSource] | None = None,
                  hooks: Sequence[Callable[[float], None]] = (), max_catchup_s: float = 0.25,
                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
-                 on_frame: Callable[[object], None] | None = None):
+                 on_frame: Callable[[object], None] | None = None, vio_coupled: bool = False):
         require(len(sources) == world.n, "sources", f"one setpoint source per vehicle ({world.n})")
         require(control_rate_hz > 0, "control_rate_hz", "must be positive")
         self.world = world
@@ -167,6 +167,9 @@ class WorldServer:
         self._clock = clock
         self._sleep = sleep
         self._on_frame = on_frame
+        # True: sources are autopilots fusing the VIO (World.command_vio): they get the VIO
+        # estimate in V as their state and command in V, so drift moves the true vehicle.
+        self.vio_coupled = vio_coupled
         self.stats = ServerStats(target_frame_rate_hz=1.0 / world.frame_period_s)
 
     def run(self, duration_s: float | None = None, stop: threading.Event | None = None) -> ServerStats:
@@ -192,8 +195,12 @@ class WorldServer:
             for hook in self.hooks:
                 hook(sim_now)
             for i, src in enumerate(self.sources):
-                cmd = src.step(sim_now, w.vehicle_state(i), w.on_ground(i))
-                w.command(i, cmd.setpoint, cmd.armed)
+                if self.vio_coupled:  # the autopilot sees, and commands in, its VIO frame
+                    cmd = src.step(sim_now, w.estimated_state(i), w.on_ground(i))
+                    w.command_vio(i, cmd.setpoint, cmd.armed)
+                else:
+                    cmd = src.step(sim_now, w.vehicle_state(i), w.on_ground(i))
+                    w.command(i, cmd.setpoint, cmd.armed)
             for i, ps in self.pose_sources.items():
                 got = ps.true_state(sim_now)
                 if got is not None:

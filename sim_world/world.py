@@ -227,6 +227,12 @@ class World:
         T_V_W = invert_transform(self._T_W_V[i])
         return T_V_W @ E @ T_W_B[i], T_V_W[:3, :3] @ E[:3, :3] @ v_W[i]
 
+    def estimated_state(self, i: int) -> QuadrotorState:
+        """Vehicle ``i``'s state as its VIO sees it, in V (an autopilot fusing the VIO reports this)."""
+        true = self.vehicle_state(i)
+        T_V_B, v_V = self.vio_state(i)
+        return QuadrotorState(T_V_B[:3, 3], v_V, T_V_B[:3, :3], true.omega_B, true.thrust_mps2)
+
     def _resolve_vio_setpoints(self) -> None:
         for i, sp in enumerate(self._vio_setpoints):
             if sp is not None:
@@ -375,12 +381,30 @@ class World:
 
 
 def transform_setpoint(sp: Setpoint, T_A_B: np.ndarray) -> Setpoint:
-    """A setpoint given in frame B, expressed in frame A (a NaN entry spreads to the axes it rotates into)."""
+    """A setpoint given in frame B, expressed in frame A.
+
+    NaN entries mean "not commanded" on that axis (PX4's semantics). Between gravity-aligned
+    frames (a rotation about z, as between W, V and the drift) the horizontal pair and the
+    vertical axis transform separately, so a velocity-controlled descent with a held
+    horizontal position stays one; for a general rotation a NaN spreads to the axes it mixes into.
+    """
     R, t = T_A_B[:3, :3], T_A_B[:3, 3]
-    vec = lambda x: None if x is None else R @ np.asarray(x, dtype=float)  # noqa: E731
+    about_z = abs(R[2, 2] - 1.0) < 1e-9
+
+    def vec(x, offset):
+        if x is None:
+            return None
+        x = np.asarray(x, dtype=float)
+        if not about_z:
+            return R @ x + offset
+        out = np.empty(3)
+        out[:2] = R[:2, :2] @ x[:2] + offset[:2]  # NaN in x or y: the pair is uncommanded
+        out[2] = x[2] + offset[2]
+        return out
+
+    zero = np.zeros(3)
     return Setpoint(
-        p_W=None if sp.p_W is None else R @ np.asarray(sp.p_W, dtype=float) + t,
-        v_W=vec(sp.v_W), a_W=vec(sp.a_W),
+        p_W=vec(sp.p_W, t), v_W=vec(sp.v_W, zero), a_W=vec(sp.a_W, zero),
         yaw_rad=None if sp.yaw_rad is None else float(wrap_angle(sp.yaw_rad + yaw_of(R))),
         yaw_rate_radps=sp.yaw_rate_radps,
     )

@@ -19,6 +19,10 @@ def test_transform_setpoint_matches_the_frame_change():
     np.testing.assert_allclose(sp.p_W, T[:3, :3] @ [1, 0, 0] + [1, 2, 3])
     np.testing.assert_allclose(sp.v_W, T[:3, :3] @ [0, 1, 0])
     assert np.isclose(sp.yaw_rad, 0.7) and sp.a_W is None
+    # a descent at a held horizontal position (PX4's landing setpoint) stays one
+    land = transform_setpoint(Setpoint(p_W=np.array([1.0, 0, np.nan]), v_W=np.array([np.nan, np.nan, -0.7])), T)
+    np.testing.assert_allclose(land.p_W[:2], T[:2, :2] @ [1, 0] + [1, 2])
+    assert np.isnan(land.p_W[2]) and np.isnan(land.v_W[:2]).all() and land.v_W[2] == -0.7
 
 
 def test_an_injected_fault_moves_the_vehicle_that_flies_on_its_estimate():

@@ -1,0 +1,263 @@
+"""The agent process: :class:`agent.core.AgentCore` wired to Zenoh, MAVLink, clocks and records.
+
+Threads:
+
+* Zenoh's and the transport's threads decode samples and put them into a
+  :class:`protocol.inbox.LatestInbox` (latest value per kind and sender). They never wait on
+  this process's loops.
+* The offboard client's I/O thread streams setpoints at 50 Hz. It samples the core's current
+  trajectory through a provider callback at each send; the core swaps its plan as one object,
+  so the provider always sees a consistent plan.
+* The main thread runs the agent's loops, each on its own clock: ingest (whenever the inbox
+  has news), communication (10 Hz), planning (every 0.1 s), status (1 Hz) and the vehicle
+  phases (take off when VIO and depth arrive, land at the goal, end when landed). A planning
+  step that overruns its budget is discarded and logged; the previous trajectory continues.
+
+Times are wall-clock nanoseconds (``time.time_ns``), the clock the VIO stamps and every
+trajectory use; agents on several machines need synchronised clocks (PTP/NTP), as the paper
+assumes. Records go to ``<run_dir>/<agent>.jsonl`` (see :mod:`agent.run_record`).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.agent_config import AgentConfig
+from agent.core import AgentCore
+from agent.offboard_client import OffboardClient
+from agent.offboard_types import ClientPhase, OffboardClientConfig
+from agent.run_record import RunRecord
+from agent.warmup import warm_up
+from protocol.config import config_to_dict
+from protocol.inbox import LatestInbox
+from protocol.messages import AgentMode, HealthFlags, MessageKind
+from protocol.transport import Transport
+from protocol.zenoh_config import TransportConfig
+
+log = logging.getLogger("covis.agent")
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    """Everything one agent process needs besides its :class:`AgentConfig`."""
+
+    agent: str
+    swarm: str
+    goal_W: tuple[float, float, float]
+    mavlink: OffboardClientConfig
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    config: AgentConfig = field(default_factory=AgentConfig)
+    run_dir: Path = Path("runs/agent")
+    seed: int = 0
+    T_W_V0: np.ndarray | None = None  # where the VIO frame starts in W (default: W itself)
+    T_W_L: np.ndarray | None = None  # the autopilot's fixed local frame (VehicleFrame.FIXED)
+    max_duration_s: float | None = None
+    land_timeout_s: float = 30.0
+
+
+class AgentRuntime:
+    """One UAV as one OS process (see the module docstring)."""
+
+    def __init__(self, options: AgentOptions):
+        self.o = options
+        cfg = options.config
+        self.core = AgentCore(options.agent, options.goal_W, cfg, rng=np.random.default_rng(options.seed),
+                              T_W_V0=options.T_W_V0, T_W_L=options.T_W_L)
+        self.inbox = LatestInbox(clock=time.time_ns)
+        self._presence: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
+        self.stop = threading.Event()
+        self._land_requested = False
+        self._landing_since: float | None = None
+        self.record: RunRecord | None = None
+        self.plan_times_s: list[float] = []
+
+    # --- the provider runs in the offboard client's thread --------------------------------
+
+    def _provider(self, _client_now_s: float):
+        now = time.time_ns()
+        return self.core.setpoint(now) or self.core.hold_setpoint(now)
+
+    # --- main loop ---------------------------------------------------------------------------
+
+    def run(self) -> int:
+        o, cfg = self.o, self.o.config
+        # Let the 50 Hz stream thread in promptly while the planner holds the GIL.
+        sys.setswitchinterval(0.001)
+        self.record = rec = RunRecord(Path(o.run_dir) / f"{o.agent}.jsonl")
+        rec.write("start", agent=o.agent, swarm=o.swarm, goal_W=list(o.goal_W), seed=o.seed,
+                  T_W_V0=o.T_W_V0, mavlink_url=o.mavlink.url, config=config_to_dict(cfg), t_ns=time.time_ns())
+        code = 1
+        rec.write("warm_up", duration_s=warm_up(cfg))  # compile kernels before flying, not in step one
+        with Transport(o.swarm, o.transport, clock=time.time_ns) as transport:
+            for kind in (MessageKind.VIO, MessageKind.DEPTH):
+                transport.subscribe(kind, self.inbox.put, agent=o.agent)
+            for kind in (MessageKind.FEATURES, MessageKind.TRAJECTORY):
+                transport.subscribe(kind, self.inbox.put)
+            token = transport.declare_alive(o.agent)
+            watch = transport.watch_presence(lambda a: self._presence.put((a, True)),
+                                             lambda a: self._presence.put((a, False)))
+            client = OffboardClient(o.mavlink, provider=self._provider,
+                                    on_event=lambda e: rec.write("vehicle_event", event=e.kind.value, text=e.text,
+                                                                 t_ns=time.time_ns()))
+            client.start()
+            try:
+                code = self._loop(transport, client)
+            finally:
+                client.close()
+                watch.close()
+                token.undeclare()
+                rec.write("end", t_ns=time.time_ns(), code=code, mode=self.core.mode.value,
+                          counters=self._counters(transport, client))
+                rec.close()
+        return code
+
+    def _loop(self, transport: Transport, client: OffboardClient) -> int:
+        o, loops = self.o, self.o.config.loops
+        t_start = time.monotonic()
+        comm_period, plan_period = 1.0 / loops.comm_rate_hz, loops.plan_period_s
+        status_period = 1.0 / loops.status_rate_hz
+        next_comm = next_plan = next_status = time.monotonic()
+        next_plan += plan_period / 2  # plan between communication steps
+        while True:
+            now_mono = time.monotonic()
+            if o.max_duration_s is not None and now_mono - t_start > o.max_duration_s:
+                self._request_land(client, "max_duration")
+            if self.stop.is_set():
+                if not self._request_land(client, "stop") or self._landing_timed_out(now_mono):
+                    return 0
+            self._ingest()
+            done = self._vehicle_phases(client)
+            if done is not None:
+                return done
+            if now_mono >= next_comm:
+                next_comm = _advance(next_comm, comm_period, now_mono)
+                self._communicate(transport)
+            if now_mono >= next_plan:
+                next_plan = _advance(next_plan, plan_period, now_mono)
+                self._plan(transport)
+            if now_mono >= next_status:
+                next_status = _advance(next_status, status_period, now_mono)
+                self._status(transport, client)
+            wait = min(next_comm, next_plan, next_status) - time.monotonic()
+            if wait > 0:
+                self.inbox.wait(timeout_s=min(wait, 0.05))
+
+    def _ingest(self) -> None:
+        core = self.core
+        now = time.time_ns()
+        for agent, alive in _drain(self._presence):
+            core.on_presence(agent, alive)
+            self.record.write("presence", agent=agent, alive=alive, t_ns=now)
+        for entry in self.inbox.take_new(MessageKind.VIO).values():
+            core.on_vio(entry.message, entry.received_ns)
+        for entry in self.inbox.take_new(MessageKind.DEPTH).values():
+            core.on_depth(entry.message, entry.received_ns)
+        for agent, entry in self.inbox.take_new(MessageKind.FEATURES).items():
+            if agent != self.o.agent:
+                core.on_feature_map(entry.message, entry.received_ns)
+        for agent, entry in self.inbox.take_new(MessageKind.TRAJECTORY).items():
+            if agent != self.o.agent:
+                core.on_trajectory(entry.message, entry.received_ns)
+
+    def _vehicle_phases(self, client: OffboardClient) -> int | None:
+        """Take off when ready, start planning when airborne, land at the end. An exit code ends the run."""
+        core, phase = self.core, client.phase
+        if core.mode is AgentMode.INIT and core.ready_to_fly and phase is ClientPhase.IDLE:
+            client.fly()
+            core.takeoff_started()
+            self.record.write("phase", mode="takeoff", t_ns=time.time_ns())
+        elif core.mode is AgentMode.TAKEOFF and phase is ClientPhase.TRACKING:
+            core.airborne(time.time_ns())
+            self.record.write("phase", mode="flying", t_ns=time.time_ns())
+        if core.wants_to_land:
+            self._request_land(client, "goal")
+        if phase is ClientPhase.LANDED and core.mode is not AgentMode.LANDED and self._land_requested:
+            core.landed()
+            self.record.write("phase", mode="landed", t_ns=time.time_ns())
+            return 0
+        if phase is ClientPhase.FAILED:
+            self.record.write("phase", mode="failed", t_ns=time.time_ns(), events=[e.text for e in client.events][-5:])
+            return 3
+        return None
+
+    def _request_land(self, client: OffboardClient, reason: str) -> bool:
+        """Ask the vehicle to land once; False if it never flew (nothing to land)."""
+        if self.core.mode in (AgentMode.INIT,) and client.phase in (ClientPhase.DISCONNECTED, ClientPhase.IDLE):
+            return False
+        if not self._land_requested:
+            self._land_requested = True
+            self._landing_since = time.monotonic()
+            if self.core.mode is not AgentMode.LANDED:
+                self.core.mode = AgentMode.LANDING
+            client.land()
+            self.record.write("phase", mode="landing", reason=reason, t_ns=time.time_ns())
+        return True
+
+    def _landing_timed_out(self, now_mono: float) -> bool:
+        return self._landing_since is not None and now_mono - self._landing_since > self.o.land_timeout_s
+
+    def _communicate(self, transport: Transport) -> None:
+        t0 = time.perf_counter()
+        out = self.core.communicate(time.time_ns())
+        if out.feature_map is not None:
+            transport.publish(out.feature_map)
+        self.record.write("comm", duration_ms=(time.perf_counter() - t0) * 1e3, **out.record)
+
+    def _plan(self, transport: Transport) -> None:
+        core = self.core
+        t0 = time.perf_counter()
+        proposal = core.propose_plan(time.time_ns())
+        elapsed = time.perf_counter() - t0
+        overrun = elapsed > self.o.config.loops.plan_budget_s
+        msg = core.discard(proposal) if overrun else core.commit(proposal)
+        if msg is not None and proposal.decision.value != "skip":
+            transport.publish(msg)
+        if proposal.decision.value != "skip":
+            self.plan_times_s.append(elapsed)
+        if overrun:
+            log.warning("%s: planning step took %.1f ms (budget %.0f ms); the previous trajectory continues",
+                        self.o.agent, elapsed * 1e3, self.o.config.loops.plan_budget_s * 1e3)
+        self.record.write("plan", duration_ms=elapsed * 1e3, overrun=overrun, **proposal.record)
+
+    def _counters(self, transport: Transport, client: OffboardClient) -> dict[str, int]:
+        out = {f"transport_{k}": v for k, v in transport.counters().items()}
+        out.update({f"mavlink_{k}": v for k, v in client.counters.as_dict().items()})
+        return out
+
+    def _status(self, transport: Transport, client: OffboardClient) -> None:
+        tel = client.telemetry()
+        health = HealthFlags.NONE
+        if tel.link_ok:
+            health |= HealthFlags.VEHICLE_LINK
+        if tel.armed:
+            health |= HealthFlags.ARMED
+        if tel.mode == "OFFBOARD":
+            health |= HealthFlags.OFFBOARD
+        status = self.core.status(time.time_ns(), self._counters(transport, client), health)
+        transport.publish(status)
+        self.record.write("status", t_ns=status.stamp_ns, mode=status.mode.value, health=status.health,
+                          p_W=status.p_W, vehicle_phase=client.phase.value, counters=status.counters)
+
+
+def _advance(deadline: float, period: float, now: float) -> float:
+    """The next deadline of a periodic loop; after a stall, skip the missed ones."""
+    deadline += period
+    return deadline if deadline > now else now + period
+
+
+def _drain(q: queue.SimpleQueue) -> list[Any]:
+    out = []
+    while True:
+        try:
+            out.append(q.get_nowait())
+        except queue.Empty:
+            return out
