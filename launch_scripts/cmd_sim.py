@@ -7,14 +7,14 @@
 It publishes each agent's ``VioEstimate`` and ``DepthImage`` at the camera rate and the ground
 truth on ``covis/<swarm>/sim/truth``; agents are named ``a0``, ``a1``, ... The vehicles take
 their setpoints from ``--vehicles``: ``idle`` (motors off, the default until an autopilot link
-drives them), ``hover`` (take off to the start pose and hold it: a self-contained demo and
-load test), ``mavlink`` (one simulated PX4-like MAVLink endpoint per vehicle on UDP 14540+i,
-ground-station stream to 14550; the simulated autopilot fuses the VIO, like PX4 with
-external vision: its local frame is the VIO frame V and drift moves the true vehicle) or
-``px4`` (real PX4 SITL instances fly the vehicles: the world reads vehicle i's pose from the ground-station stream on UDP 14550, system id i+1, and only
-renders the perception; PX4 instance i must be spawned at the world's start i, its local
-origin there with its axes along W's). It runs until ``--duration-s`` or SIGINT /
-SIGTERM and prints at exit the achieved camera rate and the step time p50/p99.
+drives them), ``hover`` (take off to the start pose and hold it: a self-contained demo and load
+test), ``mavlink`` (one simulated PX4-like MAVLink endpoint per vehicle on UDP 14540+i, ground-
+station stream to 14550; the simulated autopilot fuses the VIO, like PX4 with external vision:
+its local frame is the VIO frame V and drift moves the true vehicle) or ``px4`` (real PX4 SITL
+instances fly the vehicles: the world reads vehicle i's pose from the ground-station stream on
+UDP 14550, system id i+1, and only renders the perception; PX4 instance i must be spawned at the
+world's start i, its local origin there with its axes along W's). It runs until ``--duration-s``
+or SIGINT / SIGTERM and prints at exit the achieved camera rate and the step time p50/p99.
 
 ``--config FILE`` reads ``[transport]`` (Zenoh) and ``[sim]`` (:class:`sim_world.world.SimConfig`)
 tables; ``--set sim.vio.descriptor_confusion=0.1`` or ``--set transport.lease_ms=2000``
