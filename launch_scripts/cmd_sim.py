@@ -16,16 +16,17 @@ UDP 14550, system id i+1, and only renders the perception; PX4 instance i must b
 world's start i, its local origin there with its axes along W's). It runs until ``--duration-s``
 or SIGINT / SIGTERM and prints at exit the achieved camera rate and the step time p50/p99.
 
-``--config FILE`` reads ``[transport]`` (Zenoh) and ``[sim]`` (:class:`sim_world.world.SimConfig`)
-tables; ``--set sim.vio.descriptor_confusion=0.1`` or ``--set transport.lease_ms=2000``
-override single values. Agent i's VIO frame pose ``T_W_V`` is printed at start (the launcher
-computes the same from the world file).
+``--config FILE`` reads ``[transport]`` (Zenoh), ``[sim]`` (:class:`sim_world.world.SimConfig`) and
+``[mavlink]`` (:class:`sim_world.mavlink_endpoint.EndpointConfig`: ports and vehicle behaviour)
+tables; ``--set sim.vio.descriptor_confusion=0.1``, ``--set transport.lease_ms=2000`` or
+``--set mavlink.offboard_remote_port_base=24540`` override single values. ``--record-dir DIR``
+writes every frame's ground truth to ``DIR/sim.jsonl``. Agent i's VIO frame pose ``T_W_V`` is
+printed at start (the launcher computes the same from the world file).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import signal
 import sys
@@ -33,13 +34,14 @@ import threading
 
 import numpy as np
 
+from launch_scripts.cli_common import add_config_arguments, add_transport_arguments, parse_sets, transport_config
 from protocol.config import load_config
 from protocol.errors import ConfigError, InputError
 from protocol.keys import validate_ident
-from protocol.zenoh_config import Mode, TransportConfig, validate_endpoint
 
 DEFAULT_SWARM = "default"
 VEHICLE_MODES = ("idle", "hover", "mavlink", "px4")
+SECTIONS = ("sim", "transport", "mavlink")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,46 +56,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                                        "SIGINT or SIGTERM)")
     parser.add_argument("--vehicles", choices=VEHICLE_MODES, default="idle",
                         help="what commands the vehicles (default idle)")
-    parser.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7448 (repeatable)")
-    parser.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to connect to (repeatable)")
-    parser.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer)")
-    parser.add_argument("--config", metavar="FILE", help="covis TOML file with [transport] and [sim] tables")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override one setting, e.g. --set sim.vio.frame=world (repeatable)")
+    add_transport_arguments(parser)
+    add_config_arguments(parser, SECTIONS)
+    parser.add_argument("--record-dir", metavar="DIR",
+                        help="write the ground truth of every frame to DIR/sim.jsonl (for summaries and plots)")
     parser.add_argument("--stats-json", metavar="FILE", help="also write the run's statistics to this JSON file")
     parser.add_argument("--no-zenoh", action="store_true", help=argparse.SUPPRESS)  # tests: run without a session
 
 
 def configs(args: argparse.Namespace):
-    """``(SimConfig, TransportConfig)`` from the config file, the --set overrides and the flags."""
+    """``(SimConfig, TransportConfig, EndpointConfig-overrides)`` from the config file, --set and the flags."""
     from sim_world.world import SimConfig
 
-    overrides: dict[str, dict[str, object]] = {"sim": {}, "transport": {}}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        section, dot, rest = key.strip().partition(".")
-        if not sep or not dot or section not in overrides:
-            raise ConfigError("--set", f"{item!r} is not sim.KEY=VALUE or transport.KEY=VALUE")
-        overrides[section][rest] = value.strip()
+    sets = parse_sets(args.set, SECTIONS)
     if args.camera_rate_hz is not None:
-        overrides["sim"]["camera_rate_hz"] = args.camera_rate_hz
-    sim = load_config(SimConfig, args.config, section="sim", overrides=overrides["sim"])
-    transport = load_config(TransportConfig, args.config, section="transport", overrides=overrides["transport"])
-    listen = tuple(validate_endpoint(e, f"--zenoh-listen[{i}]") for i, e in enumerate(args.zenoh_listen))
-    connect = tuple(validate_endpoint(e, f"--zenoh-connect[{i}]") for i, e in enumerate(args.zenoh_connect))
-    changes: dict[str, object] = {}
-    if listen:
-        changes["listen"] = listen
-    if connect:
-        changes["connect"] = connect
-    if args.mode is not None:
-        changes["mode"] = Mode(args.mode)
-    return sim, dataclasses.replace(transport, **changes)
+        sets["sim"]["camera_rate_hz"] = args.camera_rate_hz
+    sim = load_config(SimConfig, args.config, section="sim", overrides=sets["sim"])
+    return sim, transport_config(args, sets["transport"]), sets["mavlink"]
 
 
-def _sources(kind: str, world):
+def _sources(kind: str, world, args, mavlink_sets):
     """``(setpoint sources, pose sources, hooks, closers)`` for ``--vehicles kind``."""
     from sim_world.server import HoverSource, IdleSource
 
@@ -115,7 +97,10 @@ def _sources(kind: str, world):
     if kind == "mavlink":
         # The simulated autopilots fuse their VIO (PX4 with external vision): their local frame
         # is the VIO frame V (identity LocalFrame: the server hands them their state in V).
-        endpoints = [SimVehicleEndpoint(i, frame=LocalFrame()) for i in range(world.n)]
+        from sim_world.mavlink_endpoint import EndpointConfig
+
+        ep_cfg = load_config(EndpointConfig, args.config, section="mavlink", overrides=mavlink_sets)
+        endpoints = [SimVehicleEndpoint(i, ep_cfg, frame=LocalFrame()) for i in range(world.n)]
         return endpoints, {}, [], [ep.close for ep in endpoints]
     # PX4 SITL's local origin: where vehicle i boots, on the ground at its start, axes along W's.
     frames = {i + 1: LocalFrame(p_W_origin=tuple(float(v) for v in world.vehicle_state(i).p_W))
@@ -133,9 +118,15 @@ def main(args: argparse.Namespace) -> int:
     if args.duration_s is not None and not args.duration_s > 0:
         raise ConfigError("--duration-s", "must be positive")
     swarm = validate_ident(args.swarm, "--swarm")
-    sim_cfg, transport_cfg = configs(args)
+    sim_cfg, transport_cfg, mavlink_sets = configs(args)
     world = World(args.world, args.agents, seed=args.seed, config=sim_cfg)
-    sources, pose_sources, hooks, closers = _sources(args.vehicles, world)
+    sources, pose_sources, hooks, closers = _sources(args.vehicles, world, args, mavlink_sets)
+    recorder = None
+    if args.record_dir:
+        from sim_world.truth_record import TruthRecorder
+
+        recorder = TruthRecorder(world, args.record_dir)
+        closers.append(recorder.close)
     print(f"covis sim: world {world.env.name}, {world.n} agents ({', '.join(world.agents)}), swarm {swarm}, "
           f"seed {args.seed}, camera {1.0 / world.frame_period_s:.1f} Hz, vehicles {args.vehicles}", flush=True)
     for i, agent in enumerate(world.agents):
@@ -146,7 +137,8 @@ def main(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         options = {"control_rate_hz": args.control_rate_hz, "pose_sources": pose_sources, "hooks": hooks,
-                   "vio_coupled": args.vehicles == "mavlink"}
+                   "vio_coupled": args.vehicles == "mavlink",
+                   "on_frame": None if recorder is None else recorder.on_frame}
         if args.no_zenoh:
             stats = WorldServer(world, None, sources, **options).run(args.duration_s, stop)
         else:

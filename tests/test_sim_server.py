@@ -153,8 +153,9 @@ def test_covis_sim_configuration_from_file_flags_and_overrides(tmp_path):
     cmd_sim.add_arguments(parser)
     args = parser.parse_args(["--config", str(cfg), "--set", "sim.vio.frame=world", "--camera-rate-hz", "10",
                               "--zenoh-connect", "tcp/127.0.0.1:7447", "--mode", "client"])
-    sim, transport = cmd_sim.configs(args)
+    sim, transport, mavlink_sets = cmd_sim.configs(args)
     assert sim.vehicle_radius_m == 0.3 and sim.camera_rate_hz == 10.0
     assert sim.vio.descriptor_confusion == 0.1 and sim.vio.frame is VioFrame.WORLD
     assert transport.lease_ms == 2000 and transport.connect == ("tcp/127.0.0.1:7447",)
     assert transport.mode.value == "client"
+    assert mavlink_sets == {}
