@@ -93,30 +93,40 @@ def yaw_along(traj: MinJerkTrajectory, t, policy: YawPolicy, yaw_rad,
     ``yaw_rad``: scalar or ``(n,)``, the held yaw (``HOLD``) or the fallback (``VELOCITY``).
     """
     tt = np.clip(_times_like(traj, t), 0.0, traj.duration_s[:, None])
+    if policy is YawPolicy.HOLD:
+        return _yaw_from_states(traj, tt, None, None, policy, yaw_rad, min_speed_mps)
+    _, v, a = traj.derivatives(tt, 2)
+    return _yaw_from_states(traj, tt, v, a, policy, yaw_rad, min_speed_mps)
+
+
+def _yaw_from_states(traj, tt, v, a, policy, yaw_rad, min_speed_mps):
+    """:func:`yaw_along` at clamped times ``tt (n, n_t)`` from the velocity and acceleration there."""
     yaw0 = np.broadcast_to(np.asarray(yaw_rad, dtype=float), (traj.n,))
     if policy is YawPolicy.HOLD:
         return np.broadcast_to(yaw0[:, None], tt.shape).copy(), np.zeros(tt.shape)
-    v = traj.velocity(tt)
-    a = traj.acceleration(tt)
-    sp2 = v[..., 0] ** 2 + v[..., 1] ** 2
+    vx, vy = v[..., 0], v[..., 1]
+    sp2 = vx * vx + vy * vy
     fast = sp2 >= min_speed_mps**2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        psi_fast = np.arctan2(v[..., 1], v[..., 0])
-        rate_fast = np.where(fast, (v[..., 0] * a[..., 1] - v[..., 1] * a[..., 0]) / np.where(fast, sp2, 1.0), 0.0)
+    psi_fast = np.arctan2(vy, vx)
+    rate_fast = np.where(fast, (vx * a[..., 1] - vy * a[..., 0]) / np.where(fast, sp2, 1.0), 0.0)
     if np.all(fast):
         return psi_fast, rate_fast
-    # Held heading: the last fast grid point at or before t, else the fallback yaw.
-    grid = traj.duration_s[:, None] * np.linspace(0.0, 1.0, YAW_GRID)[None, :]
-    vg = traj.velocity(grid)
+    # Held heading: the last fast grid point at or before t, else the fallback yaw; only for the
+    # trajectories that have a slow sample (usually few).
+    rows = np.flatnonzero(~fast.all(axis=1))
+    sub = traj.take(rows)
+    grid = sub.duration_s[:, None] * np.linspace(0.0, 1.0, YAW_GRID)[None, :]
+    vg = sub.velocity(grid)
     gfast = vg[..., 0] ** 2 + vg[..., 1] ** 2 >= min_speed_mps**2
     gpsi = np.where(gfast, np.arctan2(vg[..., 1], vg[..., 0]), np.nan)
     idx = np.where(gfast, np.arange(YAW_GRID)[None, :], -1)
     last = np.maximum.accumulate(idx, axis=1)  # last fast grid index up to each grid point
-    held = np.concatenate([yaw0[:, None], gpsi], axis=1)  # column 0: fallback
-    k = np.clip(np.floor(tt / traj.duration_s[:, None] * (YAW_GRID - 1) + 1e-9).astype(int), 0, YAW_GRID - 1)
+    held = np.concatenate([yaw0[rows, None], gpsi], axis=1)  # column 0: fallback
+    k = np.clip(np.floor(tt[rows] / sub.duration_s[:, None] * (YAW_GRID - 1) + 1e-9).astype(int), 0, YAW_GRID - 1)
     lk = np.take_along_axis(last, k, axis=1)
-    psi_slow = np.take_along_axis(held, lk + 1, axis=1)
-    return np.where(fast, psi_fast, psi_slow), rate_fast
+    psi = psi_fast.copy()
+    psi[rows] = np.where(fast[rows], psi_fast[rows], np.take_along_axis(held, lk + 1, axis=1))
+    return psi, rate_fast
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,6 +150,40 @@ class PoseSamples:
         return self.T_W_B @ np.asarray(T_B_C, dtype=float)
 
 
+def _frame_and_rates(f, j, psi, psi_dot):
+    """``R_W_B (..., 3, 3)`` and ``omega_B (..., 3)`` from thrust ``f = a - g``, jerk, yaw and yaw rate.
+
+    The construction of :func:`attitude_from_thrust` written per component (no ``np.cross``
+    temporaries), with ``omega_B = (z . y_dot, x . z_dot, -x . y_dot)``: the entries of
+    ``R^T R_dot`` (its vee), since ``R = [x, y, z]``.
+    """
+    fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
+    nf = np.sqrt(fx * fx + fy * fy + fz * fz)
+    zx, zy, zz = fx / nf, fy / nf, fz / nf
+    zj = zx * j[..., 0] + zy * j[..., 1] + zz * j[..., 2]
+    dzx, dzy, dzz = (j[..., 0] - zx * zj) / nf, (j[..., 1] - zy * zj) / nf, (j[..., 2] - zz * zj) / nf
+    c, s = np.cos(psi), np.sin(psi)
+    # u = z x (c, s, 0) and its rate (z_dot x x_psi + z x x_psi_dot, x_psi_dot = psi_dot (-s, c, 0)).
+    ux, uy, uz = -zz * s, zz * c, zx * s - zy * c
+    dux = -dzz * s - psi_dot * zz * c
+    duy = dzz * c - psi_dot * zz * s
+    duz = dzx * s - dzy * c + psi_dot * (zx * c + zy * s)
+    nu = np.sqrt(ux * ux + uy * uy + uz * uz)
+    yx, yy, yz = ux / nu, uy / nu, uz / nu
+    yu = yx * dux + yy * duy + yz * duz
+    dyx, dyy, dyz = (dux - yx * yu) / nu, (duy - yy * yu) / nu, (duz - yz * yu) / nu
+    xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx  # x = y x z
+    R = np.empty((*psi.shape, 3, 3))
+    R[..., 0, 0], R[..., 1, 0], R[..., 2, 0] = xx, xy, xz
+    R[..., 0, 1], R[..., 1, 1], R[..., 2, 1] = yx, yy, yz
+    R[..., 0, 2], R[..., 1, 2], R[..., 2, 2] = zx, zy, zz
+    omega = np.empty((*psi.shape, 3))
+    omega[..., 0] = zx * dyx + zy * dyy + zz * dyz
+    omega[..., 1] = xx * dzx + xy * dzy + xz * dzz
+    omega[..., 2] = -(xx * dyx + xy * dyy + xz * dyz)
+    return R, omega
+
+
 def sample_poses(traj: MinJerkTrajectory, t, policy: YawPolicy, yaw_rad,
                  min_speed_mps: float = DEFAULT_MIN_YAW_SPEED_MPS, clamped: bool = False,
                  gravity_W=GRAVITY_W) -> PoseSamples:
@@ -150,13 +194,19 @@ def sample_poses(traj: MinJerkTrajectory, t, policy: YawPolicy, yaw_rad,
     neighbours and for execution after the end.
     """
     tt = _times_like(traj, t)
-    psi, psi_dot = yaw_along(traj, tt, policy, yaw_rad, min_speed_mps)
-    if clamped:
-        p, v, a = traj.sample_clamped(tt)
-        after = tt > traj.duration_s[:, None]
-        j = np.where(after[..., None], 0.0, traj.jerk(np.clip(tt, 0.0, traj.duration_s[:, None])))
-        psi_dot = np.where(after, 0.0, psi_dot)
+    T = traj.duration_s[:, None]
+    tc = np.clip(tt, 0.0, T)
+    inside = np.array_equal(tc, tt)
+    # The yaw policy always reads the state at the clamped time (see yaw_along).
+    p, v, a, j = traj.derivatives(tc if (clamped or inside) else tt, 3)
+    if clamped or inside:
+        psi, psi_dot = _yaw_from_states(traj, tc, v, a, policy, yaw_rad, min_speed_mps)
     else:
-        p, v, a, j = traj.position(tt), traj.velocity(tt), traj.acceleration(tt), traj.jerk(tt)
-    R, R_dot = attitude_from_thrust(a - np.asarray(gravity_W), psi, j, psi_dot)
-    return PoseSamples(tt, p, v, a, psi, R, body_rates(R, R_dot))
+        _, vc, ac = traj.derivatives(tc, 2)
+        psi, psi_dot = _yaw_from_states(traj, tc, vc, ac, policy, yaw_rad, min_speed_mps)
+    if clamped and not inside:
+        after = tt > T
+        v, a, j = (np.where(after[..., None], 0.0, x) for x in (v, a, j))
+        psi_dot = np.where(after, 0.0, psi_dot)
+    R, omega = _frame_and_rates(a - np.asarray(gravity_W, dtype=float), j, psi, psi_dot)
+    return PoseSamples(tt, p, v, a, psi, R, omega)

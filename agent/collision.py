@@ -1,10 +1,10 @@
 """Collision checks of candidate trajectories: against the depth image, and against neighbours.
 
 Static (depth image). Points of each candidate, spaced at most ``spacing_m`` apart along the
-path (the count comes from a bound on the peak speed), are projected into the depth camera
-*as it was at capture* (``T_W_C`` of the image). A point is free only if it projects inside the
-image and lies nearer than the measured depth minus the vehicle radius and a margin,
-conservatively over the vehicle's footprint: the minimum depth over the pixel window of
+path (the count comes from the exact peak speed, :func:`agent.feasibility.max_speed`), are
+projected into the depth camera *as it was at capture* (``T_W_C`` of the image). A point is
+free only if it projects inside the image and lies nearer than the measured depth minus the
+vehicle radius and a margin, conservatively over the vehicle's footprint: the minimum depth over the pixel window of
 half-width ``(radius + margin) f / z`` around its projection (clipped to the image). Pixels
 without a return carry the sensor's maximum range ("at least this far"). Points outside the
 image, behind the camera, or with no depth image at all are not free. Points within
@@ -26,17 +26,19 @@ Holding the candidate after its own end matches what its receivers assume
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
+from agent.feasibility import max_speed
 from agent.information import camera_point
 from agent.primitives import MinJerkTrajectory
 from protocol.errors import InputError
 from protocol.messages import DepthImage
 
 MAX_TABLE_WIDTH_PX = 160
-_SPEED_SAMPLES = 33  # samples used to bound each trajectory's peak speed
+_SPEED_SLACK = 1e-9  # relative, on the exact peak speed (root-finding accuracy)
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,6 +60,12 @@ class DepthView:
         d = np.where(np.isfinite(d), d, 0.0)  # unknown pixels count as obstacles at the camera
         object.__setattr__(self, "depth_m", d)
         object.__setattr__(self, "T_W_C", np.asarray(self.T_W_C, dtype=float))
+
+    @functools.cached_property
+    def _lookup(self):
+        """``(min table, fx, fy, cx, cy, shape)`` of the pooled image, built once per view."""
+        img, fx, fy, cx, cy = _pooled(self)
+        return _MinTable(img), fx, fy, cx, cy, img.shape
 
     @classmethod
     def from_message(cls, msg: DepthImage, T_W_B: np.ndarray) -> DepthView:
@@ -104,37 +112,45 @@ def _pooled(depth: DepthView):
 
 
 def peak_speed(traj: MinJerkTrajectory) -> np.ndarray:
-    """An estimate of each trajectory's peak speed (m/s), ``(n,)``, with 10 % headroom."""
-    t = traj.duration_s[:, None] * np.linspace(0.0, 1.0, _SPEED_SAMPLES)[None, :]
-    return 1.1 * np.linalg.norm(traj.velocity(t), axis=-1).max(axis=1) + 1e-3
+    """An upper bound on each trajectory's speed over [0, T] (m/s), ``(n,)``: the exact maximum plus 1 mm/s."""
+    return max_speed(traj) * (1.0 + _SPEED_SLACK) + 1e-3
 
 
-def path_samples(traj: MinJerkTrajectory, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points along each trajectory at most ~``spacing_m`` apart: ``(positions (M, 3), owner (M,))``.
+def _speed_bound(traj: MinJerkTrajectory, speed_bound) -> np.ndarray:
+    if speed_bound is None:
+        return peak_speed(traj)
+    bound = np.asarray(speed_bound, dtype=float).reshape(-1)
+    if bound.shape != (traj.n,):
+        raise InputError("speed_bound", f"expected ({traj.n},) speeds, got {bound.shape}")
+    return bound
 
-    Each trajectory gets its own count (from its peak-speed bound), so the samples form one
-    ragged list; ``owner`` names the trajectory of each point.
+
+def path_samples(traj: MinJerkTrajectory, spacing_m: float, speed_bound=None) -> tuple[np.ndarray, np.ndarray]:
+    """Points along each trajectory at most ``spacing_m`` apart: ``(positions (M, 3), owner (M,))``.
+
+    Each trajectory gets its own count (from its peak speed, or from ``speed_bound (n,)``, an
+    upper bound on it, when the caller already has one), so the samples form one ragged list;
+    ``owner`` names the trajectory of each point.
     """
-    counts = np.maximum(np.ceil(peak_speed(traj) * traj.duration_s / spacing_m).astype(np.int64) + 1, 2)
+    counts = np.maximum(np.ceil(_speed_bound(traj, speed_bound) * traj.duration_s / spacing_m).astype(np.int64) + 1,
+                        2)
     owner = np.repeat(np.arange(traj.n), counts)
     first = np.cumsum(counts) - counts
     frac = (np.arange(owner.size) - first[owner]) / (counts[owner] - 1)
     t = frac * traj.duration_s[owner]
-    C = traj._coefficients(0)[owner]  # (M, 6, 3)
-    p = C[:, 5]
-    for k in range(4, -1, -1):  # Horner in the power basis
-        p = p * t[:, None] + C[:, k]
-    return p, owner
+    return _clamped_positions(traj, owner, t), owner
 
 
 def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, vehicle_radius_m: float,
-                depth_margin_m: float, start_free_radius_m: float, spacing_m: float) -> np.ndarray:
-    """True where every sampled point of a trajectory is known free in the depth image, ``(n,)``."""
+                depth_margin_m: float, start_free_radius_m: float, spacing_m: float, speed_bound=None) -> np.ndarray:
+    """True where every sampled point of a trajectory is known free in the depth image, ``(n,)``.
+
+    ``speed_bound``: optional ``(n,)`` upper bounds on the trajectories' speeds (see :func:`path_samples`).
+    """
     if depth is None:
         return np.zeros(traj.n, dtype=bool)
-    img, fx, fy, cx, cy = _pooled(depth)
-    h, w = img.shape
-    pts, owner = path_samples(traj, spacing_m)
+    table, fx, fy, cx, cy, (h, w) = depth._lookup
+    pts, owner = path_samples(traj, spacing_m, speed_bound)
     near_start = np.linalg.norm(pts - np.asarray(p_start_W, dtype=float), axis=-1) <= start_free_radius_m
     p_C = camera_point(pts, depth.T_W_C)
     z = p_C[..., 2]
@@ -152,48 +168,65 @@ def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, 
     u1 = np.clip(ui + ru, 0, w - 1).astype(int)
     v0 = np.clip(vi - rv, 0, h - 1).astype(int)
     v1 = np.clip(vi + rv, 0, h - 1).astype(int)
-    dmin = _MinTable(img).query(u0, u1, v0, v1)
+    dmin = table.query(u0, u1, v0, v1)
     free = near_start | (inside & (z < dmin - clearance))
     return np.bincount(owner, weights=~free, minlength=traj.n) == 0
 
 
+def _clamped_positions(traj: MinJerkTrajectory, owner: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Positions ``(M, 3)`` of trajectory ``owner[i]`` at time ``t[i]``, clamped to its [0, T]."""
+    tc = np.clip(t, 0.0, traj.duration_s[owner])
+    C = traj.power_coefficients(0)[owner]  # (M, 6, 3)
+    p = C[:, 5]
+    for k in range(4, -1, -1):  # Horner in the power basis
+        p = p * tc[:, None] + C[:, k]
+    return p
+
+
 def neighbour_distance_bound(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, start_rel_s: float,
-                             spacing_m: float) -> np.ndarray:
+                             spacing_m: float, speed_bound=None, nb_speed_bound: float | None = None) -> np.ndarray:
     """A lower bound on each candidate's minimum distance to one neighbour (m), ``(n,)``.
 
     ``nb_traj`` holds one trajectory that starts ``start_rel_s`` from now (negative: it started
-    earlier). See the module docstring for the time window and the bound.
+    earlier). See the module docstring for the time window and the bound. Each candidate gets
+    its own sample count, so its bound does not depend on the rest of the batch.
+    ``speed_bound (n,)`` and ``nb_speed_bound``: optional upper bounds on the speeds.
     """
     if nb_traj.n != 1:
         raise InputError("neighbour.trajectory", "expected a single trajectory")
     nb_end = start_rel_s + float(nb_traj.duration_s[0])
     horizon = np.maximum(traj.duration_s, nb_end)  # (n,)
-    v_rel = peak_speed(traj) + float(peak_speed(nb_traj)[0])
-    n_s = max(int(np.ceil(np.max(v_rel * horizon) / spacing_m)) + 1, 2)
-    t = horizon[:, None] * np.linspace(0.0, 1.0, n_s)[None, :]  # (n, n_s), time from now
-    p = traj.position_clamped(t)
-    q = nb_traj.position_clamped((t - start_rel_s).reshape(1, -1))
-    d = np.linalg.norm(p - q.reshape(p.shape), axis=-1).min(axis=1)
-    step = v_rel * horizon / (n_s - 1)
+    nb_speed = float(peak_speed(nb_traj)[0]) if nb_speed_bound is None else float(nb_speed_bound)
+    v_rel = _speed_bound(traj, speed_bound) + nb_speed
+    counts = np.maximum(np.ceil(v_rel * horizon / spacing_m).astype(np.int64) + 1, 2)
+    owner = np.repeat(np.arange(traj.n), counts)
+    first = np.cumsum(counts) - counts
+    t = (np.arange(owner.size) - first[owner]) / (counts[owner] - 1) * horizon[owner]  # time from now
+    p = _clamped_positions(traj, owner, t)
+    q = _clamped_positions(nb_traj, np.zeros_like(owner), t - start_rel_s)
+    d = np.minimum.reduceat(np.linalg.norm(p - q, axis=1), first)
+    step = v_rel * horizon / (counts - 1)
     return d - 0.5 * step
 
 
-def _coarse_clear(traj, nb_traj, start_rel_s, d_safe_m, spacing_m):
-    """Candidates proven clear on a coarse grid (step up to 1 m, bound by half a step)."""
-    coarse = max(spacing_m, 1.0)
-    return neighbour_distance_bound(traj, nb_traj, start_rel_s, coarse) >= d_safe_m
-
-
-def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spacing_m: float) -> np.ndarray:
+def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spacing_m: float,
+                      speed_bound=None) -> np.ndarray:
     """True where a trajectory keeps ``>= d_safe_m`` from every neighbour, ``(n,)``.
 
-    ``neighbours``: a sequence of ``(trajectory, start_rel_s)`` pairs.
+    ``neighbours``: a sequence of ``(trajectory, start_rel_s)`` or ``(trajectory, start_rel_s,
+    speed_bound)`` tuples. Most candidates are far from a neighbour: a coarse bound (step up to
+    1 m) proves them clear; the rest get the fine bound. Either is a lower bound on the true
+    distance, so a pass is sound.
     """
     ok = np.ones(traj.n, dtype=bool)
-    for nb_traj, start_rel_s in neighbours:
-        # Most candidates are far from a neighbour: a coarse bound proves them clear; the rest
-        # get the fine bound. Either is a lower bound on the true distance, so a pass is sound.
-        todo = np.flatnonzero(ok & ~_coarse_clear(traj, nb_traj, start_rel_s, d_safe_m, spacing_m))
+    speeds = _speed_bound(traj, speed_bound)
+    coarse = max(spacing_m, 1.0)
+    for nb in neighbours:
+        nb_traj, start_rel_s = nb[0], nb[1]
+        nb_speed = nb[2] if len(nb) > 2 else float(peak_speed(nb_traj)[0])
+        todo = np.flatnonzero(neighbour_distance_bound(traj, nb_traj, start_rel_s, coarse, speeds, nb_speed) < d_safe_m)
+        todo = todo[ok[todo]]
         if todo.size:
-            ok[todo] = neighbour_distance_bound(traj.take(todo), nb_traj, start_rel_s, spacing_m) >= d_safe_m
+            ok[todo] = neighbour_distance_bound(traj.take(todo), nb_traj, start_rel_s, spacing_m, speeds[todo],
+                                                nb_speed) >= d_safe_m
     return ok

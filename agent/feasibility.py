@@ -48,6 +48,7 @@ class InputFeasibility(enum.IntEnum):
     INDETERMINABLE = 1
     INFEASIBLE_THRUST_HIGH = 2
     INFEASIBLE_THRUST_LOW = 3
+    INFEASIBLE_SPEED = 4  # not a T-RO outcome: the speed limits (only from dynamic_feasibility)
 
     @property
     def reference_name(self) -> str:
@@ -68,6 +69,7 @@ _REFERENCE_NAMES = {
     InputFeasibility.INDETERMINABLE: "Indeterminable",
     InputFeasibility.INFEASIBLE_THRUST_HIGH: "InfeasibleThrustHigh",
     InputFeasibility.INFEASIBLE_THRUST_LOW: "InfeasibleThrustLow",
+    InputFeasibility.INFEASIBLE_SPEED: "InfeasibleSpeed",
 }
 
 _SPLIT = -1  # internal code: the section must be halved
@@ -75,23 +77,41 @@ _SPLIT = -1  # internal code: the section must be halved
 
 @dataclass(frozen=True)
 class DynamicLimits:
-    """Input limits of the vehicle, mass-normalised.
+    """Limits of the vehicle: inputs (mass-normalised thrust, body rates) and speeds.
 
-    Defaults for a typical 1-2 kg research quadrotor: thrust 5-25 m/s^2 (a thrust-to-weight
+    Input defaults for a typical 1-2 kg research quadrotor: thrust 5-25 m/s^2 (a thrust-to-weight
     ratio of about 2.5, and enough collective thrust to keep the rotors well above idle),
     body rates up to 10 rad/s, and sections down to 20 ms (the T-RO paper's value).
+
+    Speed defaults for indoor flight with a VIO camera in rooms and hallways of 10-20 m:
+    ``max_speed_mps = 2.0`` (stopping from it takes about 1 m at a gentle 2 m/s^2, less than
+    the depth camera's reliable range, and keeps motion blur moderate) and
+    ``max_vertical_speed_mps = 1.0`` (PX4's indoor-safe climb and descent rates are of this
+    order, and descending fast into one's own downwash is what to avoid). ``inf`` disables
+    either (TOML configs take finite numbers only: use a large value there).
+    :func:`input_feasibility` (the T-RO test) ignores them;
+    :func:`dynamic_feasibility` checks both, exactly, along the whole trajectory.
     """
 
     f_min_mps2: float = 5.0
     f_max_mps2: float = 25.0
     omega_max_radps: float = 10.0
     min_section_s: float = 0.02
+    max_speed_mps: float = 2.0
+    max_vertical_speed_mps: float = 1.0
 
     def __post_init__(self) -> None:
         require(self.f_min_mps2 >= 0.0, "f_min_mps2", "must be >= 0")
         require(self.f_max_mps2 > self.f_min_mps2, "f_max_mps2", "must exceed f_min_mps2")
         require(self.omega_max_radps > 0.0, "omega_max_radps", "must be positive")
         require(self.min_section_s > 0.0, "min_section_s", "must be positive")
+        require(self.max_speed_mps > 0.0, "max_speed_mps", "must be positive (inf disables it)")
+        require(self.max_vertical_speed_mps > 0.0, "max_vertical_speed_mps", "must be positive (inf disables it)")
+
+    @property
+    def limits_speed(self) -> bool:
+        """True if either speed limit is finite."""
+        return bool(np.isfinite(self.max_speed_mps) or np.isfinite(self.max_vertical_speed_mps))
 
 
 def thrust(traj: MinJerkTrajectory, t, gravity_W=GRAVITY_W) -> np.ndarray:
@@ -219,6 +239,81 @@ def input_feasibility(traj: MinJerkTrajectory, limits: DynamicLimits, gravity_W=
     return verdict
 
 
+# --- speed limits --------------------------------------------------------------------------
+
+
+def _product_sum(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Coefficients (ascending) of ``sum_axis A_axis(t) B_axis(t)``; ``A (n, da, 3)``, ``B (n, db, 3)``."""
+    n, da, _ = A.shape
+    db = B.shape[1]
+    out = np.zeros((n, da + db - 1))
+    for i in range(da):
+        out[:, i: i + db] += np.einsum("nj,nkj->nk", A[:, i], B)
+    return out
+
+
+def max_speed(traj: MinJerkTrajectory) -> np.ndarray:
+    """Exact maximum over [0, T] of the speed ``|v(t)|``, ``(n,)`` (m/s); see :func:`peak_speeds`."""
+    T = traj.duration_s
+    zero = np.zeros(traj.n)
+    Cv, Ca = traj.power_coefficients(1), traj.power_coefficients(2)  # (n, 5, 3), (n, 4, 3)
+    t = np.concatenate([zero[:, None], T[:, None], _real_roots_clipped(_product_sum(Cv, Ca), zero, T)], axis=1)
+    v = traj.velocity(t)
+    return np.sqrt(np.max(np.sum(v * v, axis=-1), axis=1))
+
+
+def max_vertical_speed(traj: MinJerkTrajectory, vertical_W=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Exact maximum over [0, T] of ``|v(t) . up|``, ``(n,)`` (m/s); see :func:`peak_speeds`."""
+    up = np.asarray(vertical_W, dtype=float)
+    up = up / np.linalg.norm(up)
+    T = traj.duration_s
+    zero = np.zeros(traj.n)
+    Ca = traj.power_coefficients(2)
+    t = np.concatenate([zero[:, None], T[:, None], _real_roots_clipped(Ca @ up, zero, T)], axis=1)
+    return np.max(np.abs(traj.velocity(t) @ up), axis=1)
+
+
+def peak_speeds(traj: MinJerkTrajectory, vertical_W=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Exact maxima over [0, T] of the speed ``|v(t)|`` and of ``|v(t) . up|``, each ``(n,)`` (m/s).
+
+    ``|v|^2`` is a polynomial of degree 8: its maximum is at an end or at a real root of its
+    derivative ``2 v . a`` (degree 7); ``v . up`` is a quartic whose extremes are at the ends or
+    at roots of ``a . up`` (a cubic). Roots come from companion-matrix eigenvalues (their real
+    parts, clipped to [0, T]: extra evaluation points can only lower a maximum, never miss it),
+    so the result is exact to floating-point and root-finding accuracy (~1e-12 relative).
+    """
+    return max_speed(traj), max_vertical_speed(traj, vertical_W)
+
+
+def speed_feasible(traj: MinJerkTrajectory, limits: DynamicLimits, vertical_W=(0.0, 0.0, 1.0),
+                   peaks=None) -> np.ndarray:
+    """True where ``|v| <= max_speed_mps`` and ``|v . up| <= max_vertical_speed_mps`` on all of [0, T], ``(n,)``.
+
+    ``peaks``: the ``(speed, vertical)`` of :func:`peak_speeds` if the caller has them.
+    """
+    if not limits.limits_speed:
+        return np.ones(traj.n, dtype=bool)
+    speed, vertical = peak_speeds(traj, vertical_W) if peaks is None else peaks
+    return (speed <= limits.max_speed_mps) & (vertical <= limits.max_vertical_speed_mps)
+
+
+def dynamic_feasibility(traj: MinJerkTrajectory, limits: DynamicLimits, gravity_W=GRAVITY_W,
+                        peaks=None) -> np.ndarray:
+    """Speed limits, then the T-RO input test: ``(n,) int8`` :class:`InputFeasibility` codes.
+
+    ``INFEASIBLE_SPEED`` where a speed limit is exceeded anywhere on [0, T]; otherwise the
+    verdict of :func:`input_feasibility`. Up is minus the gravity direction. ``peaks``: as for
+    :func:`speed_feasible`.
+    """
+    g = np.asarray(gravity_W, dtype=float)
+    ok = speed_feasible(traj, limits, -g, peaks)
+    verdict = np.full(traj.n, int(InputFeasibility.INFEASIBLE_SPEED), dtype=np.int8)
+    if ok.any():
+        rows = np.flatnonzero(ok)
+        verdict[rows] = input_feasibility(traj if rows.size == traj.n else traj.take(rows), limits, g)
+    return verdict
+
+
 # --- position feasibility ----------------------------------------------------------------
 
 
@@ -242,21 +337,21 @@ def _real_roots_clipped(coeffs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> n
     """
     d1 = coeffs.shape[1]
     deg = d1 - 1
-    out = np.tile(lo[:, None], (1, deg))
-    scale = np.max(np.abs(coeffs), axis=1)
-    significant = np.abs(coeffs) > 1e-13 * np.where(scale > 0, scale, 1.0)[:, None]
+    out = np.repeat(lo[:, None], deg, axis=1)
+    mag = np.abs(coeffs)
+    scale = mag.max(axis=1)
+    significant = mag > 1e-13 * np.where(scale > 0, scale, 1.0)[:, None]
     eff = np.where(significant.any(axis=1), d1 - 1 - np.argmax(significant[:, ::-1], axis=1), 0)
-    for d in range(1, deg + 1):
-        rows = np.nonzero(eff == d)[0]
-        if not rows.size:
+    for d in ([deg] if np.all(eff == deg) else np.unique(eff)):
+        if d < 1:
             continue
+        rows = np.flatnonzero(eff == d)
         c = coeffs[rows, : d + 1]
         comp = np.zeros((rows.size, d, d))
         comp[:, 0, :] = -c[:, d - 1 :: -1] / c[:, d : d + 1]
         if d > 1:
             comp[:, np.arange(1, d), np.arange(d - 1)] = 1.0
-        roots = np.linalg.eigvals(comp).real
-        out[rows, :d] = roots
+        out[rows, :d] = np.linalg.eigvals(comp).real
     return np.clip(out, lo[:, None], hi[:, None])
 
 

@@ -398,6 +398,35 @@ else:  # pragma: no cover
     information_kernel = None
 
 
+def _log_det_shifted(lam, epsilon):
+    """``log det (Lambda + eps I)`` of each ``(P, 6, 6)`` matrix by Cholesky; NaN where it is not
+    positive definite (the caller falls back to LU for those)."""
+    P = lam.shape[0]
+    out = np.empty(P)
+    L = np.empty((6, 6))
+    for q in range(P):
+        total = 0.0
+        for j in range(6):
+            d = lam[q, j, j] + epsilon
+            for k in range(j):
+                d -= L[j, k] * L[j, k]
+            if not d > 0.0:
+                total = np.nan
+                break
+            L[j, j] = math.sqrt(d)
+            total += math.log(d)
+            for i in range(j + 1, 6):
+                x = lam[q, i, j]
+                for k in range(j):
+                    x -= L[i, k] * L[j, k]
+                L[i, j] = x / L[j, j]
+        out[q] = total
+    return out
+
+
+log_det_shifted = _jit()(_log_det_shifted) if HAVE_NUMBA else None
+
+
 def _bounds(pts):
     """Per-axis minimum and maximum of ``pts (n >= 1, 3)``."""
     lo = pts[0].copy()

@@ -1,16 +1,26 @@
 """One planning step: Algorithm 1 of the paper over a sampled candidate set, vectorised.
 
 ``plan(inputs, config, rng)`` samples ``n_traj`` minimum-jerk candidates in the camera's view
-(:mod:`agent.candidates`), scores them all at once with ``k_goal R_goal + k_perc R_perc``
-(:mod:`agent.rewards`), and returns the highest-scoring one that is input feasible (T-RO
-recursion), position feasible (half-spaces, with the vehicle radius as margin), free in the
-depth image and clear of every neighbour by ``d_safe`` — exactly the candidate that
-Algorithm 1 would keep after seeing the same set (ties go to the lower index). The checks run
-as a cascade on the candidates still in the running, so verdicts are reported for every
-candidate as far as they were evaluated. If none passes the result says so; the runtime then
-brakes to hover. ``score_trajectories`` scores arbitrary trajectories with the same objective
-(the runtime's hysteresis scores the rest of its current trajectory with it), and
-``check_trajectories`` runs every check on them.
+(:mod:`agent.candidates`, timed to respect the speed limits), scores them all at once with
+``k_goal R_goal + k_perc_eff R_perc`` (:mod:`agent.rewards`; ``k_perc_eff`` tapers near the
+goal, see :mod:`agent.planner_config`), and returns the highest-scoring one that is
+dynamically feasible (speed limits and the T-RO input test), position feasible (half-spaces,
+with the vehicle radius as margin), free in the depth image and clear of every neighbour by
+``d_safe`` -- exactly the candidate that Algorithm 1 would keep after seeing the same set (ties
+go to the lower index). If none passes the result says so; the runtime then brakes to hover
+(:func:`agent.brake.brake_trajectory`).
+
+Checks run lazily by default (``CheckStrategy.LAZY``): on the best candidates in descending
+reward, in chunks of ``first_check_chunk`` that double in size, each chunk as a cascade (each
+check only on the candidates that passed the previous ones), until a chunk holds a candidate
+that passes everything. The first such candidate in reward order is Algorithm 1's answer. The
+per-candidate verdicts of :class:`PlanResult` are therefore *as evaluated*: ``NOT_EVALUATED``
+(``NOT_EVALUATED_DYNAMIC`` in ``dynamic``) for candidates that were never reached or that failed
+an earlier check. ``CheckStrategy.ALL`` runs every check on every candidate instead (no
+cascade), and :func:`check_trajectories` does so for any trajectories.
+
+``score_trajectories`` scores arbitrary trajectories with the same objective (the runtime's
+hysteresis scores the rest of its current trajectory with it).
 
 Frames: everything in W (consensus frame). Times: 0 is the planning instant ("now");
 neighbours' trajectories carry their start relative to now.
@@ -26,9 +36,9 @@ import numpy as np
 from agent.attitude import sample_poses
 from agent.camera import CameraConfig
 from agent.candidates import sample_candidates
-from agent.collision import DepthView, inter_agent_clear, static_free
-from agent.feasibility import InputFeasibility, input_feasibility, position_feasible
-from agent.planner_config import PlannerConfig
+from agent.collision import DepthView, inter_agent_clear, peak_speed, static_free
+from agent.feasibility import GRAVITY_W, InputFeasibility, dynamic_feasibility, peak_speeds, position_feasible
+from agent.planner_config import CheckStrategy, PlannerConfig
 from agent.primitives import MinJerkTrajectory
 from agent.rewards import CameraViews, NeighbourViews, goal_reward, perception_scores, pose_times
 from protocol.errors import InputError
@@ -127,7 +137,8 @@ NOT_EVALUATED_DYNAMIC = -1  # code in ``PlanResult.dynamic`` for candidates neve
 @dataclass(frozen=True, eq=False)
 class TrajectoryScores:
     """Objective terms of ``n`` trajectories: ``r_goal`` (m/s), ``r_perc`` (nats), ``total``;
-    per pose ``(n, n_poses)``: times (s), visible and covisible feature counts."""
+    per pose ``(n, n_poses)``: times (s), visible and covisible feature counts;
+    ``perception_weight``: the ``k_perc`` used in ``total`` (after the taper)."""
 
     r_goal: np.ndarray
     r_perc: np.ndarray
@@ -135,11 +146,35 @@ class TrajectoryScores:
     pose_times_s: np.ndarray
     visible: np.ndarray
     covisible: np.ndarray
+    perception_weight: float = float("nan")
+    eligible: np.ndarray | None = None  # (n,) bool: within the progress floor (None: all)
+
+    def ranking(self) -> np.ndarray:
+        """Indices by preference: eligible before the rest, then descending ``total``, then index.
+
+        Algorithm 1's "descending reward" with the progress floor (see :mod:`agent.planner_config`).
+        """
+        n = self.total.shape[0]
+        eligible = np.ones(n, dtype=bool) if self.eligible is None else self.eligible
+        return np.lexsort((np.arange(n), -self.total, ~eligible))
 
 
 @dataclass(frozen=True, eq=False)
 class PlanResult:
-    """A planning step's outcome; ``index`` is -1 unless ``status`` is OK."""
+    """A planning step's outcome; ``index`` is -1 unless ``status`` is OK.
+
+    Per-candidate verdicts, each ``(n,)`` and *as evaluated* (see the module docstring):
+    ``dynamic`` holds :class:`InputFeasibility` codes (``INFEASIBLE_SPEED`` for the speed
+    limits) or ``NOT_EVALUATED_DYNAMIC``; ``position``, ``static`` and ``inter_agent`` hold
+    :class:`CheckOutcome` codes. ``order`` ranks all candidates by descending total reward.
+
+    ``counters`` (for logs): ``candidates`` (n); ``evaluated``, the candidates whose checks ran
+    (always the first ones of ``order``; all of them with ``CheckStrategy.ALL``);
+    ``check_rounds``, the chunks it took; then, among the evaluated, how many passed each check
+    *and all checks before it* (the cascade): ``input_feasible`` (speed limits and inputs),
+    ``position_feasible``, ``static_free``, ``agents_clear``; and ``speed_limited``, how many
+    failed the speed limits.
+    """
 
     status: PlanStatus
     candidates: MinJerkTrajectory
@@ -153,6 +188,12 @@ class PlanResult:
     yaw_policy: YawPolicy
     yaw_rad: float
     counters: dict[str, int] = field(default_factory=dict)
+    checks: CheckStrategy = CheckStrategy.LAZY
+
+    @property
+    def evaluated(self) -> np.ndarray:
+        """``(n,)`` bool: the candidates whose checks ran (at least the dynamic one)."""
+        return self.dynamic != NOT_EVALUATED_DYNAMIC
 
     @property
     def ok(self) -> bool:
@@ -178,6 +219,7 @@ class PlanResult:
 
 
 def _neighbour_views(inputs: PlannerInputs, config: PlannerConfig, t: np.ndarray) -> list[NeighbourViews]:
+    """Each neighbour's camera poses at the candidates' pose times ``t (n, k)`` (held after its end)."""
     views = []
     for nb in inputs.neighbours:
         cam = nb.camera or config.camera
@@ -189,10 +231,11 @@ def _neighbour_views(inputs: PlannerInputs, config: PlannerConfig, t: np.ndarray
 
 def score_trajectories(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig,
                        yaw_policy: YawPolicy | None = None, yaw_rad=None) -> TrajectoryScores:
-    """``k_goal R_goal + k_perc R_perc`` of given trajectories (time 0 = now), with counts.
+    """``k_goal R_goal + k_perc_eff R_perc`` of given trajectories (time 0 = now), with counts.
 
-    Yaw defaults to the configured policy from ``inputs.yaw0_rad``. The perception terms and
-    counts are computed even when ``k_perc == 0`` (evaluations compare the counts).
+    ``k_perc_eff`` is ``config.perception_weight`` at the distance from ``inputs.p0_W`` to the
+    goal. Yaw defaults to the configured policy from ``inputs.yaw0_rad``. The perception terms
+    and counts are computed even when the weight is 0 (evaluations compare the counts).
     """
     policy = config.yaw_policy if yaw_policy is None else yaw_policy
     yaw = inputs.yaw0_rad if yaw_rad is None else yaw_rad
@@ -202,72 +245,155 @@ def score_trajectories(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: 
     perc = perception_scores(views, inputs.points_W, config.camera, config.perception,
                              _neighbour_views(inputs, config, t))
     r_goal = goal_reward(trajs, inputs.goal_W)
-    total = config.k_goal * r_goal + config.k_perc * perc.r_perc
-    return TrajectoryScores(r_goal, perc.r_perc, total, t, perc.visible, perc.covisible)
+    k_perc = config.perception_weight(float(np.linalg.norm(inputs.goal_W - inputs.p0_W)))
+    total = config.k_goal * r_goal + k_perc * perc.r_perc
+    return TrajectoryScores(r_goal, perc.r_perc, total, t, perc.visible, perc.covisible, k_perc,
+                            progress_eligible(r_goal, config.progress_floor))
 
 
-def _static(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig):
-    s = config.safety
-    return static_free(trajs, inputs.depth, inputs.p0_W, vehicle_radius_m=s.vehicle_radius_m,
-                       depth_margin_m=s.depth_margin_m, start_free_radius_m=s.start_free_radius_m,
-                       spacing_m=s.collision_spacing_m)
+def progress_eligible(r_goal: np.ndarray, progress_floor: float) -> np.ndarray:
+    """``(n,)`` bool: ``R_goal >= R_max - (1 - rho) |R_max|`` with ``R_max`` the best ``R_goal`` of the set.
+
+    ``rho = progress_floor`` (0: every candidate is eligible). For ``R_max > 0`` this is
+    ``R_goal >= rho R_max``; when every candidate recedes it keeps those within the same
+    fraction of the least bad one.
+    """
+    r_goal = np.asarray(r_goal, dtype=float)
+    if progress_floor <= 0.0 or r_goal.size == 0:
+        return np.ones(r_goal.shape, dtype=bool)
+    r_max = float(r_goal.max())
+    return r_goal >= r_max - (1.0 - progress_floor) * abs(r_max)
+
+
+class _Checks:
+    """The checks of Algorithm 1 on a candidate set, run on demand and remembered.
+
+    What the checks share is computed once: each candidate's exact peak speeds (the speed limit,
+    and the sample spacing of both collision checks) and each neighbour's peak speed.
+    """
+
+    def __init__(self, cands: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig):
+        self.cands, self.inputs, self.config = cands, inputs, config
+        n = cands.n
+        self.dynamic = np.full(n, NOT_EVALUATED_DYNAMIC, dtype=np.int8)
+        self.position = np.full(n, int(CheckOutcome.NOT_EVALUATED), dtype=np.int8)
+        self.static = self.position.copy()
+        self.inter_agent = self.position.copy()
+        self.speed_bound = np.full(n, np.nan)
+        self._neighbours = None
+
+    def neighbours(self):
+        if self._neighbours is None:
+            self._neighbours = [(nb.trajectory, nb.start_rel_s, float(peak_speed(nb.trajectory)[0]))
+                                for nb in self.inputs.neighbours]
+        return self._neighbours
+
+    def _mark(self, target: np.ndarray, idx: np.ndarray, passed: np.ndarray) -> None:
+        target[idx] = np.where(passed, int(CheckOutcome.PASS), int(CheckOutcome.FAIL))
+
+    def dynamic_on(self, idx: np.ndarray) -> np.ndarray:
+        sub = self.cands.take(idx)
+        up = -GRAVITY_W / np.linalg.norm(GRAVITY_W)
+        speed, vertical = peak_speeds(sub, up)
+        self.speed_bound[idx] = speed * (1.0 + 1e-9) + 1e-3
+        self.dynamic[idx] = dynamic_feasibility(sub, self.config.limits, peaks=(speed, vertical))
+        return self.dynamic[idx] == int(InputFeasibility.FEASIBLE)
+
+    def position_on(self, idx: np.ndarray) -> np.ndarray:
+        s = self.config.safety
+        ok = position_feasible(self.cands.take(idx), s.half_spaces, s.vehicle_radius_m)
+        self._mark(self.position, idx, ok)
+        return ok
+
+    def static_on(self, idx: np.ndarray) -> np.ndarray:
+        s = self.config.safety
+        ok = static_free(self.cands.take(idx), self.inputs.depth, self.inputs.p0_W, vehicle_radius_m=s.vehicle_radius_m,
+                         depth_margin_m=s.depth_margin_m, start_free_radius_m=s.start_free_radius_m,
+                         spacing_m=s.collision_spacing_m, speed_bound=self.speed_bound[idx])
+        self._mark(self.static, idx, ok)
+        return ok
+
+    def inter_agent_on(self, idx: np.ndarray) -> np.ndarray:
+        s = self.config.safety
+        ok = inter_agent_clear(self.cands.take(idx), self.neighbours(), s.d_safe_m, s.collision_spacing_m,
+                               speed_bound=self.speed_bound[idx])
+        self._mark(self.inter_agent, idx, ok)
+        return ok
+
+    def cascade(self, idx: np.ndarray) -> np.ndarray:
+        """All checks on ``idx``, each on the survivors of the previous ones; ``(len(idx),)`` bool."""
+        alive = idx
+        for check in (self.dynamic_on, self.position_on, self.static_on, self.inter_agent_on):
+            if not alive.size:
+                break
+            alive = alive[check(alive)]
+        return np.isin(idx, alive)
+
+    def everything(self) -> np.ndarray:
+        """Every check on every candidate (no cascade); ``(n,)`` bool: passed all."""
+        idx = np.arange(self.cands.n)
+        ok = self.dynamic_on(idx)
+        ok &= self.position_on(idx)
+        ok &= self.static_on(idx)
+        ok &= self.inter_agent_on(idx)
+        return ok
 
 
 def check_trajectories(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig) -> dict[str, np.ndarray]:
-    """Every check on every trajectory: ``dynamic`` (InputFeasibility codes), ``position``,
-    ``static``, ``inter_agent`` (bool), each ``(n,)``."""
-    s = config.safety
-    return {
-        "dynamic": input_feasibility(trajs, config.limits),
-        "position": position_feasible(trajs, s.half_spaces, s.vehicle_radius_m),
-        "static": _static(trajs, inputs, config),
-        "inter_agent": inter_agent_clear(trajs, [(nb.trajectory, nb.start_rel_s) for nb in inputs.neighbours],
-                                         s.d_safe_m, s.collision_spacing_m),
-    }
+    """Every check on every trajectory: ``dynamic`` (:class:`InputFeasibility` codes, including
+    ``INFEASIBLE_SPEED``), ``position``, ``static``, ``inter_agent`` (bool), each ``(n,)``."""
+    checks = _Checks(trajs, inputs, config)
+    checks.everything()
+    passed = int(CheckOutcome.PASS)
+    return {"dynamic": checks.dynamic.copy(), "position": checks.position == passed,
+            "static": checks.static == passed, "inter_agent": checks.inter_agent == passed}
 
 
-def _outcome(mask_evaluated: np.ndarray, passed: np.ndarray) -> np.ndarray:
-    out = np.full(mask_evaluated.shape, int(CheckOutcome.NOT_EVALUATED), dtype=np.int8)
-    out[mask_evaluated] = np.where(passed, int(CheckOutcome.PASS), int(CheckOutcome.FAIL))
-    return out
+def _first_passing(checks: _Checks, order: np.ndarray, first_chunk: int) -> tuple[int, int, int]:
+    """Algorithm 1, lazily: ``(index or -1, candidates evaluated, rounds)``."""
+    start, size, rounds = 0, first_chunk, 0
+    while start < order.size:
+        idx = order[start:start + size]
+        rounds += 1
+        passed = checks.cascade(idx)
+        if passed.any():
+            return int(idx[np.argmax(passed)]), start + idx.size, rounds
+        start += idx.size
+        size *= 2
+    return -1, order.size, rounds
 
 
 def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator) -> PlanResult:
     """One planning step (Algorithm 1); see the module docstring."""
-    cands = sample_candidates(inputs.p0_W, inputs.v0_W, inputs.a0_W, inputs.T_W_B, config.camera, config.sampling, rng)
+    cands = sample_candidates(inputs.p0_W, inputs.v0_W, inputs.a0_W, inputs.T_W_B, config.camera, config.sampling, rng,
+                              limits=config.limits, up_W=-GRAVITY_W / np.linalg.norm(GRAVITY_W))
     scores = score_trajectories(cands, inputs, config)
     n = cands.n
-    order = np.lexsort((np.arange(n), -scores.total))  # descending reward, ties by index
-    s = config.safety
-    # Cascade: each check only on the candidates that passed the previous ones.
-    dynamic = input_feasibility(cands, config.limits)
-    alive = dynamic == int(InputFeasibility.FEASIBLE)
-    ev = alive.copy()
-    pos_ok = position_feasible(cands.take(np.flatnonzero(ev)), s.half_spaces, s.vehicle_radius_m) if ev.any() else []
-    position = _outcome(ev, np.asarray(pos_ok, dtype=bool))
-    alive = position == int(CheckOutcome.PASS)
-    ev = alive.copy()
-    st_ok = _static(cands.take(np.flatnonzero(ev)), inputs, config) if ev.any() else []
-    static = _outcome(ev, np.asarray(st_ok, dtype=bool))
-    alive = static == int(CheckOutcome.PASS)
-    ev = alive.copy()
-    neigh = [(nb.trajectory, nb.start_rel_s) for nb in inputs.neighbours]
-    ia_ok = (inter_agent_clear(cands.take(np.flatnonzero(ev)), neigh, s.d_safe_m, s.collision_spacing_m)
-             if ev.any() else [])
-    inter = _outcome(ev, np.asarray(ia_ok, dtype=bool))
-    passed = inter == int(CheckOutcome.PASS)
-    ranked = order[passed[order]]
-    if ranked.size:
-        status, index = PlanStatus.OK, int(ranked[0])
+    order = scores.ranking()
+    checks = _Checks(cands, inputs, config)
+    if config.checks is CheckStrategy.ALL:
+        passed = checks.everything()
+        ranked = order[passed[order]]
+        index, n_evaluated, rounds = (int(ranked[0]) if ranked.size else -1), n, 1
+    else:
+        index, n_evaluated, rounds = _first_passing(checks, order, config.first_check_chunk)
+    if index >= 0:
+        status = PlanStatus.OK
     else:
         status = PlanStatus.NO_DEPTH_IMAGE if inputs.depth is None else PlanStatus.NO_FEASIBLE_CANDIDATE
-        index = -1
+    evaluated = checks.dynamic != NOT_EVALUATED_DYNAMIC
+    feasible = checks.dynamic == int(InputFeasibility.FEASIBLE)
+    pos_ok = feasible & (checks.position == int(CheckOutcome.PASS))
+    static_ok = pos_ok & (checks.static == int(CheckOutcome.PASS))
     counters = {
         "candidates": n,
-        "input_feasible": int(np.sum(dynamic == int(InputFeasibility.FEASIBLE))),
-        "position_feasible": int(np.sum(position == int(CheckOutcome.PASS))),
-        "static_free": int(np.sum(static == int(CheckOutcome.PASS))),
-        "agents_clear": int(np.sum(passed)),
+        "evaluated": int(n_evaluated),
+        "check_rounds": int(rounds),
+        "input_feasible": int(np.sum(feasible)),
+        "position_feasible": int(np.sum(pos_ok)),
+        "static_free": int(np.sum(static_ok)),
+        "agents_clear": int(np.sum(static_ok & (checks.inter_agent == int(CheckOutcome.PASS)))),
+        "speed_limited": int(np.sum(evaluated & (checks.dynamic == int(InputFeasibility.INFEASIBLE_SPEED)))),
     }
-    return PlanResult(status, cands, scores, order, dynamic, position, static, inter, index, config.yaw_policy,
-                      float(inputs.yaw0_rad), counters)
+    return PlanResult(status, cands, scores, order, checks.dynamic, checks.position, checks.static, checks.inter_agent,
+                      index, config.yaw_policy, float(inputs.yaw0_rad), counters, config.checks)

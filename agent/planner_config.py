@@ -1,21 +1,45 @@
 """Planner configuration: frozen dataclasses, loadable from TOML with ``protocol.config``.
 
-Weights. ``R_goal`` is in m/s (candidates here make roughly -2 to +6 m/s) and ``R_perc`` in nats
-(mean log det of a 6x6 information matrix: ~50-60 for a pose seeing ~100 features, +4.2 per
-doubling of the features, ``6 ln eps = -27.6`` for a blind pose). ``k_goal = 1``,
-``k_perc = 0.02`` values a doubling of the visible features (4.2 nats) like 0.08 m/s of goal
-progress and a fully blind pose (of ten) like ~0.16 m/s. Measured in the floor-and-wall scene
-(features on the wall only, ``tests/test_planner.py``, 10 seeds): single steps see ~2.7x the
-features of the perception-agnostic choice (62 vs 23 per pose) for ~7 % less progress (4.65 vs
-5.0 m/s); a receding-horizon flight to a goal 3 m from the wall reaches it (0.08 m). Known
-trade-off: for a goal 4-6 m away from the only features the agent settles 1-1.6 m short (the
-perception term wins once little progress is left), where k_perc = 0 gets within 0.3 m; with
-k_perc = 0.05 single steps see ~6x the features for ~27 % less progress. ``k_perc = 0`` is the
-perception-agnostic baseline. The evaluation issue tunes these with full runs.
+Weights. ``R_goal`` is in m/s (at most the mean speed, so at most ~2 m/s under the default
+speed limit) and ``R_perc`` in nats (mean log det of a 6x6 information matrix: ~50-60 for a
+pose seeing ~100 features, +4.2 per doubling of the features, ``6 ln eps = -27.6`` for a blind
+pose). With ``k_goal = 1`` and ``k_perc = 0.03`` a doubling of the visible features (4.2
+nats) is worth 0.13 m/s of goal progress and a fully blind pose (of ten) ~0.25 m/s.
+``k_perc = 0`` is the perception-agnostic baseline. The evaluation issue tunes these with full
+runs; the measured effect of the defaults is in ``docs/planner.md``.
+
+Getting to the goal. With a constant ``k_perc`` a perception-aware agent whose goal lies away
+from the only features stops short of it (1-1.6 m for a goal 4-6 m from a textured wall with
+the former weights; several metres with larger weights): ``R_goal`` cannot exceed the
+remaining distance over the duration, so near the goal it vanishes while ``R_perc``
+differences between looking at the features or not do not. Two terms of the objective fix it:
+
+* the progress floor (``progress_floor = rho``, an epsilon-constraint): Algorithm 1 ranks first
+  the candidates whose ``R_goal`` is at least ``rho`` times the best ``R_goal`` of the set, by
+  total reward, and only then the others. Perception may cost at most ``1 - rho`` of the
+  available progress, whatever ``k_perc`` is, so an agent never stalls away from its goal (the
+  Fig. 4 trade-off stays: within the floor, the perception term decides);
+* the taper (``perception_taper_m = d_t``): ``k_perc_eff = k_perc * min(1, d / d_t)^2`` with
+  ``d`` the distance from the current position to the goal. Progress near the goal scales with
+  ``d``; the perception term, scaled by ``d^2``, then vanishes faster, so the final approach is
+  the perception-agnostic one and so is the final error. ``d_t = 4 m`` is about the distance
+  one candidate covers at the speed limit (2 m/s for 2 s). 0 disables it.
+
+Measured in the floor-and-wall scene (features on the wall only, goals 4-6 m from it, 12
+receding-horizon flights, ``tests/test_planner.py`` and ``docs/planner.md``): the defaults see
+~20 % more features along the way and pass within ~0.1-0.2 m of the goal (agnostic: ~0.05-0.2
+m); without floor and taper, ``k_perc = 0.05`` stalls 2-3 m short in a quarter of the flights.
+
+Checks (``checks``). ``LAZY`` (default) runs the checks of Algorithm 1 only on the best
+candidates, in descending reward, in chunks of ``first_check_chunk``, then twice, four times
+... as many, until one passes: the same result as checking everything, in a fraction of the
+time. ``ALL`` runs every check on every candidate (evaluations and figures that want every
+verdict).
 """
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
 
 from agent.camera import CameraConfig
@@ -53,14 +77,25 @@ class SafetyConfig:
         require(self.collision_spacing_m > 0.0, "collision_spacing_m", "must be positive")
 
 
+class CheckStrategy(enum.Enum):
+    """Which candidates the checks run on (see the module docstring)."""
+
+    LAZY = "lazy"  # in reward order, chunk by chunk, until one passes (Algorithm 1)
+    ALL = "all"  # every check on every candidate
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
-    """All planner parameters (see the module docstring for the weights)."""
+    """All planner parameters (see the module docstring for the weights, the taper and the checks)."""
 
     k_goal: float = 1.0
-    k_perc: float = 0.02
+    k_perc: float = 0.03
+    perception_taper_m: float = 4.0
+    progress_floor: float = 0.7
     yaw_policy: YawPolicy = YawPolicy.VELOCITY
     min_yaw_speed_mps: float = 0.3
+    checks: CheckStrategy = CheckStrategy.LAZY
+    first_check_chunk: int = 4
     sampling: CandidateConfig = field(default_factory=CandidateConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     limits: DynamicLimits = field(default_factory=DynamicLimits)
@@ -71,3 +106,12 @@ class PlannerConfig:
         require(self.k_goal >= 0.0, "k_goal", "must be >= 0")
         require(self.k_perc >= 0.0, "k_perc", "must be >= 0")
         require(self.min_yaw_speed_mps > 0.0, "min_yaw_speed_mps", "must be positive")
+        require(self.perception_taper_m >= 0.0, "perception_taper_m", "must be >= 0 (0 disables the taper)")
+        require(self.first_check_chunk >= 1, "first_check_chunk", "must be >= 1")
+        require(0.0 <= self.progress_floor < 1.0, "progress_floor", "must be in [0, 1) (0 disables it)")
+
+    def perception_weight(self, distance_to_goal_m: float) -> float:
+        """``k_perc`` scaled by the taper at this distance to the goal (see the module docstring)."""
+        if self.perception_taper_m <= 0.0:
+            return self.k_perc
+        return self.k_perc * min(1.0, max(0.0, float(distance_to_goal_m)) / self.perception_taper_m) ** 2

@@ -35,12 +35,15 @@ trajectories (-> ``(n, n_t, 3)``) or ``(n, n_t)`` per trajectory (-> ``(n, n_t, 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
 from protocol.errors import InputError
 from protocol.messages import TrajectoryPlan, YawPolicy
+
+_INV_FACTORIAL = 1.0 / np.array([1.0, 1.0, 2.0, 6.0, 24.0, 120.0])
 
 
 def min_jerk_coefficients(
@@ -188,10 +191,24 @@ class MinJerkTrajectory:
         idx = np.atleast_1d(np.asarray(index))
         if idx.dtype != bool:
             idx = idx.astype(np.intp)
-        return MinJerkTrajectory(
+        return MinJerkTrajectory._validated(
             self.p0[idx], self.v0[idx], self.a0[idx], self.alpha[idx], self.beta[idx], self.gamma[idx],
             self.duration_s[idx],
         )
+
+    @classmethod
+    def _validated(cls, p0, v0, a0, alpha, beta, gamma, duration_s) -> MinJerkTrajectory:
+        """Construction from arrays already known valid (rows of a validated batch): no checks.
+
+        Sub-batches are taken in the planner's hot path, where re-validating costs more than the work.
+        """
+        obj = object.__new__(cls)
+        for name, a in zip(("p0", "v0", "a0", "alpha", "beta", "gamma", "duration_s"),
+                           (p0, v0, a0, alpha, beta, gamma, duration_s), strict=True):
+            a = np.ascontiguousarray(a, dtype=float)
+            a.flags.writeable = False
+            object.__setattr__(obj, name, a)
+        return obj
 
     def tail(self, t0_s) -> MinJerkTrajectory:
         """The remaining part after ``t0_s`` (scalar or ``(n,)``, ``0 <= t0 < T``), re-timed to start at 0.
@@ -219,22 +236,59 @@ class MinJerkTrajectory:
             return t, False
         raise InputError("t", f"times must be a scalar, (n_t,) or ({self.n}, n_t); got {t.shape}")
 
-    def _coefficients(self, order: int) -> np.ndarray:
-        """Power-basis coefficients ``(n, 6 - order, 3)`` of derivative ``order`` (ascending powers)."""
-        cols = [self.p0, self.v0, self.a0, self.gamma, self.beta, self.alpha]  # k-th derivative at 0
-        fact = [1.0, 1.0, 2.0, 6.0, 24.0, 120.0]
-        return np.stack([cols[k] / fact[k - order] for k in range(order, 6)], axis=1)
+    @functools.cached_property
+    def _taylor(self) -> np.ndarray:
+        """``(n, 6, 3)``: the derivatives 0..5 at t = 0 (p0, v0, a0, gamma, beta, alpha)."""
+        taylor = np.stack([self.p0, self.v0, self.a0, self.gamma, self.beta, self.alpha], axis=1)
+        taylor.flags.writeable = False
+        return taylor
+
+    def power_coefficients(self, order: int = 0) -> np.ndarray:
+        """Power-basis coefficients of derivative ``order`` (0 = position ... 5), ``(n, 6 - order, 3)``.
+
+        Row ``k`` multiplies ``t^k``: derivative ``order`` at ``t`` is ``sum_k C[:, k] t^k``
+        (in W, units m/s^order), ``C[:, k] = s^(order + k)(0) / k!``. A fresh array.
+        """
+        if not 0 <= order <= 5:
+            raise InputError("order", f"a quintic has derivatives 0..5, got {order}")
+        return self._taylor[:, order:] * _INV_FACTORIAL[: 6 - order, None]
+
+    @staticmethod
+    def _powers(tt: np.ndarray, m: int) -> np.ndarray:
+        """``t^0 .. t^(m-1)`` along a new last axis."""
+        powers = np.empty((*tt.shape, m))
+        powers[..., 0] = 1.0
+        if m > 1:
+            powers[..., 1] = tt
+        for k in range(2, m):
+            np.multiply(powers[..., k - 1], tt, out=powers[..., k])
+        return powers
+
+    def derivatives(self, t, max_order: int = 3) -> tuple[np.ndarray, ...]:
+        """Derivatives ``0 .. max_order`` at times ``t`` (shapes as for :meth:`position`), in one pass.
+
+        One shared table of time powers and one batched product with the stacked coefficients:
+        much cheaper than separate calls when several derivatives are needed (pose sampling).
+        """
+        if not 0 <= max_order <= 5:
+            raise InputError("max_order", f"a quintic has derivatives 0..5, got {max_order}")
+        tt, scalar = self._times(t)
+        C = np.zeros((self.n, 6, 3 * (max_order + 1)))
+        for order in range(max_order + 1):
+            C[:, : 6 - order, 3 * order: 3 * order + 3] = self.power_coefficients(order)
+        out = self._powers(tt, 6) @ C  # (n, n_t, 3 (max_order + 1))
+        if scalar:
+            out = out[:, 0]
+        return tuple(out[..., 3 * k: 3 * k + 3] for k in range(max_order + 1))
 
     def _poly(self, t, order: int) -> np.ndarray:
         """Derivative ``order`` (0 = position ... 4 = snap) at times ``t``, ``(n, n_t, 3)``.
 
-        Evaluated as one batched matrix product of the time powers with the coefficients.
+        One batched product of the time powers with the power-basis coefficients.
         """
         tt, scalar = self._times(t)
-        C = self._coefficients(order)
-        powers = np.cumprod(np.concatenate([np.ones((*tt.shape, 1)), np.repeat(tt[..., None], C.shape[1] - 1, -1)],
-                                           axis=-1), axis=-1)
-        out = powers @ C
+        C = self.power_coefficients(order)
+        out = self._powers(tt, C.shape[1]) @ C
         return out[:, 0] if scalar else out
 
     def position(self, t) -> np.ndarray:

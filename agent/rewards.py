@@ -44,7 +44,7 @@ from agent.information import (
     measurement_information_camera,
     prior_information_camera,
 )
-from agent.information_kernel import HAVE_NUMBA, build_grid, information_kernel, single_cell
+from agent.information_kernel import HAVE_NUMBA, build_grid, information_kernel, log_det_shifted, single_cell
 from agent.primitives import MinJerkTrajectory
 from protocol.config import require
 from protocol.errors import InputError
@@ -237,9 +237,24 @@ def information_matrices(views: CameraViews, points_W, camera: CameraConfig, con
 
 
 def log_det_information(lam: np.ndarray, epsilon: float) -> np.ndarray:
-    """``log det (Lambda + eps I)`` over the last two axes."""
-    sign, logdet = np.linalg.slogdet(lam + epsilon * np.eye(6))
-    return np.where(sign > 0, logdet, -np.inf)
+    """``log det (Lambda + eps I)`` over the last two axes.
+
+    By a compiled Cholesky where numba is installed (``Lambda`` is positive semi-definite, so
+    ``Lambda + eps I`` is positive definite), else, and for any matrix where that fails, by LU
+    (``-inf`` for a non-positive determinant).
+    """
+    lam = np.asarray(lam, dtype=float)
+    flat = np.ascontiguousarray(lam.reshape(-1, 6, 6))
+    if HAVE_NUMBA:
+        out = log_det_shifted(flat, float(epsilon))
+        bad = np.isnan(out)
+    else:  # pragma: no cover
+        out = np.empty(flat.shape[0])
+        bad = np.ones(flat.shape[0], dtype=bool)
+    if bad.any():
+        sign, logdet = np.linalg.slogdet(flat[bad] + epsilon * np.eye(6))
+        out[bad] = np.where(sign > 0, logdet, -np.inf)
+    return out.reshape(lam.shape[:-2])
 
 
 def perception_scores(views: CameraViews, points_W, camera: CameraConfig, config: PerceptionConfig,

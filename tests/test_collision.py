@@ -8,7 +8,7 @@ from agent.camera import CameraConfig
 from agent.collision import DepthView, inter_agent_clear, neighbour_distance_bound, path_samples, static_free
 from agent.geometry import make_transform, rot_z
 from agent.primitives import MinJerkTrajectory
-from launch_scripts.bench_planner import render_depth
+from launch_scripts.planner_scenes import render_depth
 from protocol.messages import DepthImage
 
 CAM = CameraConfig()

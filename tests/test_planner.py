@@ -1,4 +1,5 @@
-"""Algorithm 1: equivalence with the plain loop, Fig. 4 effect, head-on agents, receding horizon."""
+"""Algorithm 1: equivalence with the plain loop (lazy and full checks), Fig. 4 effect, head-on agents,
+arrival of the perception-aware agent, the objective's taper and progress floor, configs."""
 
 from __future__ import annotations
 
@@ -7,20 +8,24 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.feasibility import InputFeasibility
+from agent.attitude import sample_poses
+from agent.feasibility import DynamicLimits, HalfSpace, InputFeasibility
 from agent.geometry import make_transform, rot_z
+from agent.information import camera_point
 from agent.planner import (
+    NOT_EVALUATED_DYNAMIC,
     CheckOutcome,
     Neighbour,
     PlannerInputs,
     PlanStatus,
     check_trajectories,
     plan,
+    progress_eligible,
     score_trajectories,
 )
-from agent.planner_config import PlannerConfig
+from agent.planner_config import CheckStrategy, PlannerConfig
 from agent.primitives import MinJerkTrajectory
-from launch_scripts.bench_planner import render_depth, wall_scene
+from launch_scripts.planner_scenes import render_depth, wall_scene
 from protocol.config import config_from_dict, config_to_dict
 from protocol.errors import ConfigError, InputError
 from protocol.messages import YawPolicy
@@ -40,36 +45,88 @@ def wall():
     return wall_scene(np.random.default_rng(3), 1500)
 
 
+def _algorithm_1(result, checks):
+    """The paper's loop, written plainly: the best-ranked candidate that passes every check.
+
+    "Best" is the planner's ranking: within the progress floor first, then by total reward
+    (ties by index).
+    """
+    scores = result.scores
+    best, best_key = None, None
+    for c in range(result.candidates.n):
+        ok = (checks["dynamic"][c] == InputFeasibility.FEASIBLE and checks["position"][c] and checks["static"][c]
+              and checks["inter_agent"][c])
+        key = (bool(scores.eligible[c]), scores.total[c])
+        if ok and (best_key is None or key > best_key):
+            best, best_key = c, key
+    return best
+
+
+def _hard_scene(pts, planes):
+    """A start where the best candidates fail every kind of check: thrust-limited inputs, a
+    ceiling half-space, a box in the depth image, a neighbour crossing ahead."""
+    config = replace(CFG, limits=DynamicLimits(f_max_mps2=12.0, omega_max_radps=3.0),
+                     safety=replace(CFG.safety, half_spaces=(HalfSpace(), HalfSpace((0, 0, 2.1), (0, 0, -1)))))
+    nb = Neighbour("b", MinJerkTrajectory.from_boundary([2.0, -1.5, 1.6], [0, 0, 0], [0, 0, 0], [[2.0, 1.5, 1.6]], 2.0,
+                                                        vf=[[0, 0, 0]], af=[[0, 0, 0]]), -0.3)
+    inputs = _inputs([0, 0, 1.5], 0.0, [20, 0, 1.5], pts, planes, v0=[1.5, 0, 0.3], a0=[0.5, 0, 0.5],
+                     neighbours=[nb], boxes=[((2.4, -0.2, 0.0), (2.8, 0.6, 3.0))])
+    return inputs, config
+
+
 def test_result_equals_algorithm_1_over_the_same_candidates(wall):
     pts, planes = wall
-    nb = Neighbour("b", MinJerkTrajectory.from_boundary([3, 1, 1.5], [0, 0, 0], [0, 0, 0], [[4, -1, 1.5]], 2.0),
-                   -0.3)
-    inputs = _inputs([0, 0, 1.5], 0.0, [20, -6, 1.5], pts, planes, v0=[1, 0, 0], neighbours=[nb],
-                     boxes=[((5.0, -1.0, 0.0), (5.5, 1.0, 3.0))])
-    for seed in range(4):
-        result = plan(inputs, CFG, np.random.default_rng(seed))
-        checks = check_trajectories(result.candidates, inputs, CFG)
-        # The paper's loop, written plainly.
-        best, best_reward = None, -np.inf
-        for c in range(result.candidates.n):
-            reward = result.scores.total[c]
-            if reward > best_reward and checks["dynamic"][c] == InputFeasibility.FEASIBLE and checks["position"][c] \
-                    and checks["static"][c] and checks["inter_agent"][c]:
-                best, best_reward = c, reward
-        assert result.ok and result.index == best
-        # Reported verdicts agree with the full checks wherever they were evaluated.
+    inputs, config = _hard_scene(pts, planes)
+    failed_before_choice = set()
+    for seed in range(8):
+        result = plan(inputs, config, np.random.default_rng(seed))
+        checks = check_trajectories(result.candidates, inputs, config)
+        assert result.ok and result.index == _algorithm_1(result, checks)
+        # The whole-set strategy and a different chunk size find the same candidate.
+        full = plan(inputs, replace(config, checks=CheckStrategy.ALL), np.random.default_rng(seed))
+        one = plan(inputs, replace(config, first_check_chunk=1), np.random.default_rng(seed))
+        assert full.index == result.index == one.index and full.counters["evaluated"] == 100
+        np.testing.assert_array_equal(full.dynamic, checks["dynamic"])
         for name in ("position", "static", "inter_agent"):
+            np.testing.assert_array_equal(getattr(full, name) == CheckOutcome.PASS, checks[name])
+            # Lazy verdicts agree with the full checks wherever they were evaluated.
             got = getattr(result, name)
             ev = got != CheckOutcome.NOT_EVALUATED
             np.testing.assert_array_equal(got[ev] == CheckOutcome.PASS, checks[name][ev])
-        assert np.any(result.static == CheckOutcome.FAIL)  # the box mattered
-        np.testing.assert_array_equal(result.dynamic, checks["dynamic"])
-        assert result.visible_counts.shape == (CFG.perception.n_poses,)
+        ev = result.evaluated
+        np.testing.assert_array_equal(result.dynamic[ev], checks["dynamic"][ev])
+        # Evaluated candidates are a prefix of the ranking; the counters say how many.
+        n_ev = result.counters["evaluated"]
+        assert ev.sum() == n_ev and ev[result.order[:n_ev]].all() and not ev[result.order[n_ev:]].any()
+        assert np.all(result.dynamic[~ev] == NOT_EVALUATED_DYNAMIC) and n_ev < 100
+        np.testing.assert_array_equal(result.order, result.scores.ranking())
+        # What made the better-ranked candidates fail.
+        rank = int(np.flatnonzero(result.order == result.index)[0])
+        for c in result.order[:rank]:
+            if checks["dynamic"][c] != InputFeasibility.FEASIBLE:
+                failed_before_choice.add("dynamic")
+            elif not checks["position"][c]:
+                failed_before_choice.add("position")
+            elif not checks["static"][c]:
+                failed_before_choice.add("static")
+            elif not checks["inter_agent"][c]:
+                failed_before_choice.add("inter_agent")
+        assert result.visible_counts.shape == (config.perception.n_poses,)
         msg = result.to_plan_message("a", 1, 10**9)
-        assert msg.yaw_policy is CFG.yaw_policy and msg.duration_s == result.candidates.duration_s[result.index]
-        # Same seed, same result.
-        again = plan(inputs, CFG, np.random.default_rng(seed))
+        assert msg.yaw_policy is config.yaw_policy and msg.duration_s == result.candidates.duration_s[result.index]
+        again = plan(inputs, config, np.random.default_rng(seed))  # same seed, same result
         assert again.index == result.index and np.array_equal(again.scores.total, result.scores.total)
+    assert failed_before_choice == {"dynamic", "position", "static", "inter_agent"}
+
+
+def test_no_feasible_candidate_is_reported(wall):
+    pts, planes = wall
+    inputs, config = _hard_scene(pts, planes)
+    blocked = replace(config, limits=DynamicLimits(f_min_mps2=9.0, f_max_mps2=10.0, omega_max_radps=0.1))
+    result = plan(inputs, blocked, np.random.default_rng(0))
+    assert result.status is PlanStatus.NO_FEASIBLE_CANDIDATE and result.index == -1 and result.trajectory is None
+    assert result.counters["evaluated"] == 100 and result.counters["agents_clear"] == 0
+    assert result.counters["check_rounds"] == 5  # chunks of 4, 8, 16, 32, then the remaining 40
 
 
 def test_fig4_perception_aware_sees_more_agnostic_progresses_more(wall):
@@ -134,12 +191,83 @@ def test_head_on_agents_keep_d_safe():
     assert np.linalg.norm(pos["a"][-1] - pos["a"][0]) > 2.0  # they did move
 
 
-def test_receding_horizon_reaches_the_goal_with_default_weights(wall):
+def _fly(config, goal, pts, planes, steps, seed=0, dt=0.1):
+    """One agent: plan from the reference state, execute ``dt`` of the chosen trajectory, replan.
+
+    Returns per executed step the distance to the goal, the features in view (the camera at the
+    executed pose, with the attitude of the trajectory) and the dense executed speeds.
+    """
+    rng = np.random.default_rng(seed)
+    p, v, a, yaw = np.array([0.0, 0.0, 1.5]), np.zeros(3), np.zeros(3), 0.0
+    cam = config.camera
+    traj, t_in, yaw_start = None, 0.0, 0.0
+    dist, visible, speeds = [], [], []
+    for _ in range(steps):
+        result = plan(_inputs(p, yaw, goal, pts, planes, v0=v, a0=a), config, rng)
+        if result.ok:
+            traj, t_in, yaw_start = result.trajectory, 0.0, yaw
+        assert traj is not None
+        tt = t_in + np.linspace(0.0, dt, 11)
+        speeds.append(np.linalg.norm(traj.sample_clamped(tt[None])[1][0], axis=1))
+        t_in += dt
+        pose = sample_poses(traj, np.array([[t_in]]), config.yaw_policy, yaw_start, config.min_yaw_speed_mps,
+                            clamped=True)
+        p, v, a = (x[0, 0] for x in traj.sample_clamped(np.array([[t_in]])))
+        yaw = float(pose.yaw_rad[0, 0])
+        visible.append(int(cam.in_frustum(camera_point(pts, pose.T_W_C(cam.T_B_C)[0, 0])).sum()))
+        dist.append(float(np.linalg.norm(p - goal)))
+    return np.array(dist), np.array(visible), np.concatenate(speeds)
+
+
+def test_perception_aware_agent_arrives_and_sees_more(wall):
+    """The goal is 5 m from the only features: the aware agent still gets there (progress floor and
+    taper), and sees more features on the way than the perception-agnostic one."""
     pts, planes = wall
-    goal = np.array([12.0, 1.0, 1.5])  # 3 m from the textured wall
-    pos = _receding_horizon({"a": {"p0": [0.0, 0.0, 1.5], "yaw": 0.0, "goal": goal}}, pts, planes, steps=60)
-    dist = np.linalg.norm(pos["a"] - goal, axis=1)
-    assert dist.min() < 0.5
+    goal = np.array([12.0, -1.0, 1.5])  # the textured wall is at y = 4
+    runs = {}
+    for name, config in (("aware", CFG), ("agnostic", replace(CFG, k_perc=0.0))):
+        dist, visible, speeds = _fly(config, goal, pts, planes, steps=100)
+        arrival = int(np.argmin(dist))
+        runs[name] = (dist[arrival], visible[: arrival + 1].mean())
+        assert speeds.max() <= CFG.limits.max_speed_mps + 1e-9  # the speed limit holds along the flight
+        assert speeds.max() > 0.8 * CFG.limits.max_speed_mps  # and the flight uses it
+    assert runs["aware"][0] < 0.3 and runs["agnostic"][0] < 0.3
+    assert runs["aware"][1] > 1.1 * runs["agnostic"][1]
+
+
+def test_without_floor_and_taper_the_aware_agent_stops_short(wall):
+    """The failure that the progress floor and the taper fix (a strong perception weight)."""
+    pts, planes = wall
+    goal = np.array([14.0, -2.0, 1.0])  # 6 m from the wall
+    strong = replace(CFG, k_perc=0.05)
+    dist, _, _ = _fly(replace(strong, progress_floor=0.0, perception_taper_m=0.0), goal, pts, planes, steps=140)
+    assert dist.min() > 1.0
+    dist, _, _ = _fly(strong, goal, pts, planes, steps=140)
+    assert dist.min() < 0.3
+
+
+def test_taper_and_progress_floor_closed_forms():
+    cfg = replace(CFG, k_perc=0.04, perception_taper_m=4.0)
+    np.testing.assert_allclose([cfg.perception_weight(d) for d in (0.0, 1.0, 2.0, 4.0, 9.0)],
+                               [0.0, 0.04 / 16, 0.01, 0.04, 0.04])
+    assert replace(cfg, perception_taper_m=0.0).perception_weight(0.5) == 0.04
+    r = np.array([1.0, 0.7, 0.69, -0.2, 0.95])
+    np.testing.assert_array_equal(progress_eligible(r, 0.7), [True, True, False, False, True])
+    np.testing.assert_array_equal(progress_eligible(r, 0.0), np.ones(5, bool))
+    # Every candidate recedes: those within 30 % of the least bad one.
+    np.testing.assert_array_equal(progress_eligible(np.array([-1.0, -1.25, -1.35, -2.0]), 0.7),
+                                  [True, True, False, False])
+
+
+def test_scores_apply_the_taper(wall):
+    pts, planes = wall
+    near = _inputs([0, 0, 1.5], 0.0, [1.0, 0.0, 1.5], pts, planes)  # 1 m from the goal
+    far = _inputs([0, 0, 1.5], 0.0, [20.0, 0.0, 1.5], pts, planes)
+    trajs = plan(far, CFG, np.random.default_rng(0)).candidates
+    s_near, s_far = score_trajectories(trajs, near, CFG), score_trajectories(trajs, far, CFG)
+    assert s_far.perception_weight == CFG.k_perc and s_near.perception_weight == CFG.k_perc / 16
+    np.testing.assert_allclose(s_near.total, s_near.r_goal + CFG.k_perc / 16 * s_near.r_perc)
+    np.testing.assert_array_equal(s_near.visible, s_far.visible)
 
 
 def test_no_depth_image_and_bad_inputs(wall):
@@ -179,3 +307,10 @@ def test_config_round_trips_through_dicts_and_validates():
         config_from_dict(PlannerConfig, {"sampling": {"range_min_m": 3.0, "range_max_m": 2.0}})
     with pytest.raises(ConfigError, match=r"perception\.epsilon"):
         config_from_dict(PlannerConfig, {"perception": {"epsilon": 0.0}})
+    cfg = config_from_dict(PlannerConfig, {"checks": "all", "progress_floor": 0.5, "perception_taper_m": 0.0,
+                                           "limits": {"max_speed_mps": 1.5, "max_vertical_speed_mps": 100.0}})
+    assert cfg.checks is CheckStrategy.ALL and cfg.progress_floor == 0.5 and cfg.limits.max_speed_mps == 1.5
+    for bad in ({"progress_floor": 1.0}, {"perception_taper_m": -1.0}, {"first_check_chunk": 0},
+                {"limits": {"max_speed_mps": 0.0}}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            config_from_dict(PlannerConfig, bad)
