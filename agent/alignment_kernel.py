@@ -215,7 +215,7 @@ def _reduce(Hxp, eps_W, p, gp, Hpp, agent, starts, J, prior_info, xi, lam, Dx, D
             g = (-e0, -e1, -e2, -(-zz * e1 + y * e2), -(zz * e0 - x * e2), -(-y * e0 + x * e1))  # -G^T eps
             for i in range(6):
                 bd[r1 + i] += g[i] - (Y[o1, i, 0] * gp[k, 0] + Y[o1, i, 1] * gp[k, 1] + Y[o1, i, 2] * gp[k, 2])
-            for o2 in range(starts[k], starts[k + 1]):
+            for o2 in range(o1, starts[k + 1]):  # the blocks (o2, o1) are the transposes
                 r2 = 6 * agent[o2]
                 for i in range(6):
                     for j in range(6):
@@ -230,9 +230,14 @@ def _reduce(Hxp, eps_W, p, gp, Hpp, agent, starts, J, prior_info, xi, lam, Dx, D
                         blk[i, 3] += h1 * zz - h2 * y
                         blk[i, 4] += -h0 * zz + h2 * x
                         blk[i, 5] += h0 * y - h1 * x
-                for i in range(6):
-                    for j in range(6):
-                        Sd[r1 + i, r2 + j] += blk[i, j]
+                    for i in range(6):
+                        for j in range(6):
+                            Sd[r1 + i, r1 + j] += blk[i, j]
+                else:
+                    for i in range(6):
+                        for j in range(6):
+                            Sd[r1 + i, r2 + j] += blk[i, j]
+                            Sd[r2 + j, r1 + i] += blk[i, j]
     # S = J^T Sd J + Lp, b = J^T bd + Lp xi (J block-diagonal).
     T = np.empty((6, 6))
     for n1 in range(N):
@@ -258,8 +263,41 @@ def _reduce(Hxp, eps_W, p, gp, Hpp, agent, starts, J, prior_info, xi, lam, Dx, D
 
 
 @jit()
-def _back_substitute(Hinv, gp, Hxp, agent, starts, ddelta, dp):
-    """Landmark steps ``dp_k = -Hinv_k (gp_k + sum_o Hxp_o^T ddelta_a)``."""
+def _step_statistics(J, dxi, ddelta, dp, xi, p, gx, gp, prior_info, Dx, Dp, lam):
+    """``|step|``, ``|x|``, the decrease predicted by the damped model and whether the step is
+    finite, in one loop (the numpy path's expressions in :func:`agent.alignment_solver.solve_alignment`)."""
+    step2, size2, lin_term, damp, finite = 0.0, 0.0, 0.0, 0.0, True
+    for n in range(J.shape[0]):
+        for i in range(6):
+            g = 0.0  # gradient in xi: J^T gx + Lp xi
+            for q in range(6):
+                g += J[n, q, i] * gx[n, q]
+            for q in range(6):
+                g += prior_info[n, i, q] * xi[n, q]
+            step2 += dxi[n, i] * dxi[n, i]
+            size2 += xi[n, i] * xi[n, i]
+            lin_term += g * dxi[n, i]
+            damp += Dx[n, i] * ddelta[n, i] * ddelta[n, i]
+            finite = finite and np.isfinite(dxi[n, i])
+    for k in range(dp.shape[0]):
+        for i in range(3):
+            step2 += dp[k, i] * dp[k, i]
+            size2 += p[k, i] * p[k, i]
+            lin_term += gp[k, i] * dp[k, i]
+            damp += Dp[k, i] * dp[k, i] * dp[k, i]
+            finite = finite and np.isfinite(dp[k, i])
+    return math.sqrt(step2), math.sqrt(size2), -lin_term + lam * damp, finite
+
+
+@jit()
+def _back_substitute(Hinv, gp, Hxp, agent, starts, J, dxi, ddelta, dp):
+    """Pose increments ``ddelta = J dxi`` and landmark steps ``dp_k = -Hinv_k (gp_k + sum_o Hxp_o^T ddelta_a)``."""
+    for n in range(J.shape[0]):
+        for i in range(6):
+            acc = 0.0
+            for q in range(6):
+                acc += J[n, i, q] * dxi[n, q]
+            ddelta[n, i] = acc
     rhs = np.empty(3)
     for k in range(Hinv.shape[0]):
         for j in range(3):
@@ -377,10 +415,17 @@ class KernelOps:
             raise np.linalg.LinAlgError("landmark block is singular")
         return S, b, (Hinv, Y, Dp)
 
-    def back_substitute(self, lin: _KernelLinearization, red, ddelta: np.ndarray) -> np.ndarray:
-        dp = np.empty((self.K, 3))
-        _back_substitute(red[0], lin.gp, lin.Hxp, self.agent, self.starts, np.ascontiguousarray(ddelta), dp)
-        return dp
+    def back_substitute(self, lin: _KernelLinearization, red, dxi: np.ndarray):
+        """Pose increments ``ddelta = J dxi`` and the landmark steps."""
+        ddelta, dp = np.empty((self.N, 6)), np.empty((self.K, 3))
+        _back_substitute(red[0], lin.gp, lin.Hxp, self.agent, self.starts, lin.J, np.ascontiguousarray(dxi), ddelta,
+                         dp)
+        return ddelta, dp
+
+    def step_statistics(self, ev: _KernelEvaluation, lin: _KernelLinearization, red, dxi, ddelta, dp, lam: float):
+        """``(|step|, |x|, predicted decrease, finite)``."""
+        return _step_statistics(lin.J, np.ascontiguousarray(dxi), ddelta, dp, np.ascontiguousarray(ev.xi), ev.p,
+                                lin.gx, lin.gp, self.prior_info, lin.Dx, red[2], float(lam))
 
     def landmark_cov(self, lin: _KernelLinearization, red, cov_d: np.ndarray) -> np.ndarray:
         out = np.empty((self.K, 3, 3))
@@ -400,5 +445,7 @@ def warm_up_solver() -> None:
         ops = KernelOps(prob, loss, 1.0)
         lin = ops.linearize(ops.evaluate(np.full((2, 6), 0.2), np.zeros((1, 3))))
         _, _, red = ops.reduce(lin, 0.1)
-        ops.back_substitute(lin, red, np.zeros((2, 6)))
+        ddelta, dp = ops.back_substitute(lin, red, np.zeros((2, 6)))
+        ops.step_statistics(ops.evaluate(np.zeros((2, 6)), np.zeros((1, 3))), lin, red, np.zeros((2, 6)), ddelta, dp,
+                            0.1)
         ops.landmark_cov(lin, red, np.eye(12))

@@ -347,8 +347,21 @@ class _NumpyOps:
         S, b, Hpp_inv, Y, Dp = _reduced_system(self.st, lin, lam)
         return S, b, (Hpp_inv, Y, Dp)
 
-    def back_substitute(self, lin: _Linearization, red, ddelta: np.ndarray) -> np.ndarray:
-        return _back_substitute(self.st, lin, red[0], ddelta)
+    def back_substitute(self, lin: _Linearization, red, dxi: np.ndarray):
+        """Pose increments ``ddelta = J dxi`` and the landmark steps."""
+        ddelta = np.einsum("nij,nj->ni", lin.J, dxi)
+        return ddelta, _back_substitute(self.st, lin, red[0], ddelta)
+
+    def step_statistics(self, ev: _Evaluation, lin: _Linearization, red, dxi, ddelta, dp, lam: float):
+        """``(|step|, |x|, predicted decrease, finite)``; the decrease is that of the damped
+        quadratic model (cost = 2 x scipy's, gradient 2 g)."""
+        step = np.sqrt(np.sum(dxi * dxi) + np.sum(dp * dp))
+        size = np.sqrt(np.sum(ev.xi * ev.xi) + np.sum(ev.p * ev.p))
+        g_xi = np.einsum("nji,nj->ni", lin.J, lin.gx) + np.einsum("nij,nj->ni", self.prior_info, ev.xi)
+        pred = -(np.sum(g_xi * dxi) + np.sum(lin.gp * dp)) + lam * (
+            np.sum(lin.Dx * ddelta * ddelta) + np.sum(red[2] * dp * dp)
+        )
+        return step, size, pred, bool(np.all(np.isfinite(dxi)) and np.all(np.isfinite(dp)))
 
     def landmark_cov(self, lin: _Linearization, red, cov_d: np.ndarray) -> np.ndarray:
         Hpp_inv, Y = red[0], red[1]
@@ -388,19 +401,12 @@ def solve_alignment(
             S, b, red = ops.reduce(lin, lam)
             last = (lin, S, red) if lam == 0.0 else None
             dxi = np.linalg.solve(S, -b).reshape(N, 6)
-            ddelta = np.einsum("nij,nj->ni", lin.J, dxi)
-            dp = ops.back_substitute(lin, red, ddelta)
-            if not (np.all(np.isfinite(dxi)) and np.all(np.isfinite(dp))):
+            ddelta, dp = ops.back_substitute(lin, red, dxi)
+            step, size, pred, finite = ops.step_statistics(ev, lin, red, dxi, ddelta, dp, lam)
+            if not finite:
                 raise np.linalg.LinAlgError("non-finite step")
-            step = np.sqrt(np.sum(dxi * dxi) + np.sum(dp * dp))
-            size = np.sqrt(np.sum(ev.xi * ev.xi) + np.sum(ev.p * ev.p))
             small = step <= config.step_tolerance * (size + config.step_tolerance)
             trial = ops.evaluate(ev.xi + dxi, ev.p + dp)
-            # Decrease predicted by the damped quadratic model (cost = 2 x scipy's, gradient 2 g).
-            g_xi = np.einsum("nji,nj->ni", lin.J, lin.gx) + np.einsum("nij,nj->ni", ops.prior_info, ev.xi)
-            pred = -(np.sum(g_xi * dxi) + np.sum(lin.gp * dp)) + lam * (
-                np.sum(lin.Dx * ddelta * ddelta) + np.sum(red[2] * dp * dp)
-            )
             actual = ev.cost - trial.cost
             # Below ~1e-12 of the cost, the change is lost in rounding: the ratio cannot judge
             # such a step, and the model (exact Jacobians) can be trusted for it.

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent import ransac_kernel
+from agent.alignment_jit import Backend, use_kernels
 from agent.descriptors import DESCRIPTOR_BITS, hamming_distances
 from agent.rigid_fit import (
     fit_information,
@@ -202,6 +204,10 @@ def verify_rigid(
     cov_b: np.ndarray,
     config: VerificationConfig,
     rng: np.random.Generator,
+    *,
+    lmax_a: np.ndarray | None = None,
+    lmax_b: np.ndarray | None = None,
+    backend: Backend = Backend.COMPILED,
 ) -> RigidVerification:
     """RANSAC over 3-point rigid fits between matched points of two agents, both in W.
 
@@ -212,19 +218,25 @@ def verify_rigid(
     Hypotheses are scored by a rotation-invariant isotropic bound
     ``|r|^2 / (lmax(cov_a) + lmax(cov_b))``, which never exceeds the true Mahalanobis distance,
     so no true inlier is lost while scoring; the final classification uses the full
-    ``cov_a + R cov_b R^T`` under the refined fit.
+    ``cov_a + R cov_b R^T`` under the refined fit. ``lmax_a, lmax_b (n,)``: the largest
+    eigenvalues of the covariances, if the caller has them (else computed here).
+    ``backend``: the compiled kernel (:mod:`agent.ransac_kernel`) or this numpy reference;
+    both draw the same samples and agree to rounding.
     """
     n = p_a.shape[0]
     if n < max(3, config.min_inliers):
         return _failed(VerificationStatus.TOO_FEW_MATCHES, n)
-    lam = np.linalg.eigvalsh(cov_a)[:, -1] + np.linalg.eigvalsh(cov_b)[:, -1]
-    lam = np.maximum(lam, 1e-300)
+    lmax_a = np.linalg.eigvalsh(cov_a)[:, -1] if lmax_a is None else lmax_a
+    lmax_b = np.linalg.eigvalsh(cov_b)[:, -1] if lmax_b is None else lmax_b
+    lam = np.maximum(lmax_a + lmax_b, 1e-300)
     thr = config.inlier_chi2
 
     # All samples are drawn up front (the generator's use does not depend on early stopping),
     # then scored in batches until the standard confidence bound says a clean sample must
     # have been seen: k >= log(1 - confidence) / log(1 - w^3) for inlier fraction w.
     idx = sample_triples(n, config.ransac_iterations, rng)  # (H, 3)
+    if use_kernels(backend):
+        return _verify_compiled(p_a, p_b, cov_a, cov_b, lam, idx, config)
     sample_b = p_b[idx]
     valid = triangle_heights(sample_b).min(axis=1) >= config.min_spread_m
     if not np.any(valid):
@@ -273,3 +285,24 @@ def verify_rigid(
     r = p_a[inliers] - (p_b[inliers] @ R_ab.T + t_ab)
     rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
     return RigidVerification(VerificationStatus.OK, inliers, R_ab, t_ab, 0.5 * (fit_cov + fit_cov.T), rms)
+
+
+def _verify_compiled(p_a, p_b, cov_a, cov_b, lam, samples, config: VerificationConfig) -> RigidVerification:
+    """:func:`verify_rigid` after sampling, by :func:`agent.ransac_kernel.ransac_kernel`."""
+    n = p_a.shape[0]
+    inliers, R, t, info = np.zeros(n, dtype=bool), np.empty((3, 3)), np.empty(3), np.empty((6, 6))
+    f64 = np.ascontiguousarray
+    code, rms = ransac_kernel.ransac_kernel(
+        f64(p_a, dtype=float), f64(p_b, dtype=float), f64(cov_a, dtype=float), f64(cov_b, dtype=float), f64(lam),
+        samples, _RANSAC_BATCH, float(config.min_spread_m), float(config.inlier_chi2),
+        float(np.log1p(-config.ransac_confidence)), int(config.refine_rounds), int(config.min_inliers),
+        float(config.min_inlier_fraction), inliers, R, t, info)
+    if code == ransac_kernel.TOO_FEW_INLIERS:
+        return _failed(VerificationStatus.TOO_FEW_INLIERS, n)
+    if code == ransac_kernel.DEGENERATE:
+        return _failed(VerificationStatus.DEGENERATE, n)
+    try:
+        fit_cov = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return _failed(VerificationStatus.DEGENERATE, n)
+    return RigidVerification(VerificationStatus.OK, inliers, R, t, 0.5 * (fit_cov + fit_cov.T), float(rms))

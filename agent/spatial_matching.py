@@ -29,6 +29,7 @@ distance matrix masked by :func:`gate_mask`); both give identical integer result
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,8 +39,9 @@ from agent.descriptors import as_descriptors, hamming_distances
 from agent.matching import DescriptorMatches, MatchingConfig, match_descriptors
 from protocol.config import require
 
-_MAX_CELLS_PER_AXIS = 1 << 20  # cells grow beyond the gate size for absurd extents (keys stay in int64)
-_CELL_MARGIN = 1.0 + 1e-9  # cells slightly above the radius, so rounding never puts a neighbour 2 cells away
+_MAX_CELLS_PER_AXIS = 1 << 20  # cells grow beyond their nominal size for absurd extents (keys stay in int64)
+_CELLS_PER_RADIUS = 2  # cell edge = radius / 2: a point visits ~12 r^3 of cells instead of 27 r^3 with edge r
+_REACH_MARGIN = 1e-9  # relative widening of the searched interval, so rounding can never miss a candidate
 _NO_INDEX = -1
 _FAR = 1 << 30  # "no candidate yet" distance in the kernels (above any Hamming distance)
 
@@ -59,7 +61,7 @@ class SpatialGateConfig:
 
     enabled: bool = True
     radius_m: float = 3.0
-    probe_features: int = 64
+    probe_features: int = 32
     probe_min_matches: int = 4
 
     def __post_init__(self) -> None:
@@ -93,12 +95,16 @@ def gate_mask(p_a: np.ndarray, p_b: np.ndarray, radius_m: float) -> np.ndarray:
     return sq <= radius_m * radius_m
 
 
-def extents_overlap(p_a: np.ndarray, p_b: np.ndarray, radius_m: float) -> bool:
-    """Whether the bounding boxes of ``p_a`` and ``p_b``, one grown by ``radius_m``, intersect."""
-    if p_a.shape[0] == 0 or p_b.shape[0] == 0:
+def bounding_box(p: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(lo, hi)`` corners of the points ``p (n, 3)``, None when there are none."""
+    return (p.min(axis=0), p.max(axis=0)) if p.shape[0] else None
+
+
+def extents_overlap(box_a, box_b, radius_m: float) -> bool:
+    """Whether two boxes (:func:`bounding_box`), one grown by ``radius_m``, intersect (False if either is None)."""
+    if box_a is None or box_b is None:
         return False
-    lo_a, hi_a = p_a.min(axis=0), p_a.max(axis=0)
-    lo_b, hi_b = p_b.min(axis=0), p_b.max(axis=0)
+    (lo_a, hi_a), (lo_b, hi_b) = box_a, box_b
     return bool(np.all(lo_a - radius_m <= hi_b) and np.all(lo_b <= hi_a + radius_m))
 
 
@@ -150,13 +156,15 @@ def _lower_bound(keys, value):
 def _gated_candidates(wa, pa, wb, pb, radius, row_d, row_j, row_2, col_d, col_i, col_2):
     """Best / second best per row and column over the pairs within ``radius``; returns their number.
 
-    b's points are sorted by cell (cells of the gate's size, keys in x, y, z order) and copied
-    in that order, so each of the 3 x 3 columns of cells around a point of a is one
-    contiguous run, found through a dense table of cell starts (or a binary search when the
-    grid is much larger than the point count).
+    b's points are sorted by cell (edge ``radius / 2``, keys in x, y, z order) and copied in
+    that order, so the cells of one (x, y) column that a query can reach are one contiguous
+    run, found through a dense table of cell starts (or a binary search when the grid is much
+    larger than the point count). A query visits the columns whose rectangle comes within
+    ``radius`` of it, and in each the z cells within ``radius``.
     """
     m, n = wa.shape[0], wb.shape[0]
     r2 = radius * radius
+    reach = radius * (1.0 + _REACH_MARGIN) + 1e-12
     lo = np.empty(3)
     hi = np.empty(3)
     for c in range(3):
@@ -165,7 +173,7 @@ def _gated_candidates(wa, pa, wb, pb, radius, row_d, row_j, row_2, col_d, col_i,
         for j in range(1, n):
             lo[c] = min(lo[c], pb[j, c])
             hi[c] = max(hi[c], pb[j, c])
-    cell = radius * _CELL_MARGIN
+    cell = radius / _CELLS_PER_RADIUS
     for c in range(3):
         cell = max(cell, (hi[c] - lo[c]) / (_MAX_CELLS_PER_AXIS - 2))
     nx = np.int64(np.floor((hi[0] - lo[0]) / cell)) + 1
@@ -195,43 +203,66 @@ def _gated_candidates(wa, pa, wb, pb, radius, row_d, row_j, row_2, col_d, col_i,
     scol_d = np.full(n, _FAR, np.int64)
     scol_i = np.full(n, _NO_INDEX, np.int64)
     scol_2 = np.full(n, _FAR, np.int64)
+    hits = np.empty(n + 1, np.int64)  # one spare slot: pass 1 writes before it decides
+    gy2 = np.empty(ny)
+    reach2 = reach * reach
     n_cand = 0
     for i in range(m):
         ax, ay, az = pa[i, 0], pa[i, 1], pa[i, 2]
-        if (ax < lo[0] - radius or ax > hi[0] + radius or ay < lo[1] - radius or ay > hi[1] + radius
-                or az < lo[2] - radius or az > hi[2] + radius):
+        if (ax < lo[0] - reach or ax > hi[0] + reach or ay < lo[1] - reach or ay > hi[1] + reach
+                or az < lo[2] - reach or az > hi[2] + reach):
             continue
-        ix = np.int64(np.floor((ax - lo[0]) / cell))
-        iy = np.int64(np.floor((ay - lo[1]) / cell))
-        iz = np.int64(np.floor((az - lo[2]) / cell))
-        z0, z1 = max(iz - 1, 0), min(iz + 1, nz - 1)
-        best, best_j, second = _FAR, _NO_INDEX, _FAR
-        for x in range(max(ix - 1, 0), min(ix + 1, nx - 1) + 1):
-            for y in range(max(iy - 1, 0), min(iy + 1, ny - 1) + 1):
+        # Cells reachable along each axis (floor is monotone, so no point within reach is missed).
+        x0 = max(np.int64(np.floor((ax - reach - lo[0]) / cell)), 0)
+        x1 = min(np.int64(np.floor((ax + reach - lo[0]) / cell)), nx - 1)
+        y0 = max(np.int64(np.floor((ay - reach - lo[1]) / cell)), 0)
+        y1 = min(np.int64(np.floor((ay + reach - lo[1]) / cell)), ny - 1)
+        z0 = max(np.int64(np.floor((az - reach - lo[2]) / cell)), 0)
+        z1 = min(np.int64(np.floor((az + reach - lo[2]) / cell)), nz - 1)
+        # Pass 1, branch-free: the sorted positions of the points within the gate (a branch
+        # per visited point would mispredict about every third time).
+        n_in = 0
+        for y in range(y0, y1 + 1):  # squared gaps from the point to each row of columns, in y
+            g = max(0.0, lo[1] + y * cell - ay, ay - (lo[1] + (y + 1) * cell))
+            gy2[y - y0] = g * g
+        for x in range(x0, x1 + 1):
+            gx = max(0.0, lo[0] + x * cell - ax, ax - (lo[0] + (x + 1) * cell))  # gap to the column, x
+            for y in range(y0, y1 + 1):
+                left = reach2 - gx * gx - gy2[y - y0]
+                if left < 0.0:  # the column's rectangle is out of reach
+                    continue
+                za, zb = z0, z1
+                if left < reach2:  # an off-centre column: less z reach left
+                    zr = math.sqrt(left)
+                    za = max(np.int64(np.floor((az - zr - lo[2]) / cell)), z0)
+                    zb = min(np.int64(np.floor((az + zr - lo[2]) / cell)), z1)
                 base = (x * ny + y) * nz
                 if dense:
-                    s, e = start[base + z0], start[base + z1 + 1]
+                    s, e = start[base + za], start[base + zb + 1]
                 else:
-                    s, e = _lower_bound(skeys, base + z0), _lower_bound(skeys, base + z1 + 1)
+                    s, e = _lower_bound(skeys, base + za), _lower_bound(skeys, base + zb + 1)
                 for q in range(s, e):
                     dx = ax - spb[q, 0]
                     dy = ay - spb[q, 1]
                     dz = az - spb[q, 2]
-                    # Branch-free: the distance is computed for every visited point and made
-                    # "no candidate" outside the gate (a mispredicted branch costs more than it).
-                    inside = dx * dx + dy * dy + dz * dz <= r2
-                    n_cand += inside
-                    d = _hamming(wa, i, swb, q) if inside else _FAR
-                    j = order[q]
-                    # Cells are visited out of index order: break ties by the index explicitly.
-                    if d < best or (d == best and j < best_j):
-                        second, best, best_j = best, d, j
-                    elif d < second:
-                        second = d
-                    if d < scol_d[q]:  # rows arrive in increasing i: the first minimum is the smallest i
-                        scol_2[q], scol_d[q], scol_i[q] = scol_d[q], d, i
-                    elif d < scol_2[q]:
-                        scol_2[q] = d
+                    hits[n_in] = q
+                    n_in += dx * dx + dy * dy + dz * dz <= r2
+        n_cand += n_in
+        # Pass 2: descriptor distances of the candidates.
+        best, best_j, second = _FAR, _NO_INDEX, _FAR
+        for h in range(n_in):
+            q = hits[h]
+            d = _hamming(wa, i, swb, q)
+            j = order[q]
+            # Cells are visited out of index order: break ties by the index explicitly.
+            if d < best or (d == best and j < best_j):
+                second, best, best_j = best, d, j
+            elif d < second:
+                second = d
+            if d < scol_d[q]:  # rows arrive in increasing i: the first minimum is the smallest i
+                scol_2[q], scol_d[q], scol_i[q] = scol_d[q], d, i
+            elif d < scol_2[q]:
+                scol_2[q] = d
         row_d[i], row_j[i], row_2[i] = best, best_j, second
     for q in range(n):
         j = order[q]
@@ -366,13 +397,18 @@ def probe_outside_gate(
 
 def match_pair(
     desc_a: np.ndarray, p_a: np.ndarray, desc_b: np.ndarray, p_b: np.ndarray, gate: SpatialGateConfig,
-    config: MatchingConfig, backend: Backend = Backend.COMPILED,
+    config: MatchingConfig, backend: Backend = Backend.COMPILED, *, box_a=None, box_b=None,
 ) -> GatedMatches:
-    """Match one pair of agents: the probe, then gated matching (or ungated, see the module docstring)."""
+    """Match one pair of agents: the probe, then gated matching (or ungated, see the module docstring).
+
+    ``box_a``, ``box_b``: the points' :func:`bounding_box`, if the caller has them.
+    """
     if not gate.enabled:
         matches, cand = match_gated(desc_a, p_a, desc_b, p_b, None, config, backend)
         return GatedMatches(matches, True, True, cand)
-    overlap = extents_overlap(p_a, p_b, gate.radius_m)
+    box_a = bounding_box(p_a) if box_a is None else box_a
+    box_b = bounding_box(p_b) if box_b is None else box_b
+    overlap = extents_overlap(box_a, box_b, gate.radius_m)
     inside, outside = probe_outside_gate(desc_a, p_a, desc_b, p_b, gate, config, backend)
     if outside >= gate.probe_min_matches and outside > inside:
         matches, cand = match_gated(desc_a, p_a, desc_b, p_b, None, config, backend)

@@ -10,6 +10,10 @@ observed.
 
 Track numbering is deterministic: tracks are ordered by their smallest node, nodes by agent
 index and then feature index.
+
+Two implementations give identical tracks: the numpy/scipy reference above and a compiled
+union-find (:func:`_tracks_kernel`, union by the smaller root, so every root is its
+component's smallest node and the numbering falls out of one pass over the nodes in order).
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+
+from agent.alignment_jit import Backend, jit, use_kernels
 
 
 @dataclass(frozen=True)
@@ -58,11 +64,67 @@ class Tracks:
         return np.diff(self.track_start)
 
 
-def build_tracks(feature_counts: Sequence[int], matches: Sequence[PairMatches]) -> Tracks:
+@jit()
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]  # path halving
+        x = parent[x]
+    return x
+
+
+@jit()
+def _tracks_kernel(node_agent, rows, cols, node_track, obs_node, track_start):
+    """Union-find tracks. Fills ``node_track (total,)``, ``obs_node`` (observations, track-major)
+    and ``track_start``; returns ``(n_tracks, n_observations, n_conflicts)``."""
+    total = node_agent.shape[0]
+    parent = np.arange(total)
+    for e in range(rows.shape[0]):
+        ra, rb = _find(parent, rows[e]), _find(parent, cols[e])
+        if ra < rb:
+            parent[rb] = ra
+        elif rb < ra:
+            parent[ra] = rb
+    size = np.zeros(total, np.int64)
+    last_agent = np.full(total, -1, np.int64)
+    conflict = np.zeros(total, np.bool_)
+    root = np.empty(total, np.int64)
+    for i in range(total):  # nodes in order: one agent's nodes are contiguous
+        r = _find(parent, i)
+        root[i] = r
+        size[r] += 1
+        if last_agent[r] == node_agent[i]:
+            conflict[r] = True
+        last_agent[r] = node_agent[i]
+    new_id = np.full(total, -1, np.int64)
+    n_tracks, n_conflicts = 0, 0
+    for i in range(total):  # roots are each component's smallest node: numbered in order
+        if root[i] == i and size[i] >= 2:
+            if conflict[i]:
+                n_conflicts += 1
+            else:
+                new_id[i] = n_tracks
+                track_start[n_tracks + 1] = size[i]
+                n_tracks += 1
+    for k in range(n_tracks):
+        track_start[k + 1] += track_start[k]
+    fill = track_start[:n_tracks].copy()
+    for i in range(total):
+        k = new_id[root[i]]
+        node_track[i] = k
+        if k >= 0:
+            obs_node[fill[k]] = i
+            fill[k] += 1
+    return n_tracks, track_start[n_tracks], n_conflicts
+
+
+def build_tracks(
+    feature_counts: Sequence[int], matches: Sequence[PairMatches], backend: Backend = Backend.COMPILED
+) -> Tracks:
     """Merge pairwise matches into tracks.
 
     ``feature_counts[a]``: number of features of agent a (agents indexed 0..N-1);
-    ``matches``: verified matches of each accepted edge.
+    ``matches``: verified matches of each accepted edge. ``backend``: the compiled union-find
+    or the scipy reference (identical results).
     """
     counts = np.asarray(feature_counts, dtype=np.int64)
     n_agents = counts.shape[0]
@@ -73,6 +135,18 @@ def build_tracks(feature_counts: Sequence[int], matches: Sequence[PairMatches]) 
     cols = [offsets[m.b] + np.asarray(m.idx_b, dtype=np.int64) for m in matches]
     rows = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
     cols = np.concatenate(cols) if cols else np.zeros(0, dtype=np.int64)
+    if use_kernels(backend):
+        node_track = np.empty(total, dtype=np.int64)
+        obs_node = np.empty(total, dtype=np.int64)
+        track_start = np.zeros(total // 2 + 2, dtype=np.int64)
+        K, M, n_conflicts = _tracks_kernel(node_agent.astype(np.int64), rows, cols, node_track, obs_node,
+                                           track_start)
+        nodes = obs_node[:M]
+        obs_agent = node_agent[nodes].astype(np.int64)
+        return Tracks(obs_agent=obs_agent, obs_feature=(nodes - offsets[obs_agent]).astype(np.int64),
+                      obs_track=node_track[nodes].copy(), track_start=track_start[: K + 1].copy(),
+                      node_track=tuple(node_track[offsets[a] : offsets[a + 1]].copy() for a in range(n_agents)),
+                      n_conflicts=int(n_conflicts))
 
     labels = np.arange(total)
     if rows.size:
