@@ -130,6 +130,11 @@ def _interval_linear(b, c):
     return lo, hi
 
 
+def _dot3(a, b):
+    """Dot products over the last axis (length 3), written out so that a batch rounds like a single row."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def admissible_fractions(v0_W, a0_W, offsets_W, durations, config: CandidateConfig, limits: DynamicLimits,
                          up_W=(0.0, 0.0, 1.0)) -> np.ndarray:
     """The fraction ``lambda (n,)`` of each end offset ``offsets_W (n, 3)`` to keep (see the module docstring).
@@ -146,14 +151,14 @@ def admissible_fractions(v0_W, a0_W, offsets_W, durations, config: CandidateConf
     margin = 1.0 - (1.0 - RETIME_MARGIN) * np.linspace(0.0, 1.0, SPEED_SAMPLES)
     # v = c + lambda b per candidate and instant, c = w0 v0 + w1 T a0, b = (w2 / T) D: only dot products.
     k = w2 / T  # (n, S)
-    cc = w0 * w0 * (v0 @ v0) + 2.0 * w0 * w1 * T * (v0 @ a0) + (w1 * T) ** 2 * (a0 @ a0)
-    cb = k * (w0 * (D @ v0)[:, None] + w1 * T * (D @ a0)[:, None])
-    bb = k * k * np.sum(D * D, axis=1)[:, None]
+    cc = w0 * w0 * _dot3(v0, v0) + 2.0 * w0 * w1 * T * _dot3(v0, a0) + (w1 * T) ** 2 * _dot3(a0, a0)
+    cb = k * (w0 * _dot3(D, v0)[:, None] + w1 * T * _dot3(D, a0)[:, None])
+    bb = k * k * _dot3(D, D)[:, None]
     V = margin * limits.max_speed_mps
     lo, hi = _interval_quadratic(bb, cb, cc - V * V)
     if np.isfinite(limits.max_vertical_speed_mps):
-        cz = w0 * (v0 @ up) + w1 * T * (a0 @ up)
-        bz = k * (D @ up)[:, None]
+        cz = w0 * _dot3(v0, up) + w1 * T * _dot3(a0, up)
+        bz = k * _dot3(D, up)[:, None]
         Vz = margin * limits.max_vertical_speed_mps
         for sign in (1.0, -1.0):  # sign (cz + lambda bz) <= Vz
             lo_z, hi_z = _interval_linear(sign * bz, sign * cz - Vz)

@@ -1,4 +1,4 @@
-"""Input and position feasibility: closed cases, a plain recursive re-implementation, planes."""
+"""Input, speed and position feasibility: closed cases, a plain recursive re-implementation, dense sampling, planes."""
 
 from __future__ import annotations
 
@@ -10,9 +10,14 @@ from agent.feasibility import (
     DynamicLimits,
     HalfSpace,
     InputFeasibility,
+    dynamic_feasibility,
     input_feasibility,
+    max_speed,
+    max_vertical_speed,
     min_plane_distance,
+    peak_speeds,
     position_feasible,
+    speed_feasible,
 )
 from agent.primitives import MinJerkTrajectory
 from protocol.errors import ConfigError
@@ -139,3 +144,60 @@ def test_plane_distance_against_dense_sampling(rng):
 def test_half_space_validation():
     with pytest.raises(ConfigError, match="normal"):
         HalfSpace((0, 0, 0), (0, 0, 0))
+
+
+# --- speed limits --------------------------------------------------------------------------
+
+
+def test_peak_speeds_closed_forms():
+    # Rest to rest over d in T: the peak speed 1.875 d / T, mid-way; free ends from rest: 2.5 d / T at the end.
+    d = np.array([[3.0, 4.0, 0.0], [0.0, 0.0, 2.0], [0.0, 1.0, -1.0]])
+    T = np.array([2.0, 1.0, 1.5])
+    rest = MinJerkTrajectory.from_boundary(np.zeros(3), np.zeros(3), np.zeros(3), d, T, vf=np.zeros((3, 3)),
+                                           af=np.zeros((3, 3)))
+    speed, vertical = peak_speeds(rest)
+    np.testing.assert_allclose(speed, 1.875 * np.linalg.norm(d, axis=1) / T, rtol=1e-12)
+    np.testing.assert_allclose(vertical, 1.875 * np.abs(d[:, 2]) / T, rtol=1e-12, atol=1e-15)
+    free = MinJerkTrajectory.from_boundary(np.zeros(3), np.zeros(3), np.zeros(3), d, T)
+    np.testing.assert_allclose(max_speed(free), 2.5 * np.linalg.norm(d, axis=1) / T, rtol=1e-12)
+    # Along another "up" (a tilted frame): the component along it.
+    up = np.array([0.0, 1.0, 0.0])
+    np.testing.assert_allclose(max_vertical_speed(free, up), 2.5 * np.abs(d[:, 1]) / T, rtol=1e-12, atol=1e-15)
+
+
+def test_peak_speeds_against_dense_sampling_and_batch_equals_loop(rng):
+    n = 60
+    traj = MinJerkTrajectory.from_boundary(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
+                                           rng.normal(size=(n, 3)) * 3, rng.uniform(0.5, 3, n))
+    speed, vertical = peak_speeds(traj)
+    tt = traj.duration_s[:, None] * np.linspace(0, 1, 40001)
+    v = traj.velocity(tt)
+    dense, dense_z = np.linalg.norm(v, axis=-1).max(axis=1), np.abs(v[..., 2]).max(axis=1)
+    # Never below a sampled value, and above the dense maximum by at most what sampling misses.
+    assert np.all(speed >= dense - 1e-12) and np.all(speed <= dense + 1e-6)
+    assert np.all(vertical >= dense_z - 1e-12) and np.all(vertical <= dense_z + 1e-6)
+    for k in (0, 17, 59):
+        one = peak_speeds(traj.take(k))
+        assert one[0][0] == pytest.approx(speed[k], rel=1e-12) and one[1][0] == pytest.approx(vertical[k], rel=1e-12)
+
+
+def test_dynamic_feasibility_adds_the_speed_limits():
+    d = np.array([[3.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 12.0]])
+    T = np.array([2.0, 1.0, 2.0, 1.0])
+    traj = MinJerkTrajectory.from_boundary(np.zeros(3), np.zeros(3), np.zeros(3), d, T, vf=np.zeros((4, 3)),
+                                           af=np.zeros((4, 3)))
+    # Peaks: 2.81 m/s; 1.875 m/s vertical; 0.94 m/s; 22.5 m/s vertical (and far too much thrust).
+    lim = DynamicLimits(max_speed_mps=2.0, max_vertical_speed_mps=1.5)
+    codes = dynamic_feasibility(traj, lim)
+    assert codes.tolist() == [InputFeasibility.INFEASIBLE_SPEED] * 2 + [InputFeasibility.FEASIBLE,
+                                                                         InputFeasibility.INFEASIBLE_SPEED]
+    assert speed_feasible(traj, lim).tolist() == [False, False, True, False]
+    unlimited = DynamicLimits(max_speed_mps=np.inf, max_vertical_speed_mps=np.inf)
+    np.testing.assert_array_equal(dynamic_feasibility(traj, unlimited), input_feasibility(traj, unlimited))
+    assert dynamic_feasibility(traj, unlimited)[3] == InputFeasibility.INFEASIBLE_THRUST_HIGH
+    # Touching the limit is allowed.
+    exact = DynamicLimits(max_speed_mps=1.875 * 3.0 / 2.0 + 1e-9, max_vertical_speed_mps=10.0)
+    assert speed_feasible(traj.take(0), exact)[0]
+    assert InputFeasibility.INFEASIBLE_SPEED.reference_name == "InfeasibleSpeed"
+    with pytest.raises(ConfigError, match="max_vertical_speed_mps"):
+        DynamicLimits(max_vertical_speed_mps=0.0)

@@ -232,3 +232,32 @@ def test_log_det_and_dispatch(rng):
     np.testing.assert_allclose(s.log_det, log_det_information(lam, CFG.epsilon))
     np.testing.assert_allclose(s.r_perc, s.log_det.mean(axis=1))
     np.testing.assert_allclose(log_det_information(np.zeros((6, 6)), 1e-2), 6 * np.log(1e-2))
+
+
+def test_grid_counting_sort_equals_argsort_and_bounds_its_points(rng, monkeypatch):
+    import agent.information_kernel as K
+
+    pts = np.c_[rng.uniform(-20, 20, 3000), rng.uniform(-20, 20, 3000), rng.uniform(0, 5, 3000)]
+    fast = K.build_grid(pts, 2.0)
+    monkeypatch.setattr(K, "_MAX_GRID_KEYS", 0)  # force the argsort path
+    slow = K.build_grid(pts, 2.0)
+    for a, b in zip(fast, slow, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    sorted_pts, centre, radius, start, count = fast
+    assert count.sum() == len(pts) and np.all(count > 0)
+    np.testing.assert_array_equal(np.sort(sorted_pts, axis=0), np.sort(pts, axis=0))
+    owner = np.repeat(np.arange(len(start)), count)
+    assert np.all(np.linalg.norm(sorted_pts - centre[owner], axis=1) <= radius[owner] + 1e-12)
+
+
+def test_log_det_by_cholesky_equals_lu(rng):
+    A = rng.normal(size=(50, 6, 9))
+    lam = A @ np.swapaxes(A, 1, 2) * 1e3
+    lam[3] = 0.0  # blind pose
+    lam[7] = np.diag([-1.0, 1, 1, 1, 1, 1])  # not positive definite, negative determinant: -inf
+    lam[8] = -np.eye(6)  # not positive definite, positive determinant: the LU value
+    sign, ref = np.linalg.slogdet(lam + 1e-2 * np.eye(6))
+    got = log_det_information(lam, 1e-2)
+    ok = sign > 0
+    np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-12, atol=1e-12)
+    assert got[3] == pytest.approx(6 * np.log(1e-2)) and np.isneginf(got[7]) and ok[8]
