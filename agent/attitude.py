@@ -150,38 +150,62 @@ class PoseSamples:
         return self.T_W_B @ np.asarray(T_B_C, dtype=float)
 
 
-def _frame_and_rates(f, j, psi, psi_dot):
+def _frame_and_rates(f, j, psi, psi_dot, rates: bool = True):
     """``R_W_B (..., 3, 3)`` and ``omega_B (..., 3)`` from thrust ``f = a - g``, jerk, yaw and yaw rate.
 
     The construction of :func:`attitude_from_thrust` written per component (no ``np.cross``
     temporaries), with ``omega_B = (z . y_dot, x . z_dot, -x . y_dot)``: the entries of
-    ``R^T R_dot`` (its vee), since ``R = [x, y, z]``.
+    ``R^T R_dot`` (its vee), since ``R = [x, y, z]``. ``rates=False``: ``R`` only (``omega`` is
+    None; ``j`` and ``psi_dot`` are not read).
     """
     fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
     nf = np.sqrt(fx * fx + fy * fy + fz * fz)
     zx, zy, zz = fx / nf, fy / nf, fz / nf
-    zj = zx * j[..., 0] + zy * j[..., 1] + zz * j[..., 2]
-    dzx, dzy, dzz = (j[..., 0] - zx * zj) / nf, (j[..., 1] - zy * zj) / nf, (j[..., 2] - zz * zj) / nf
     c, s = np.cos(psi), np.sin(psi)
-    # u = z x (c, s, 0) and its rate (z_dot x x_psi + z x x_psi_dot, x_psi_dot = psi_dot (-s, c, 0)).
-    ux, uy, uz = -zz * s, zz * c, zx * s - zy * c
-    dux = -dzz * s - psi_dot * zz * c
-    duy = dzz * c - psi_dot * zz * s
-    duz = dzx * s - dzy * c + psi_dot * (zx * c + zy * s)
+    ux, uy, uz = -zz * s, zz * c, zx * s - zy * c  # u = z x (c, s, 0)
     nu = np.sqrt(ux * ux + uy * uy + uz * uz)
     yx, yy, yz = ux / nu, uy / nu, uz / nu
-    yu = yx * dux + yy * duy + yz * duz
-    dyx, dyy, dyz = (dux - yx * yu) / nu, (duy - yy * yu) / nu, (duz - yz * yu) / nu
     xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx  # x = y x z
     R = np.empty((*psi.shape, 3, 3))
     R[..., 0, 0], R[..., 1, 0], R[..., 2, 0] = xx, xy, xz
     R[..., 0, 1], R[..., 1, 1], R[..., 2, 1] = yx, yy, yz
     R[..., 0, 2], R[..., 1, 2], R[..., 2, 2] = zx, zy, zz
+    if not rates:
+        return R, None
+    zj = zx * j[..., 0] + zy * j[..., 1] + zz * j[..., 2]
+    dzx, dzy, dzz = (j[..., 0] - zx * zj) / nf, (j[..., 1] - zy * zj) / nf, (j[..., 2] - zz * zj) / nf
+    # u's rate: z_dot x x_psi + z x x_psi_dot, with x_psi_dot = psi_dot (-s, c, 0).
+    dux = -dzz * s - psi_dot * zz * c
+    duy = dzz * c - psi_dot * zz * s
+    duz = dzx * s - dzy * c + psi_dot * (zx * c + zy * s)
+    yu = yx * dux + yy * duy + yz * duz
+    dyx, dyy, dyz = (dux - yx * yu) / nu, (duy - yy * yu) / nu, (duz - yz * yu) / nu
     omega = np.empty((*psi.shape, 3))
     omega[..., 0] = zx * dyx + zy * dyy + zz * dyz
     omega[..., 1] = xx * dzx + xy * dzy + xz * dzz
     omega[..., 2] = -(xx * dyx + xy * dyy + xz * dyz)
     return R, omega
+
+
+def camera_poses(traj: MinJerkTrajectory, t, policy: YawPolicy, yaw_rad, T_B_C,
+                 min_speed_mps: float = DEFAULT_MIN_YAW_SPEED_MPS, gravity_W=GRAVITY_W) -> np.ndarray:
+    """``T_W_C (n, n_t, 4, 4)`` at ``t`` with :func:`sample_poses` ``clamped=True`` semantics, without rates.
+
+    The cheap path for a neighbour's predicted cameras (only their poses matter).
+    """
+    tt = _times_like(traj, t)
+    T = traj.duration_s[:, None]
+    tc = np.clip(tt, 0.0, T)
+    p, v, a = traj.derivatives(tc, 2)
+    psi, _ = _yaw_from_states(traj, tc, v, a, policy, yaw_rad, min_speed_mps)
+    a = np.where((tt > T)[..., None], 0.0, a)  # held at rest after the end
+    R, _ = _frame_and_rates(a - np.asarray(gravity_W, dtype=float), None, psi, None, rates=False)
+    T_B_C = np.asarray(T_B_C, dtype=float)
+    out = np.zeros((*tt.shape, 4, 4))
+    out[..., :3, :3] = R @ T_B_C[:3, :3]
+    out[..., :3, 3] = p + R @ T_B_C[:3, 3]
+    out[..., 3, 3] = 1.0
+    return out
 
 
 def sample_poses(traj: MinJerkTrajectory, t, policy: YawPolicy, yaw_rad,

@@ -75,12 +75,17 @@ class DepthView:
 
 
 class _MinTable:
-    """2-D sparse table for minima over axis-aligned pixel rectangles."""
+    """2-D sparse table for minima over axis-aligned pixel rectangles.
+
+    ``table[i, j, v, u]`` is the minimum over ``[u, u + 2^j) x [v, v + 2^i)``; only entries whose
+    block fits in the image are ever read, so the rest is left unset. Stored in float32, the
+    precision depth images come in (a float64 image is rounded, by at most ~1e-7 relative).
+    """
 
     def __init__(self, img: np.ndarray):
         h, w = img.shape
         self.ky, self.kx = int(np.floor(np.log2(h))) + 1, int(np.floor(np.log2(w))) + 1
-        table = np.full((self.ky, self.kx, h, w), np.inf)
+        table = np.empty((self.ky, self.kx, h, w), dtype=np.float32)
         table[0, 0] = img
         for j in range(1, self.kx):
             s = 1 << (j - 1)

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.attitude import sample_poses
+from agent.attitude import camera_poses, sample_poses
 from agent.camera import CameraConfig
 from agent.candidates import sample_candidates
 from agent.collision import DepthView, inter_agent_clear, peak_speed, static_free
@@ -223,9 +223,9 @@ def _neighbour_views(inputs: PlannerInputs, config: PlannerConfig, t: np.ndarray
     views = []
     for nb in inputs.neighbours:
         cam = nb.camera or config.camera
-        ps = sample_poses(nb.trajectory, (t - nb.start_rel_s).reshape(1, -1), nb.yaw_policy, nb.yaw_rad,
-                          config.min_yaw_speed_mps, clamped=True)
-        views.append(NeighbourViews(ps.T_W_C(cam.T_B_C).reshape(*t.shape, 4, 4), cam))
+        T_W_C = camera_poses(nb.trajectory, (t - nb.start_rel_s).reshape(1, -1), nb.yaw_policy, nb.yaw_rad, cam.T_B_C,
+                             config.min_yaw_speed_mps)
+        views.append(NeighbourViews(T_W_C.reshape(*t.shape, 4, 4), cam))
     return views
 
 

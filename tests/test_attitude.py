@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.attitude import attitude_from_thrust, body_rates, sample_poses, yaw_along
+from agent.attitude import attitude_from_thrust, body_rates, camera_poses, sample_poses, yaw_along
 from agent.feasibility import GRAVITY_W
 from agent.geometry import unskew
 from agent.primitives import MinJerkTrajectory
@@ -73,3 +73,14 @@ def test_derivatives_in_one_pass(rng):
     np.testing.assert_allclose(C[:, 3], traj.alpha / 6.0)
     with pytest.raises(InputError, match="order"):
         traj.power_coefficients(6)
+
+
+def test_camera_poses_equal_clamped_sample_poses(rng):
+    from agent.camera import CameraConfig
+
+    traj = _batch(rng, n=1)
+    T_B_C = CameraConfig(pitch_down_rad=0.2).T_B_C
+    t = traj.duration_s[:, None] * np.linspace(-0.3, 1.6, 25)[None, :]
+    for policy in YawPolicy:
+        want = sample_poses(traj, t, policy, 0.7, 0.3, clamped=True).T_W_C(T_B_C)
+        np.testing.assert_allclose(camera_poses(traj, t, policy, 0.7, T_B_C, 0.3), want, atol=1e-12)

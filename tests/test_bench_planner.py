@@ -21,10 +21,13 @@ def test_quick_bench_report_structure(capsys):
         for key in ("p50_ms", "p95_ms", "per_candidate_p50_us", "reference_p50_ms", "speedup_ratio"):
             assert fig[key] > 0
         assert fig["counts_equal"] and fig["max_relative_lambda_difference"] < 1e-9
-        assert fig["visible_per_pose_mean"] > 0
+        assert fig["visible_per_pose_mean"] > 0 and 1 <= fig["checked_candidates_mean"] <= 100
+        assert set(fig["stages_p50_ms"]) == {f"{k}_ms" for k in bench_planner.STAGES}
+        assert all(v > 0 for v in fig["stages_p50_ms"].values())
     assert report.figures["cold_start_s"] >= 0
     emit(report, as_json=True)
     out = json.loads(capsys.readouterr().out)
     assert out["bench"] == "planner" and "sizes" in out
     emit(report, as_json=False)
-    assert "reference p50 ms" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "reference p50 ms" in text and "where the step's time goes" in text
