@@ -22,6 +22,11 @@ after a known failure, which gives the same verdict. Nothing is cached between c
 reference's stale peak-time cache is a known trap). Callers treat ``INDETERMINABLE`` as
 infeasible (:attr:`InputFeasibility.is_feasible`).
 
+Speed limits (not part of the T-RO test). ``DynamicLimits.max_speed_mps`` bounds ``|v|`` and
+``max_vertical_speed_mps`` bounds ``|v . up|`` on all of [0, T], checked exactly from the
+polynomials (:func:`peak_speeds`); :func:`dynamic_feasibility` applies them before the input
+test and reports ``INFEASIBLE_SPEED``.
+
 Position feasibility. A half-space ``{p : (p - point) . n > margin}`` (n normalised; floor,
 walls, ceiling) holds on [0, T] iff the minimum of the quintic ``(s(t) - point) . n`` over
 [0, T] exceeds the margin; the minimum is at an end or at a root of the quartic

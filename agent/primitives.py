@@ -28,6 +28,10 @@ final position with zero velocity and acceleration for ``t > T`` (how receivers 
 neighbour's shared trajectory, see ``protocol.messages.TrajectoryPlan``), and the initial
 state for ``t < 0``.
 
+Evaluation is in the power basis (:meth:`MinJerkTrajectory.power_coefficients`, public for
+callers that evaluate many points themselves); :meth:`MinJerkTrajectory.derivatives` returns
+several derivatives from one table of time powers.
+
 Shapes: a batch holds ``n`` trajectories; vectors are ``(n, 3)`` in W (m, m/s, m/s^2, ...),
 durations ``(n,)`` in s. Times ``t`` may be a scalar (-> ``(n, 3)``), ``(n_t,)`` shared by all
 trajectories (-> ``(n, n_t, 3)``) or ``(n, n_t)`` per trajectory (-> ``(n, n_t, 3)``).
