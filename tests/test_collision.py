@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from agent.camera import CameraConfig
-from agent.collision import DepthView, inter_agent_clear, neighbour_distance_bound, path_samples, static_free
+from agent.collision import (
+    DepthView,
+    inter_agent_clear,
+    neighbour_distance_bound,
+    path_samples,
+    peak_speed,
+    static_free,
+)
 from agent.geometry import make_transform, rot_z
 from agent.primitives import MinJerkTrajectory
 from launch_scripts.planner_scenes import render_depth
@@ -90,3 +97,30 @@ def test_inter_agent_distances():
                                                      1.0, vf=[[0, 0, 0]], af=[[0, 0, 0]])
     assert inter_agent_clear(traj, [(crossing_early, 5.0)], 0.6, 0.1)[0]  # we are long gone
     assert not inter_agent_clear(traj, [(crossing_early, 0.5)], 0.6, 0.1)[0]
+
+
+def test_bounds_do_not_depend_on_the_batch(rng):
+    """Each candidate's samples are its own: a batch gives every candidate the verdict it gets alone
+    (the lazy planner checks different subsets than a full check)."""
+    n = 12
+    ends = np.c_[rng.uniform(1, 6, n), rng.uniform(-2, 2, n), rng.uniform(1, 2, n)]
+    trajs = MinJerkTrajectory.from_boundary(P0, [1.0, 0, 0], [0, 0, 0], ends, rng.uniform(1, 3, n))
+    nb = MinJerkTrajectory.from_boundary([2.0, -1.5, 1.6], [0, 0, 0], [0, 0, 0], [[2.0, 1.5, 1.6]], 2.0,
+                                         vf=[[0, 0, 0]], af=[[0, 0, 0]])
+    bound = neighbour_distance_bound(trajs, nb, -0.3, 0.1)
+    free = static_free(trajs, _view([((3.0, -0.5, 0.0), (3.5, 0.5, 3.0))]), P0, **KW)
+    for k in range(n):
+        one = trajs.take(k)
+        assert neighbour_distance_bound(one, nb, -0.3, 0.1)[0] == bound[k]
+        assert static_free(one, _view([((3.0, -0.5, 0.0), (3.5, 0.5, 3.0))]), P0, **KW)[0] == free[k]
+    # A caller's speed bound (the planner shares the exact peak speeds) gives the same answer.
+    speeds = peak_speed(trajs)
+    np.testing.assert_array_equal(neighbour_distance_bound(trajs, nb, -0.3, 0.1, speeds), bound)
+    np.testing.assert_array_equal(inter_agent_clear(trajs, [(nb, -0.3)], 0.6, 0.1),
+                                  inter_agent_clear(trajs, [(nb, -0.3, float(peak_speed(nb)[0]))], 0.6, 0.1, speeds))
+    # The true minimum distance (dense) is never below the bound.
+    tt = np.linspace(0.0, 3.0, 30001)
+    p = trajs.position_clamped(np.broadcast_to(tt, (n, tt.size)))
+    q = nb.position_clamped((tt + 0.3)[None])
+    dense = np.linalg.norm(p - q, axis=-1).min(axis=1)
+    assert np.all(dense >= bound)
