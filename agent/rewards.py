@@ -38,13 +38,14 @@ import numpy as np
 
 from agent.attitude import PoseSamples
 from agent.camera import CameraConfig
+from agent.feature_grid import build_grid, single_cell
 from agent.information import (
     camera_point,
     image_velocity,
     measurement_information_camera,
     prior_information_camera,
 )
-from agent.information_kernel import HAVE_NUMBA, build_grid, information_kernel, log_det_shifted, single_cell
+from agent.information_kernel import HAVE_NUMBA, information_kernel, log_det_shifted
 from agent.primitives import MinJerkTrajectory
 from protocol.config import require
 from protocol.errors import InputError

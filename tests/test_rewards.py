@@ -235,7 +235,7 @@ def test_log_det_and_dispatch(rng):
 
 
 def test_grid_counting_sort_equals_argsort_and_bounds_its_points(rng, monkeypatch):
-    import agent.information_kernel as K
+    import agent.feature_grid as K
 
     pts = np.c_[rng.uniform(-20, 20, 3000), rng.uniform(-20, 20, 3000), rng.uniform(0, 5, 3000)]
     fast = K.build_grid(pts, 2.0)
