@@ -26,9 +26,10 @@ differences between looking at the features or not do not. Two terms of the obje
   one candidate covers at the speed limit (2 m/s for 2 s). 0 disables it.
 
 Measured in the floor-and-wall scene (features on the wall only, goals 4-6 m from it, 12
-receding-horizon flights, ``tests/test_planner.py`` and ``docs/planner.md``): the defaults see
-~20 % more features along the way and pass within ~0.1-0.2 m of the goal (agnostic: ~0.05-0.2
-m); without floor and taper, ``k_perc = 0.05`` stalls 2-3 m short in a quarter of the flights.
+receding-horizon flights; ``docs/planner.md``): the defaults see ~20 % more features along the
+way and pass within 0.13 m of the goal on average (at most 0.24 m; agnostic: 0.08 / 0.19 m).
+Without the floor one flight in 12 stalls 2.3 m short (three in 12 with ``k_perc = 0.05``);
+without the taper the mean closest approach doubles (0.20 m, at most 0.31 m).
 
 Checks (``checks``). ``LAZY`` (default) runs the checks of Algorithm 1 only on the best
 candidates, in descending reward, in chunks of ``first_check_chunk``, then twice, four times
