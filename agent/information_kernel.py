@@ -416,7 +416,8 @@ log_det_shifted = _jit()(_log_det_shifted) if HAVE_NUMBA else None
 
 
 def warm_up() -> float:
-    """Compile (or load from the cache) the kernel; returns the seconds it took (0 without numba)."""
+    """Compile (or load from the cache) the kernels of a planning step: the information kernel, the
+    grid sort and the log det; returns the seconds it took (0 without numba)."""
     if not HAVE_NUMBA:
         return 0.0
     import time
@@ -428,4 +429,5 @@ def warm_up() -> float:
     grid = build_grid(np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 2.0]]), 1.0)
     information_kernel(eye, np.zeros((P, 3)), np.zeros((P, 3)), np.zeros((P, 3)), eye[None], np.zeros((1, P, 3)),
                        cam[None], *grid, cam, np.ones(6), 2, True, 1.5, 1.1)
+    log_det_shifted(np.zeros((1, 6, 6)), 1.0)
     return time.perf_counter() - t0
