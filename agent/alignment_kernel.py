@@ -7,14 +7,15 @@ in one kernel call, looping over observations once:
 
 * :func:`_evaluate`: residuals ``r = R^T (p - t) - z`` in the body frame, their whitened
   squares, the robust weights and the total cost (priors included);
-* :func:`_linearize`: per observation ``W_o = R Lw R^T`` (its information in W) and the
-  weighted residual in W, accumulated into the pose blocks ``Hxx``, ``gx`` (over the left
-  increment, ``G = [I, -S(p)]``) and the landmark blocks ``Hpp``, ``gp``; the coupling blocks
-  ``Hxp_o = -G^T W_o`` are kept per observation;
-* :func:`_reduce`: per landmark, the 3x3 inverse of its (damped) block and
-  ``S_ab -= Hxp_a Hpp^-1 Hxp_b^T`` for every pair of its observers: the Schur complement
-  touches only blocks that exist, ``sum_k n_k^2`` of them, instead of a dense ``6N x 3K``
-  product; then ``S = J^T S J + Lp`` in xi coordinates;
+* :func:`_linearize`: per observation its information in W ``W_o = R Lw R^T`` and weighted
+  residual ``eps_o``, accumulated into the landmark blocks ``Hpp``, ``gp``, the pose gradients
+  and the diagonals of the pose blocks (the damping scale);
+* :func:`_reduce`: per landmark, the 3x3 inverse of its (damped) block; every observation of
+  landmark k has the same Jacobian structure ``G = [I, -S(p_k)]`` (over the left increment), so
+  the net contribution to the pose blocks of observers a, b, ``G^T (d_ab W_a - W_a Hpp^-1 W_b) G``,
+  is formed in 3x3 and expanded once. The Schur complement touches only blocks that exist,
+  ``sum_k n_k^2`` of them, instead of a dense ``6N x 3K`` product; then ``S = J^T S J + Lp`` in
+  xi coordinates;
 * :func:`_back_substitute` and :func:`_landmark_covariances`.
 
 All loops run in a fixed order without fast-math, so results are deterministic and equal the
@@ -110,55 +111,66 @@ def _evaluate(R, t, agent, landmark, z, info, p, xi, prior_info, loss, c, r, Lr,
 
 
 @jit()
-def _linearize(R, agent, landmark, p, info, w, Lr, Hxx, gx, Hpp, gp, Hxp, eps_W):
-    """Accumulate the normal-equation blocks (module docstring); outputs are zeroed first.
-
-    ``Hxp (M, 6, 3)`` and the weighted residuals in W ``eps_W (M, 3)`` are kept per observation
-    for the reduction."""
-    Hxx[:] = 0.0
+def _linearize(R, agent, landmark, p, info, w, Lr, Dx, gx, Hpp, gp, W_W, eps_W):
+    """Per observation its information in W ``W_o = R (w info) R^T`` and weighted residual in W
+    ``eps_o = R (w Lr)`` (into ``W_W``, ``eps_W``), accumulated into the landmark blocks ``Hpp``,
+    ``gp``, the pose gradients ``gx = -sum G^T eps`` and the diagonals ``Dx`` of the pose blocks
+    ``sum G^T W G`` (the damping scale). Outputs are zeroed first."""
+    Dx[:] = 0.0
     gx[:] = 0.0
     Hpp[:] = 0.0
     gp[:] = 0.0
-    CW = np.empty((3, 3))
     T1 = np.empty((3, 3))
+    SW = np.empty((3, 3))
     for o in range(agent.shape[0]):
         a, k = agent[o], landmark[o]
         wo = w[o]
+        W = W_W[o]
         eps = eps_W[o]
         for i in range(3):  # T1 = R (w info)
             for j in range(3):
                 T1[i, j] = wo * (R[a, i, 0] * info[o, 0, j] + R[a, i, 1] * info[o, 1, j] + R[a, i, 2] * info[o, 2, j])
-        for i in range(3):  # CW = T1 R^T, eps = R (w Lr)
+        for i in range(3):  # W = T1 R^T, eps = R (w Lr)
             for j in range(3):
-                CW[i, j] = T1[i, 0] * R[a, j, 0] + T1[i, 1] * R[a, j, 1] + T1[i, 2] * R[a, j, 2]
+                W[i, j] = T1[i, 0] * R[a, j, 0] + T1[i, 1] * R[a, j, 1] + T1[i, 2] * R[a, j, 2]
             eps[i] = wo * (R[a, i, 0] * Lr[o, 0] + R[a, i, 1] * Lr[o, 1] + R[a, i, 2] * Lr[o, 2])
-        x, y, zz = p[k, 0], p[k, 1], p[k, 2]
-        # S(p) rows: (0, -z, y), (z, 0, -x), (-y, x, 0). Hxp = -[CW; S CW].
-        for j in range(3):
-            Hxp[o, 0, j] = -CW[0, j]
-            Hxp[o, 1, j] = -CW[1, j]
-            Hxp[o, 2, j] = -CW[2, j]
-            Hxp[o, 3, j] = -(-zz * CW[1, j] + y * CW[2, j])
-            Hxp[o, 4, j] = -(zz * CW[0, j] - x * CW[2, j])
-            Hxp[o, 5, j] = -(-y * CW[0, j] + x * CW[1, j])
-        for i in range(6):  # Hxx_o = [-Hxp, Hxp S(p)]
-            h0, h1, h2 = Hxp[o, i, 0], Hxp[o, i, 1], Hxp[o, i, 2]
-            Hxx[a, i, 0] -= h0
-            Hxx[a, i, 1] -= h1
-            Hxx[a, i, 2] -= h2
-            Hxx[a, i, 3] += h1 * zz - h2 * y
-            Hxx[a, i, 4] += -h0 * zz + h2 * x
-            Hxx[a, i, 5] += h0 * y - h1 * x
+        x, y, z = p[k, 0], p[k, 1], p[k, 2]
+        for j in range(3):  # S(p) W; S(p) rows: (0, -z, y), (z, 0, -x), (-y, x, 0)
+            SW[0, j] = -z * W[1, j] + y * W[2, j]
+            SW[1, j] = z * W[0, j] - x * W[2, j]
+            SW[2, j] = -y * W[0, j] + x * W[1, j]
+        # diag(G^T W G) with G = [I, -S(p)]: W_ii, then diag(-S W S) = -(S W) S.
+        Dx[a, 0] += W[0, 0]
+        Dx[a, 1] += W[1, 1]
+        Dx[a, 2] += W[2, 2]
+        Dx[a, 3] -= z * SW[0, 1] - y * SW[0, 2]
+        Dx[a, 4] -= -z * SW[1, 0] + x * SW[1, 2]
+        Dx[a, 5] -= y * SW[2, 0] - x * SW[2, 1]
         gx[a, 0] -= eps[0]
         gx[a, 1] -= eps[1]
         gx[a, 2] -= eps[2]
-        gx[a, 3] -= -zz * eps[1] + y * eps[2]
-        gx[a, 4] -= zz * eps[0] - x * eps[2]
+        gx[a, 3] -= -z * eps[1] + y * eps[2]
+        gx[a, 4] -= z * eps[0] - x * eps[2]
         gx[a, 5] -= -y * eps[0] + x * eps[1]
         for i in range(3):
             gp[k, i] += eps[i]
             for j in range(3):
-                Hpp[k, i, j] += CW[i, j]
+                Hpp[k, i, j] += W[i, j]
+
+
+@jit()
+def _expand(X, x, y, z, out):
+    """``out (6, 6) = G^T X G`` for ``X (3, 3)``, ``G = [I, -S(p)]``: ``[[X, -X S], [S X, -S X S]]``."""
+    for i in range(3):
+        out[i, 0], out[i, 1], out[i, 2] = X[i, 0], X[i, 1], X[i, 2]
+        out[3, i] = -z * X[1, i] + y * X[2, i]  # S X
+        out[4, i] = z * X[0, i] - x * X[2, i]
+        out[5, i] = -y * X[0, i] + x * X[1, i]
+    for i in range(6):  # right half: -(left half) S, column-wise
+        l0, l1, l2 = out[i, 0], out[i, 1], out[i, 2]
+        out[i, 3] = -(z * l1 - y * l2)
+        out[i, 4] = -(-z * l0 + x * l2)
+        out[i, 5] = -(y * l0 - x * l1)
 
 
 @jit()
@@ -178,14 +190,16 @@ def _inverse3(H, out):
 
 
 @jit()
-def _reduce(Hxp, eps_W, p, gp, Hpp, agent, starts, J, prior_info, xi, lam, Dx, Dp, S, b, Hinv, Y):
+def _reduce(W_W, eps_W, p, gp, Hpp, agent, starts, J, prior_info, xi, lam, Dx, Dp, S, b, Hinv, V):
     """Damped Schur complement in xi coordinates into ``S (6N, 6N)``, ``b (6N,)``; False if singular.
 
-    Each landmark's net contribution, its observations' own pose blocks minus their Schur
-    terms, is formed first and then summed: the two nearly cancel (a landmark seen by two
-    agents informs only their relative pose), so summing the small nets keeps the weakly
-    constrained common-motion directions accurate. Also fills ``Dp`` (the landmark damping
-    diagonal), ``Hinv`` (damped landmark inverses) and ``Y_o = Hxp_o Hinv_k``.
+    All observations of landmark k share ``G = [I, -S(p_k)]``, so its contribution to the pose
+    blocks of observers o1, o2 is ``G^T (d_12 W_1 - W_1 Hpp^-1 W_2) G`` and to the right-hand
+    side ``G^T (W_o Hpp^-1 gp - eps_o)``: formed in 3x3 first, expanded once. The two terms
+    nearly cancel (a landmark seen by two agents informs only their relative pose), so each
+    landmark's small net is summed, which keeps the weakly constrained common-motion
+    directions accurate. Also fills ``Dp`` (the landmark damping diagonal), ``Hinv`` (damped
+    landmark inverses) and ``V_o = W_o Hinv_k``.
     """
     N, K = J.shape[0], Hpp.shape[0]
     Sd = np.zeros((6 * N, 6 * N))
@@ -194,7 +208,9 @@ def _reduce(Hxp, eps_W, p, gp, Hpp, agent, starts, J, prior_info, xi, lam, Dx, D
         for i in range(6):
             Sd[6 * n + i, 6 * n + i] = lam * Dx[n, i]
     H = np.empty((3, 3))
+    X = np.empty((3, 3))
     blk = np.empty((6, 6))
+    v = np.empty(3)
     for k in range(K):
         for i in range(3):
             Dp[k, i] = max(Hpp[k, i, i], 1e-12)
@@ -203,33 +219,30 @@ def _reduce(Hxp, eps_W, p, gp, Hpp, agent, starts, J, prior_info, xi, lam, Dx, D
             H[i, i] += lam * Dp[k, i]
         if not _inverse3(H, Hinv[k]):
             return False
-        x, y, zz = p[k, 0], p[k, 1], p[k, 2]
+        x, y, z = p[k, 0], p[k, 1], p[k, 2]
         for o in range(starts[k], starts[k + 1]):
-            for i in range(6):
+            for i in range(3):
                 for j in range(3):
-                    Y[o, i, j] = (Hxp[o, i, 0] * Hinv[k, 0, j] + Hxp[o, i, 1] * Hinv[k, 1, j]
-                                  + Hxp[o, i, 2] * Hinv[k, 2, j])
+                    V[o, i, j] = (W_W[o, i, 0] * Hinv[k, 0, j] + W_W[o, i, 1] * Hinv[k, 1, j]
+                                  + W_W[o, i, 2] * Hinv[k, 2, j])
         for o1 in range(starts[k], starts[k + 1]):
             r1 = 6 * agent[o1]
-            e0, e1, e2 = eps_W[o1, 0], eps_W[o1, 1], eps_W[o1, 2]
-            g = (-e0, -e1, -e2, -(-zz * e1 + y * e2), -(zz * e0 - x * e2), -(-y * e0 + x * e1))  # -G^T eps
-            for i in range(6):
-                bd[r1 + i] += g[i] - (Y[o1, i, 0] * gp[k, 0] + Y[o1, i, 1] * gp[k, 1] + Y[o1, i, 2] * gp[k, 2])
+            for i in range(3):
+                v[i] = V[o1, i, 0] * gp[k, 0] + V[o1, i, 1] * gp[k, 1] + V[o1, i, 2] * gp[k, 2] - eps_W[o1, i]
+            bd[r1], bd[r1 + 1], bd[r1 + 2] = bd[r1] + v[0], bd[r1 + 1] + v[1], bd[r1 + 2] + v[2]
+            bd[r1 + 3] += -z * v[1] + y * v[2]  # G^T v = [v; S(p) v]
+            bd[r1 + 4] += z * v[0] - x * v[2]
+            bd[r1 + 5] += -y * v[0] + x * v[1]
             for o2 in range(o1, starts[k + 1]):  # the blocks (o2, o1) are the transposes
                 r2 = 6 * agent[o2]
-                for i in range(6):
-                    for j in range(6):
-                        blk[i, j] = -(Y[o1, i, 0] * Hxp[o2, j, 0] + Y[o1, i, 1] * Hxp[o2, j, 1]
-                                      + Y[o1, i, 2] * Hxp[o2, j, 2])
-                if o1 == o2:  # the observation's own pose block G^T W G = [-Hxp, Hxp S(p)]
-                    for i in range(6):
-                        h0, h1, h2 = Hxp[o1, i, 0], Hxp[o1, i, 1], Hxp[o1, i, 2]
-                        blk[i, 0] -= h0
-                        blk[i, 1] -= h1
-                        blk[i, 2] -= h2
-                        blk[i, 3] += h1 * zz - h2 * y
-                        blk[i, 4] += -h0 * zz + h2 * x
-                        blk[i, 5] += h0 * y - h1 * x
+                for i in range(3):
+                    for j in range(3):
+                        X[i, j] = -(V[o1, i, 0] * W_W[o2, 0, j] + V[o1, i, 1] * W_W[o2, 1, j]
+                                    + V[o1, i, 2] * W_W[o2, 2, j])
+                        if o1 == o2:
+                            X[i, j] += W_W[o1, i, j]
+                _expand(X, x, y, z, blk)
+                if o1 == o2:
                     for i in range(6):
                         for j in range(6):
                             Sd[r1 + i, r1 + j] += blk[i, j]
@@ -290,8 +303,9 @@ def _step_statistics(J, dxi, ddelta, dp, xi, p, gx, gp, prior_info, Dx, Dp, lam)
 
 
 @jit()
-def _back_substitute(Hinv, gp, Hxp, agent, starts, J, dxi, ddelta, dp):
-    """Pose increments ``ddelta = J dxi`` and landmark steps ``dp_k = -Hinv_k (gp_k + sum_o Hxp_o^T ddelta_a)``."""
+def _back_substitute(Hinv, gp, W_W, p, agent, starts, J, dxi, ddelta, dp):
+    """Pose increments ``ddelta = J dxi`` and landmark steps ``dp_k = -Hinv_k (gp_k - sum_o W_o G ddelta_a)``
+    (``Hxp_o^T = -W_o G``; ``G ddelta = d_rho - p x d_phi``)."""
     for n in range(J.shape[0]):
         for i in range(6):
             acc = 0.0
@@ -300,43 +314,51 @@ def _back_substitute(Hinv, gp, Hxp, agent, starts, J, dxi, ddelta, dp):
             ddelta[n, i] = acc
     rhs = np.empty(3)
     for k in range(Hinv.shape[0]):
+        x, y, z = p[k, 0], p[k, 1], p[k, 2]
         for j in range(3):
             rhs[j] = gp[k, j]
         for o in range(starts[k], starts[k + 1]):
             a = agent[o]
+            g0 = ddelta[a, 0] - (y * ddelta[a, 5] - z * ddelta[a, 4])
+            g1 = ddelta[a, 1] - (z * ddelta[a, 3] - x * ddelta[a, 5])
+            g2 = ddelta[a, 2] - (x * ddelta[a, 4] - y * ddelta[a, 3])
             for j in range(3):
-                acc = 0.0
-                for i in range(6):
-                    acc += Hxp[o, i, j] * ddelta[a, i]
-                rhs[j] += acc
+                rhs[j] -= W_W[o, j, 0] * g0 + W_W[o, j, 1] * g1 + W_W[o, j, 2] * g2
         for i in range(3):
             dp[k, i] = -(Hinv[k, i, 0] * rhs[0] + Hinv[k, i, 1] * rhs[1] + Hinv[k, i, 2] * rhs[2])
 
 
 @jit()
-def _landmark_covariances(Hinv, Y, agent, starts, cov_d, out):
-    """``out_k = Hinv_k + sum_{o1, o2 in k} Y_o1^T cov_d[a1, a2] Y_o2`` (the landmark marginals)."""
-    T = np.empty((6, 3))
+def _landmark_covariances(Hinv, V, p, agent, starts, cov_d, out):
+    """``out_k = Hinv_k + sum_{o1, o2} V_o1^T G C_12 G^T V_o2`` with ``C_12 = cov_d[a1, a2]``: the
+    landmark marginals (``Y_o = Hxp_o Hinv = -G^T V_o``)."""
+    CG = np.empty((6, 3))
+    M3 = np.empty((3, 3))
+    T = np.empty((3, 3))
     for k in range(Hinv.shape[0]):
+        x, y, z = p[k, 0], p[k, 1], p[k, 2]
         for i in range(3):
             for j in range(3):
                 out[k, i, j] = Hinv[k, i, j]
-        for o2 in range(starts[k], starts[k + 1]):
-            c2 = 6 * agent[o2]
-            for o1 in range(starts[k], starts[k + 1]):
-                c1 = 6 * agent[o1]
-                for i in range(6):  # T = cov_d[a1, a2] Y_o2
+        for o1 in range(starts[k], starts[k + 1]):
+            c1 = 6 * agent[o1]
+            for o2 in range(starts[k], starts[k + 1]):
+                c2 = 6 * agent[o2]
+                for i in range(6):  # CG = C_12 G^T; G^T columns: rows of G = [I, -S(p)]
+                    c = cov_d[c1 + i, c2:c2 + 6]
+                    CG[i, 0] = c[0] + z * c[4] - y * c[5]
+                    CG[i, 1] = c[1] - z * c[3] + x * c[5]
+                    CG[i, 2] = c[2] + y * c[3] - x * c[4]
+                for j in range(3):  # M3 = G CG
+                    M3[0, j] = CG[0, j] + z * CG[4, j] - y * CG[5, j]
+                    M3[1, j] = CG[1, j] - z * CG[3, j] + x * CG[5, j]
+                    M3[2, j] = CG[2, j] + y * CG[3, j] - x * CG[4, j]
+                for i in range(3):  # T = M3 V_o2
                     for j in range(3):
-                        acc = 0.0
-                        for q in range(6):
-                            acc += cov_d[c1 + i, c2 + q] * Y[o2, q, j]
-                        T[i, j] = acc
-                for i in range(3):
+                        T[i, j] = M3[i, 0] * V[o2, 0, j] + M3[i, 1] * V[o2, 1, j] + M3[i, 2] * V[o2, 2, j]
+                for i in range(3):  # out += V_o1^T T
                     for j in range(3):
-                        acc = 0.0
-                        for q in range(6):
-                            acc += Y[o1, q, i] * T[q, j]
-                        out[k, i, j] += acc
+                        out[k, i, j] += V[o1, 0, i] * T[0, j] + V[o1, 1, i] * T[1, j] + V[o1, 2, i] * T[2, j]
 
 
 # --- the ops object the solver's loop drives ---------------------------------------------------
@@ -349,7 +371,7 @@ class _KernelEvaluation:
 
 
 class _KernelLinearization:
-    __slots__ = ("Dx", "Hpp", "Hxp", "Hxx", "J", "eps", "gp", "gx", "p", "xi")
+    __slots__ = ("Dx", "Hpp", "J", "W", "eps", "gp", "gx", "p", "xi")
 
 
 class KernelOps:
@@ -396,30 +418,30 @@ class KernelOps:
         lin.J = np.empty((N, 6, 6))
         R, t = np.empty((N, 3, 3)), np.empty((N, 3))
         _exp_and_jacobian(np.ascontiguousarray(ev.xi), self.prior_R, self.prior_t, R, t, lin.J, True)
-        lin.Hxx, lin.gx = np.empty((N, 6, 6)), np.empty((N, 6))
-        lin.Hpp, lin.gp, lin.Hxp = np.empty((K, 3, 3)), np.empty((K, 3)), np.empty((M, 6, 3))
+        lin.Dx, lin.gx = np.empty((N, 6)), np.empty((N, 6))
+        lin.Hpp, lin.gp, lin.W = np.empty((K, 3, 3)), np.empty((K, 3)), np.empty((M, 3, 3))
         lin.eps = np.empty((M, 3))
-        _linearize(ev.R, self.agent, self.landmark, ev.p, self.info, ev.w, ev.Lr, lin.Hxx, lin.gx, lin.Hpp, lin.gp,
-                   lin.Hxp, lin.eps)
-        lin.Dx = np.maximum(np.diagonal(lin.Hxx, axis1=1, axis2=2), 1e-12)
+        _linearize(ev.R, self.agent, self.landmark, ev.p, self.info, ev.w, ev.Lr, lin.Dx, lin.gx, lin.Hpp, lin.gp,
+                   lin.W, lin.eps)
+        np.maximum(lin.Dx, 1e-12, out=lin.Dx)
         return lin
 
     def reduce(self, lin: _KernelLinearization, lam: float):
         """``S, b`` of the damped reduced system and what back-substitution needs."""
         N, K = self.N, self.K
         S, b = np.empty((6 * N, 6 * N)), np.empty(6 * N)
-        Dp, Hinv, Y = np.empty((K, 3)), np.empty((K, 3, 3)), np.empty((self.M, 6, 3))
-        ok = _reduce(lin.Hxp, lin.eps, lin.p, lin.gp, lin.Hpp, self.agent, self.starts, lin.J, self.prior_info,
-                     np.ascontiguousarray(lin.xi), float(lam), lin.Dx, Dp, S, b, Hinv, Y)
+        Dp, Hinv, V = np.empty((K, 3)), np.empty((K, 3, 3)), np.empty((self.M, 3, 3))
+        ok = _reduce(lin.W, lin.eps, lin.p, lin.gp, lin.Hpp, self.agent, self.starts, lin.J, self.prior_info,
+                     np.ascontiguousarray(lin.xi), float(lam), lin.Dx, Dp, S, b, Hinv, V)
         if not ok:
             raise np.linalg.LinAlgError("landmark block is singular")
-        return S, b, (Hinv, Y, Dp)
+        return S, b, (Hinv, V, Dp)
 
     def back_substitute(self, lin: _KernelLinearization, red, dxi: np.ndarray):
         """Pose increments ``ddelta = J dxi`` and the landmark steps."""
         ddelta, dp = np.empty((self.N, 6)), np.empty((self.K, 3))
-        _back_substitute(red[0], lin.gp, lin.Hxp, self.agent, self.starts, lin.J, np.ascontiguousarray(dxi), ddelta,
-                         dp)
+        _back_substitute(red[0], lin.gp, lin.W, lin.p, self.agent, self.starts, lin.J, np.ascontiguousarray(dxi),
+                         ddelta, dp)
         return ddelta, dp
 
     def step_statistics(self, ev: _KernelEvaluation, lin: _KernelLinearization, red, dxi, ddelta, dp, lam: float):
@@ -429,7 +451,7 @@ class KernelOps:
 
     def landmark_cov(self, lin: _KernelLinearization, red, cov_d: np.ndarray) -> np.ndarray:
         out = np.empty((self.K, 3, 3))
-        _landmark_covariances(red[0], red[1], self.agent, self.starts, np.ascontiguousarray(cov_d), out)
+        _landmark_covariances(red[0], red[1], lin.p, self.agent, self.starts, np.ascontiguousarray(cov_d), out)
         return out
 
 

@@ -63,7 +63,11 @@ class SolverConfig:
     ``loss`` and ``loss_scale`` (in standard deviations of the whitened 3-vector residual):
     the robust loss, quadratic up to ``loss_scale``. ``max_iterations``: cap on linear solves.
     ``step_tolerance``: stop when ``|step| <= tol (|x| + tol)`` over all variables (metres,
-    radians). Damping is relative to the diagonal: ``initial_lambda`` (0: start with pure
+    radians). ``cost_tolerance``: also stop when an accepted step lowered the cost by less than
+    this fraction of it (0: off). It matters for robust losses: with residuals in Huber's
+    linear zone the reweighted Gauss-Newton iteration converges linearly (about 16x in cost
+    per step here), and the last iterations before the step tolerance move the solution by
+    micrometres. Damping is relative to the diagonal: ``initial_lambda`` (0: start with pure
     Gauss-Newton steps), ``restart_lambda`` (the damping after the first rejected step),
     ``max_lambda`` (give up). Pure GN first matters here: the consensus frame's own motion is
     constrained only by the priors, ~1e-6 of the diagonal, so even slight Marquardt damping
@@ -74,6 +78,7 @@ class SolverConfig:
     loss_scale: float = 3.0
     max_iterations: int = 30
     step_tolerance: float = 1e-9
+    cost_tolerance: float = 1e-10
     initial_lambda: float = 0.0
     restart_lambda: float = 1e-4
     max_lambda: float = 1e10
@@ -82,6 +87,7 @@ class SolverConfig:
         require(self.loss_scale > 0.0, "loss_scale", "must be positive")
         require(self.max_iterations >= 1, "max_iterations", "must be at least 1")
         require(self.step_tolerance > 0.0, "step_tolerance", "must be positive")
+        require(0.0 <= self.cost_tolerance < 1.0, "cost_tolerance", "must be within [0, 1)")
         require(self.initial_lambda >= 0.0, "initial_lambda", "must be non-negative")
         require(self.restart_lambda > 0.0, "restart_lambda", "must be positive")
         require(self.max_lambda > self.initial_lambda, "max_lambda", "must exceed initial_lambda")
@@ -417,6 +423,8 @@ def solve_alignment(
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
                 lam = 0.0 if lam < _NEGLIGIBLE_LAMBDA else lam
                 nu = 2.0
+                if not small and abs(actual) <= config.cost_tolerance * trial.cost:
+                    small, last = True, None  # converged, but the last system is one step away: relinearise
             else:
                 lam = max(lam * nu, config.restart_lambda)
                 nu *= 2.0

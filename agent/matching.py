@@ -38,7 +38,7 @@ from protocol.config import require
 # chi-square quantiles with 3 degrees of freedom, for reference: 95 % 7.81, 99 % 11.34,
 # 99.9 % 16.27.
 _CHI2_3_99 = 11.345
-_RANSAC_BATCH = 32  # hypotheses scored per vectorised batch
+_RANSAC_BATCH = 8  # hypotheses scored per batch (the confidence stop is tested after each)
 
 
 @dataclass(frozen=True)

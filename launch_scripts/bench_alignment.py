@@ -1,235 +1,60 @@
-"""``covis bench alignment``: the joint solve against scipy's least_squares, and matching time.
+"""``covis bench alignment``: the joint solve against scipy, ``align()`` end to end, matching, JIT cost.
 
-Cases (1 cm feature noise): 2 agents sharing 200 landmarks, 4 agents in a ring sharing 100
-with each neighbour, 8 agents in a ring likewise; each at a steady-state drift (what a
-persistent correction leaves for one 0.1 s step: 2 cm, 0.2 deg) and at a large initial
-drift (0.5 m, 3 deg). For each: our solver's time (p50 over repeats) and iterations, beside
-an independent ``scipy.optimize.least_squares`` solve of the same problem (same residuals,
-whitened, finite-difference Jacobian with the sparsity pattern) in the same run, their
-ratio and the largest difference of the solutions. Then ``align`` end to end (matching,
-RANSAC, solve) on the same scenes, and descriptor matching of 1,000 x 1,000 features beside
-``scipy.spatial.distance.cdist`` (Hamming) on unpacked bits.
+1. **Joint solve** (1 cm feature noise): 2 agents sharing 200 landmarks, 4 agents in a ring
+   sharing 100 with each neighbour, 8 agents in a ring likewise; each at a steady-state drift
+   (what a persistent correction leaves for one 0.1 s step: 2 cm, 0.2 deg) and at a large
+   initial drift (0.5 m, 3 deg). Our solver (compiled kernels) beside its numpy reference path
+   and an independent ``scipy.optimize.least_squares`` solve of the same problem (same
+   residuals, whitened, finite-difference Jacobian with the sparsity pattern), the ratios and
+   the largest difference of the solutions.
+2. **Swarm** ``align()`` end to end (matching, RANSAC, gate, tracks, solve, union map) on
+   :func:`make_swarm_scene` maps of 300 features (2, 4 and 8 agents, most pairs not
+   covisible): the default pipeline (spatial gate, compiled kernels) beside the ungated numpy
+   pipeline it replaces (the in-run baseline) and the ungated compiled one, with the ratio and
+   the largest difference of the corrections.
+3. ``align()`` on the solve cases' scenes; descriptor matching of 1,000 x 1,000 features
+   (numpy, compiled kernel) beside ``scipy.spatial.distance.cdist`` (Hamming) on unpacked bits.
+4. JIT cold start: :func:`agent.alignment.warm_up` in this process (usually numba's on-disk
+   cache) and, unless ``--quick``, in a fresh process with an empty cache (the real compile).
 
-This module also holds the synthetic scenes and the scipy reference solver that the
-alignment tests use.
+Run under ``taskset -c 1`` for one-core figures.
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import tempfile
 import time
-from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
-from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
 from scipy.spatial.distance import cdist
 
-from agent.alignment import align
-from agent.alignment_solver import AlignmentProblem, RobustLoss, SolverConfig, solve_alignment
-from agent.alignment_types import AgentMapInput, AlignmentConfig
+from agent.alignment import align, warm_up
+from agent.alignment_jit import HAVE_NUMBA, Backend
+from agent.alignment_solver import RobustLoss, SolverConfig, solve_alignment
+from agent.alignment_types import AlignmentConfig
 from agent.descriptors import flip_bits, random_descriptors
-from agent.geometry import invert_transform, make_transform, rot_z, transform_points
 from agent.matching import MatchingConfig, match_descriptors
+from agent.spatial_matching import SpatialGateConfig, match_gated
+from launch_scripts.alignment_scenes import Scene, make_scene, make_swarm_scene, scipy_solve
 from launch_scripts.bench_report import BenchReport, Table, summarize_ms
 
-# --- synthetic scenes --------------------------------------------------------------------
-
-
-@dataclass
-class Scene:
-    """A synthetic alignment problem with its ground truth.
-
-    ``T_true``, ``T_est (N, 4, 4)``: true and drifted poses; ``landmarks_W (L, 3)``;
-    ``maps``: the agents' inputs; ``problem``: the solver problem built from the true
-    correspondences of the shared landmarks (no matching involved).
-    """
-
-    T_true: np.ndarray
-    T_est: np.ndarray
-    landmarks_W: np.ndarray
-    maps: list[AgentMapInput]
-    problem: AlignmentProblem
-
-
-def make_scene(
-    rng: np.random.Generator,
-    n_agents: int = 2,
-    *,
-    layout: str = "all",
-    n_shared: int = 100,
-    n_private: int = 20,
-    noise_m: float = 0.01,
-    cov_sigma_m: float | None = None,
-    drift_m: float | np.ndarray = 0.2,
-    drift_yaw_rad: float | np.ndarray = 0.02,
-    prior_sigma_m: float | np.ndarray = 0.3,
-    prior_sigma_rad: float | np.ndarray = 0.05,
-    outlier_fraction: float = 0.0,
-    bit_noise: int = 12,
-) -> Scene:
-    """Agents on a circle at 1.5 m height, landmarks 2-6 m away, drifted pose estimates.
-
-    ``layout="all"``: ``n_shared`` landmarks seen by every agent; ``"ring"``: each pair of
-    neighbours (i, i+1) shares its own ``n_shared``. Each agent also sees ``n_private``
-    landmarks of its own. ``drift_m`` / ``drift_yaw_rad``: scalars give random directions and
-    signs of that size per agent, arrays ``(N, 3)`` / ``(N,)`` give the drifts exactly
-    (``T_est = D T_true`` with ``D`` a yaw and a translation in W). Features are the true
-    body-frame points plus isotropic ``noise_m`` noise; their covariance is
-    ``cov_sigma_m^2 I`` (default ``noise_m``). ``outlier_fraction`` of each pair's matches are
-    wrong: features carrying the descriptor of another agent's private landmark, 0.2-1.5 m
-    from it (within the spatial gate, so only verification can reject them).
-    """
-    N = n_agents
-    radius = 0.3 + 0.3 * N
-    ang = 2 * np.pi * np.arange(N) / N
-    pos = np.stack([radius * np.cos(ang), radius * np.sin(ang), np.full(N, 1.5)], axis=1)
-    T_true = make_transform(rot_z(ang + np.pi / 2), pos)
-    if np.ndim(drift_m) == 0:
-        d = rng.normal(size=(N, 3))
-        drift_t = drift_m * d / np.linalg.norm(d, axis=1, keepdims=True)
-    else:
-        drift_t = np.asarray(drift_m, dtype=float).reshape(N, 3)
-    drift_y = (np.where(rng.random(N) < 0.5, -1.0, 1.0) * drift_yaw_rad if np.ndim(drift_yaw_rad) == 0
-               else np.asarray(drift_yaw_rad, dtype=float).reshape(N))
-    T_est = make_transform(rot_z(drift_y), drift_t) @ T_true
-
-    groups = [tuple(range(N))] if layout == "all" or N == 2 else [(i, (i + 1) % N) for i in range(N)]
-    points, seen_by = [], []
-    for g in groups:
-        centre = pos[list(g)].mean(axis=0)
-        outward = np.array([centre[0], centre[1], 0.0])
-        outward = outward / np.linalg.norm(outward) if np.linalg.norm(outward) > 1e-9 else np.array([1.0, 0, 0])
-        points.append(centre + 3.5 * outward + rng.uniform(-2.0, 2.0, (n_shared, 3)) * [1, 1, 0.6])
-        seen_by += [g] * n_shared
-    for i in range(N):
-        out = np.array([np.cos(ang[i]), np.sin(ang[i]), 0.0])
-        points.append(pos[i] + 3.5 * out + rng.uniform(-2.0, 2.0, (n_private, 3)) * [1, 1, 0.6])
-        seen_by += [(i,)] * n_private
-    landmarks = np.concatenate(points)
-    L = landmarks.shape[0]
-    desc = random_descriptors(L, rng)
-    sigma = noise_m if cov_sigma_m is None else cov_sigma_m
-    psig_m = np.broadcast_to(np.asarray(prior_sigma_m, dtype=float), (N,))
-    psig_r = np.broadcast_to(np.asarray(prior_sigma_rad, dtype=float), (N,))
-
-    feats = [[] for _ in range(N)]  # (landmark id, position in W, descriptor source id)
-    for k, g in enumerate(seen_by):
-        for i in g:
-            feats[i].append((k, landmarks[k], k))
-    if outlier_fraction > 0:
-        n_out = round(outlier_fraction / (1 - outlier_fraction) * n_shared)
-        private = {i: [k for k, g in enumerate(seen_by) if g == (i,)] for i in range(N)}
-        for g in groups:
-            i, j = g[0], g[1]
-            for k in private[i][:n_out]:
-                # A look-alike 0.2-1.5 m from the landmark whose descriptor it carries: inside the
-                # spatial gate, so matching keeps it and RANSAC has to reject it.
-                step = rng.normal(size=3)
-                wrong = landmarks[k] + rng.uniform(0.2, 1.5) * step / np.linalg.norm(step)
-                feats[j].append((-1, wrong, k))
-
-    maps = []
-    obs_agent, obs_lm, obs_z = [], [], []
-    shared_ids = {k: n for n, k in enumerate(sorted({k for k, g in enumerate(seen_by) if len(g) > 1}))}
-    for i in range(N):
-        order = rng.permutation(len(feats[i]))
-        ids = np.array([feats[i][o][0] for o in order], dtype=np.int64)
-        pw = np.array([feats[i][o][1] for o in order])
-        src = np.array([feats[i][o][2] for o in order])
-        p_B = transform_points(invert_transform(T_true[i]), pw) + rng.normal(0.0, noise_m, pw.shape)
-        cov_B = np.broadcast_to(sigma**2 * np.eye(3), (len(ids), 3, 3)).copy()
-        prior = np.diag([psig_m[i] ** 2] * 3 + [psig_r[i] ** 2] * 3)
-        maps.append(AgentMapInput(agent=f"uav{i:02d}", T_W_B=T_est[i], pose_cov=prior,
-                                  descriptors=flip_bits(desc[src], bit_noise, rng), points_B=p_B,
-                                  point_cov_B=cov_B, landmark_ids=ids))
-        for f, k in enumerate(ids):
-            if k in shared_ids:
-                obs_agent.append(i)
-                obs_lm.append(shared_ids[k])
-                obs_z.append(p_B[f])
-    M = len(obs_agent)
-    problem = AlignmentProblem(
-        T_W_B=T_est,
-        prior_info=np.stack([np.linalg.inv(m.pose_cov) for m in maps]),
-        obs_agent=np.array(obs_agent, dtype=np.int64),
-        obs_landmark=np.array(obs_lm, dtype=np.int64),
-        obs_p_B=np.array(obs_z),
-        obs_info=np.broadcast_to(np.eye(3) / sigma**2, (M, 3, 3)).copy(),
-        n_landmarks=len(shared_ids),
-    )
-    return Scene(T_true, T_est, landmarks, maps, problem)
-
-
-# --- the independent scipy reference -------------------------------------------------------
-
-
-def _twist_matrix(xi: np.ndarray) -> np.ndarray:
-    rho, phi = xi[:3], xi[3:]
-    X = np.zeros((4, 4))
-    X[:3, :3] = [[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]]
-    X[:3, 3] = rho
-    return X
-
-
-def scipy_solve(problem: AlignmentProblem, *, tol: float = 1e-14) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Solve the un-reduced problem with ``scipy.optimize.least_squares``; ``(xi, landmarks, info)``.
-
-    Written independently of :mod:`agent.alignment_solver`: poses by ``scipy.linalg.expm`` of
-    the twist matrix, residuals whitened by Cholesky factors (``|L^T r|^2 = r^T Lambda r``),
-    the Jacobian by central differences over its sparsity pattern, no robust loss. (Central
-    differences and tight LSMR tolerances matter: with the defaults the trust-region
-    iteration stalls ~1e-3 short of the optimum along the weakly constrained consensus-frame
-    directions.)
-    """
-    N, K = problem.n_agents, int(problem.n_landmarks)
-    a, k = np.asarray(problem.obs_agent), np.asarray(problem.obs_landmark)
-    M = a.size
-    Lm = np.linalg.cholesky(problem.obs_info)  # info = L L^T
-    Lp = np.linalg.cholesky(problem.prior_info)
-    T0 = np.asarray(problem.T_W_B)
-    z = np.asarray(problem.obs_p_B)
-
-    def residuals(x: np.ndarray) -> np.ndarray:
-        xi = x[: 6 * N].reshape(N, 6)
-        p = x[6 * N :].reshape(K, 3)
-        T = np.stack([scipy.linalg.expm(_twist_matrix(xi[i])) @ T0[i] for i in range(N)])
-        Tinv = np.linalg.inv(T)
-        q = np.einsum("mij,mj->mi", Tinv[a, :3, :3], p[k]) + Tinv[a, :3, 3]
-        rm = np.einsum("mji,mj->mi", Lm, q - z)
-        rp = np.einsum("nji,nj->ni", Lp, xi)
-        return np.concatenate([rp.ravel(), rm.ravel()])
-
-    sparsity = lil_matrix((6 * N + 3 * M, 6 * N + 3 * K), dtype=int)
-    for i in range(N):
-        sparsity[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] = 1
-    for o in range(M):
-        rows = slice(6 * N + 3 * o, 6 * N + 3 * o + 3)
-        sparsity[rows, 6 * a[o] : 6 * a[o] + 6] = 1
-        sparsity[rows, 6 * N + 3 * k[o] : 6 * N + 3 * k[o] + 3] = 1
-    pw = np.einsum("mij,mj->mi", T0[a, :3, :3], z) + T0[a, :3, 3]
-    p0 = np.zeros((K, 3))
-    np.add.at(p0, k, pw)
-    p0 /= np.bincount(k, minlength=K)[:, None]
-    x0 = np.concatenate([np.zeros(6 * N), p0.ravel()])
-    t0 = time.perf_counter()
-    sol = least_squares(residuals, x0, jac="3-point", jac_sparsity=sparsity, method="trf", x_scale="jac",
-                        ftol=tol, xtol=tol, gtol=tol, max_nfev=200, tr_options={"atol": 1e-15, "btol": 1e-15})
-    elapsed = time.perf_counter() - t0
-    info = {"nfev": int(sol.nfev), "njev": int(sol.njev or 0), "time_s": elapsed, "status": int(sol.status),
-            "cost": float(sol.cost)}
-    return sol.x[: 6 * N].reshape(N, 6), sol.x[6 * N :].reshape(K, 3), info
-
-
-# --- the benchmark -------------------------------------------------------------------------
+__all__ = ["CASES", "REGIMES", "SWARMS", "Scene", "add_arguments", "make_scene", "make_swarm_scene", "run",
+           "scipy_solve"]
 
 CASES = (("2 agents x 200", 2, "all", 200), ("4 agents ring x 100", 4, "ring", 100),
          ("8 agents ring x 100", 8, "ring", 100))
 REGIMES = (("steady", 0.02, np.deg2rad(0.2)), ("initial", 0.5, np.deg2rad(3.0)))
+SWARMS = (2, 4, 8)  # agents, 300 features each
+SWARM_FEATURES = 300
+UNGATED_NUMPY = AlignmentConfig(spatial_gate=SpatialGateConfig(enabled=False), backend=Backend.NUMPY)
+UNGATED_COMPILED = AlignmentConfig(spatial_gate=SpatialGateConfig(enabled=False))
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--quick", action="store_true", help="few repeats (CI-sized)")
+    parser.add_argument("--quick", action="store_true", help="few repeats, no fresh-process JIT compile (CI-sized)")
     parser.add_argument("--repeats", type=int, default=50, help="timed repeats of our solve per case")
     parser.add_argument("--seed", type=int, default=7)
 
@@ -243,23 +68,26 @@ def _time(fn, repeats: int) -> list[float]:
     return out
 
 
-def run(args) -> BenchReport:
-    repeats = 2 if args.quick else max(1, args.repeats)
-    scipy_repeats = 1 if args.quick else 3
-    rng = np.random.default_rng(args.seed)
+def _max_xi_difference(a, b) -> float:
+    return float(max((np.abs(x.xi - y.xi).max() for x, y in zip(a.agents, b.agents, strict=True)), default=0.0))
+
+
+def _solve_table(rng, repeats: int, scipy_repeats: int, figures: dict) -> tuple[Table, list]:
     solver_cfg = SolverConfig(loss=RobustLoss.NONE)
-    report = BenchReport("alignment")
-    solve = Table("joint solve vs scipy.optimize.least_squares (same problem, 1 cm noise)",
-                  ["case", "drift", "ours p50 ms", "iterations", "scipy ms", "scipy nfev", "speed-up x",
-                   "max |dxi|", "max |dp| m"])
-    full = Table("align() end to end: matching + RANSAC + solve", ["case", "drift", "p50 ms", "edges", "fused"])
-    figures: dict = {"solve": {}, "align": {}}
+    table = Table("joint solve: compiled kernels vs the numpy path and scipy.optimize.least_squares "
+                  "(same problem, 1 cm noise)",
+                  ["case", "drift", "ours p50 ms", "iterations", "numpy p50 ms", "vs numpy x", "scipy ms",
+                   "scipy nfev", "vs scipy x", "max |dxi|", "max |dp| m"])
+    scenes = []
     for name, N, layout, n_shared in CASES:
         for regime, drift_m, drift_yaw in REGIMES:
             scene = make_scene(rng, N, layout=layout, n_shared=n_shared, n_private=50, drift_m=drift_m,
                                drift_yaw_rad=drift_yaw)
+            scenes.append((name, N, layout, n_shared, regime, scene))
             res = solve_alignment(scene.problem, solver_cfg)
             ours = summarize_ms(_time(lambda s=scene: solve_alignment(s.problem, solver_cfg), repeats))
+            ref = summarize_ms(_time(lambda s=scene: solve_alignment(s.problem, solver_cfg, backend=Backend.NUMPY),
+                                     max(1, repeats // 5)))
             sp_times, sp = [], None
             for _ in range(scipy_repeats):
                 sp = scipy_solve(scene.problem)
@@ -267,42 +95,111 @@ def run(args) -> BenchReport:
             sp_ms = float(np.median(sp_times) * 1e3)
             dxi = float(np.abs(sp[0] - res.xi).max())
             dp = float(np.abs(sp[1] - res.landmarks_W).max())
-            ratio = sp_ms / ours["p50_ms"]
-            solve.add(name, regime, ours["p50_ms"], res.iterations, sp_ms, sp[2]["nfev"], ratio, dxi, dp)
-            key = f"{N}x{n_shared}_{layout}_{regime}"
-            figures["solve"][key] = {"ours_p50_ms": ours["p50_ms"], "ours_p95_ms": ours["p95_ms"],
-                                     "iterations": res.iterations, "scipy_ms": sp_ms, "scipy_nfev": sp[2]["nfev"],
-                                     "speedup_ratio": ratio, "max_dxi": dxi, "max_dp_m": dp}
-            cfg = AlignmentConfig()
-            out = align(scene.maps, cfg)
-            t_full = summarize_ms(_time(lambda s=scene, c=cfg: align(s.maps, c), max(1, repeats // 5)))
-            n_edges = sum(e.status.value == "accepted" for e in out.edges)
-            full.add(name, regime, t_full["p50_ms"], n_edges, out.n_fused)
-            figures["align"][key] = {"p50_ms": t_full["p50_ms"], "accepted_edges": n_edges, "fused": out.n_fused}
-    report.tables += [solve, full]
+            ratio, vs_numpy = sp_ms / ours["p50_ms"], ref["p50_ms"] / ours["p50_ms"]
+            table.add(name, regime, ours["p50_ms"], res.iterations, ref["p50_ms"], vs_numpy, sp_ms, sp[2]["nfev"],
+                      ratio, dxi, dp)
+            figures["solve"][f"{N}x{n_shared}_{layout}_{regime}"] = {
+                "ours_p50_ms": ours["p50_ms"], "ours_p95_ms": ours["p95_ms"], "iterations": res.iterations,
+                "numpy_p50_ms": ref["p50_ms"], "vs_numpy_ratio": vs_numpy, "scipy_ms": sp_ms,
+                "scipy_nfev": sp[2]["nfev"], "speedup_ratio": ratio, "max_dxi": dxi, "max_dp_m": dp}
+    return table, scenes
 
-    # Descriptor matching, 1,000 x 1,000.
+
+def _swarm_table(rng, repeats: int, figures: dict) -> Table:
+    table = Table(f"align() end to end, swarm maps of {SWARM_FEATURES} features: gated + compiled vs the ungated "
+                  "numpy pipeline (baseline)",
+                  ["agents", "drift", "ours p50 ms", "ours p95 ms", "ungated compiled ms", "baseline p50 ms",
+                   "vs baseline x", "covisible pairs", "candidates %", "fused", "max |dxi| vs baseline"])
+    for N in SWARMS:
+        for regime, drift_m, drift_yaw in REGIMES:
+            scene = make_swarm_scene(rng, N, features=SWARM_FEATURES, drift_m=drift_m, drift_yaw_rad=drift_yaw)
+            out = align(scene.maps)
+            base = align(scene.maps, UNGATED_NUMPY)
+            ours = summarize_ms(_time(lambda s=scene: align(s.maps), repeats))
+            plain = summarize_ms(_time(lambda s=scene: align(s.maps, UNGATED_COMPILED), max(1, repeats // 2)))
+            old = summarize_ms(_time(lambda s=scene: align(s.maps, UNGATED_NUMPY), max(1, repeats // 5)))
+            accepted = sum(e.status.value == "accepted" for e in out.edges)
+            cand = 100.0 * sum(e.n_candidates for e in out.edges) / max(1, len(out.edges) * SWARM_FEATURES**2)
+            ratio = old["p50_ms"] / ours["p50_ms"]
+            dxi = _max_xi_difference(out, base)
+            table.add(N, regime, ours["p50_ms"], ours["p95_ms"], plain["p50_ms"], old["p50_ms"], ratio,
+                      f"{accepted}/{len(out.edges)}", cand, out.n_fused, dxi)
+            figures["swarm"][f"{N}x{SWARM_FEATURES}_{regime}"] = {
+                "ours_p50_ms": ours["p50_ms"], "ours_p95_ms": ours["p95_ms"],
+                "ungated_compiled_p50_ms": plain["p50_ms"], "baseline_p50_ms": old["p50_ms"],
+                "vs_baseline_ratio": ratio, "accepted_edges": accepted,
+                "pairs": len(out.edges), "candidate_percent": cand, "fused": out.n_fused,
+                "iterations": out.solver.iterations, "max_dxi_vs_baseline": dxi}
+    return table
+
+
+def _matching_table(rng, quick: bool, repeats: int, figures: dict) -> Table:
     base = random_descriptors(1000, rng)
     da, db = flip_bits(base, 12, rng), flip_bits(base[rng.permutation(1000)], 12, rng)
+    p = np.zeros((1000, 3))
     mcfg = MatchingConfig()
     ours_m = summarize_ms(_time(lambda: match_descriptors(da, db, mcfg), max(3, repeats // 5)))
+    kernel = summarize_ms(_time(lambda: match_gated(da, p, db, p, None, mcfg), max(3, repeats // 5)))
     ua, ub = np.unpackbits(da, axis=1).astype(bool), np.unpackbits(db, axis=1).astype(bool)
 
     def baseline():
         d = cdist(ua, ub, metric="hamming")
         return d.argmin(axis=1)
 
-    base_m = summarize_ms(_time(baseline, 3 if not args.quick else 1))
+    base_m = summarize_ms(_time(baseline, 3 if not quick else 1))
     n_matches = len(match_descriptors(da, db, mcfg))
-    match = Table("descriptor matching, 1000 x 1000 (256-bit)",
-                  ["method", "p50 ms", "matches"])
-    match.add("match_descriptors (mutual NN + ratio + max distance)", ours_m["p50_ms"], n_matches)
-    match.add("baseline: cdist(hamming) + argmin only", base_m["p50_ms"], "")
-    report.tables.append(match)
-    figures["matching_1000x1000"] = {"ours_p50_ms": ours_m["p50_ms"], "cdist_p50_ms": base_m["p50_ms"],
-                                     "speedup_ratio": base_m["p50_ms"] / ours_m["p50_ms"], "matches": n_matches}
+    table = Table("descriptor matching, 1000 x 1000 (256-bit), no spatial gate", ["method", "p50 ms", "matches"])
+    table.add("match_descriptors, numpy (mutual NN + ratio + max distance)", ours_m["p50_ms"], n_matches)
+    table.add("compiled kernel (same rules)", kernel["p50_ms"], len(match_gated(da, p, db, p, None, mcfg)[0]))
+    table.add("baseline: cdist(hamming) + argmin only", base_m["p50_ms"], "")
+    figures["matching_1000x1000"] = {"ours_p50_ms": ours_m["p50_ms"], "kernel_p50_ms": kernel["p50_ms"],
+                                     "cdist_p50_ms": base_m["p50_ms"],
+                                     "speedup_ratio": base_m["p50_ms"] / ours_m["p50_ms"],
+                                     "kernel_speedup_ratio": base_m["p50_ms"] / kernel["p50_ms"], "matches": n_matches}
+    return table
+
+
+def _fresh_compile_s() -> float:
+    """``warm_up()`` in a new process with an empty numba cache: the real JIT compile time."""
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        code = "from agent.alignment import warm_up; print(warm_up())"
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+        return float(out.stdout.strip().splitlines()[-1])
+
+
+def run(args) -> BenchReport:
+    repeats = 2 if args.quick else max(1, args.repeats)
+    rng = np.random.default_rng(args.seed)
+    report = BenchReport("alignment")
+    figures: dict = {"solve": {}, "swarm": {}, "align": {}}
+    jit_s = warm_up()  # before any timing: the first call would otherwise include it
+    fresh_s = None if args.quick or not HAVE_NUMBA else _fresh_compile_s()
+
+    solve, scenes = _solve_table(rng, repeats, 1 if args.quick else 3, figures)
+    swarm = _swarm_table(rng, max(2, repeats // 2), figures)
+    full = Table("align() end to end on the solve cases (gated + compiled)",
+                 ["case", "drift", "p50 ms", "baseline p50 ms", "vs baseline x", "edges", "fused"])
+    for name, N, layout, n_shared, regime, scene in scenes:
+        out = align(scene.maps)
+        t_full = summarize_ms(_time(lambda s=scene: align(s.maps), max(1, repeats // 5)))
+        t_base = summarize_ms(_time(lambda s=scene: align(s.maps, UNGATED_NUMPY), max(1, repeats // 10)))
+        n_edges = sum(e.status.value == "accepted" for e in out.edges)
+        ratio = t_base["p50_ms"] / t_full["p50_ms"]
+        full.add(name, regime, t_full["p50_ms"], t_base["p50_ms"], ratio, n_edges, out.n_fused)
+        figures["align"][f"{N}x{n_shared}_{layout}_{regime}"] = {
+            "p50_ms": t_full["p50_ms"], "baseline_p50_ms": t_base["p50_ms"], "vs_baseline_ratio": ratio,
+            "accepted_edges": n_edges, "fused": out.n_fused}
+    match = _matching_table(rng, args.quick, repeats, figures)
+    jit = Table("JIT cold start (numba)", ["what", "s"])
+    jit.add("warm_up() in this process (numba's on-disk cache if present)", jit_s)
+    jit.add("warm_up() in a fresh process, empty cache (compile)", float("nan") if fresh_s is None else fresh_s)
+    figures["jit"] = {"warm_up_s": jit_s, "fresh_compile_s": fresh_s, "numba": HAVE_NUMBA}
+    report.tables += [solve, swarm, full, match, jit]
     report.figures = figures
     report.notes.append("times are wall clock on a shared 2-core machine; run under `taskset -c 1` for one core")
     report.notes.append("'steady' drift is what remains per 0.1 s step once the persistent correction holds; "
                         "'initial' is a first alignment after 0.5 m / 3 deg of drift (more GN iterations)")
+    report.notes.append("baseline = the ungated numpy pipeline (spatial_gate.enabled=false, backend=numpy): "
+                        "the code before the spatial gate and the kernels")
     return report

@@ -21,7 +21,7 @@ from agent.alignment_types import (
 )
 from agent.descriptors import random_descriptors
 from agent.geometry import invert_transform, make_transform, rot_z, se3_log
-from launch_scripts.bench_alignment import make_scene
+from launch_scripts.alignment_scenes import make_scene
 from protocol.config import config_to_dict, load_config
 from protocol.messages import FeatureMap
 
@@ -95,7 +95,7 @@ def test_result_does_not_depend_on_input_order(rng):
 
 _CHILD = textwrap.dedent("""
     import sys, numpy as np
-    from launch_scripts.bench_alignment import make_scene
+    from launch_scripts.alignment_scenes import make_scene
     from agent.alignment import align
     scene = make_scene(np.random.default_rng(5), 4, layout="ring", n_shared=60, n_private=20,
                        outlier_fraction=0.25, drift_m=0.3, drift_yaw_rad=0.03)

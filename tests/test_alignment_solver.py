@@ -21,7 +21,7 @@ from agent.alignment_solver import (
 )
 from agent.geometry import invert_transform, se3_exp, se3_log, skew
 from agent.se3_jacobian import _coefficients, _coefficients_small, se3_exp_and_left_jacobian
-from launch_scripts.bench_alignment import make_scene, scipy_solve
+from launch_scripts.alignment_scenes import make_scene, scipy_solve
 
 PLAIN = SolverConfig(loss=RobustLoss.NONE)
 
