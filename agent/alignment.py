@@ -32,9 +32,16 @@ import numpy as np
 
 from agent.alignment_inputs import CheckedAgent, check_input, order_inputs
 from agent.alignment_jit import Backend, use_kernels
-from agent.alignment_kernel import warm_up_solver
+from agent.alignment_kernel_ops import warm_up_solver
 from agent.alignment_outputs import agent_results, edge_residuals, fallback_result, gather, union_map
-from agent.alignment_solver import AlignmentProblem, RobustLoss, SolverConfig, SolverStatus, solve_alignment
+from agent.alignment_solver import (
+    AlignmentProblem,
+    RobustLoss,
+    SolverConfig,
+    SolverStatus,
+    solve_alignment,
+    symmetric3_inverse,
+)
 from agent.alignment_types import (
     AgentMapInput,
     AlignmentConfig,
@@ -45,7 +52,7 @@ from agent.alignment_types import (
 )
 from agent.geometry import make_transform, rot_z, se3_log
 from agent.matching import VerificationStatus, verify_rigid
-from agent.spatial_matching import SpatialGateConfig, match_pair, warm_up_matching
+from agent.spatial_matching import SpatialGateConfig, bounding_box, match_pair, warm_up_matching
 from agent.tracks import PairMatches, build_tracks
 
 _VERIFY_TO_EDGE = {
@@ -148,7 +155,7 @@ def _align(maps: Sequence[AgentMapInput], cfg: AlignmentConfig) -> AlignmentResu
     for ag in valid:
         R, t = ag.T[:3, :3], ag.T[:3, 3]
         ag.p_W = ag.p_B @ R.T + t
-        ag.box = (ag.p_W.min(axis=0), ag.p_W.max(axis=0)) if ag.p_W.shape[0] else None
+        ag.box = bounding_box(ag.p_W)
 
     edges: list[EdgeReport] = []
     pending = []  # (edge index, i, j, verification, matches, centroid) of verified pairs
@@ -185,7 +192,7 @@ def _align(maps: Sequence[AgentMapInput], cfg: AlignmentConfig) -> AlignmentResu
             obs_agent=lut[tracks.obs_agent],
             obs_landmark=tracks.obs_track,
             obs_p_B=gather(valid, tracks, "p_B"),
-            obs_info=np.linalg.inv(gather(valid, tracks, "cov_B")),
+            obs_info=symmetric3_inverse(gather(valid, tracks, "cov_B")),
             n_landmarks=tracks.n_tracks,
         )
         result = solve_alignment(prob, cfg.solver, backend=cfg.backend)

@@ -93,7 +93,7 @@ class CheckedAgent:
     n_dropped: int
     lmax: np.ndarray  # largest eigenvalue of each feature's covariance (rotation invariant: the same in W)
     p_W: np.ndarray | None = None  # features mapped into W through the current estimate
-    box: tuple[np.ndarray, np.ndarray] | None = None  # their bounding box (None without features)
+    box: tuple[list[float], list[float]] | None = None  # their bounding box (None without features)
 
 
 def check_input(inp: AgentMapInput, cfg: AlignmentConfig) -> CheckedAgent | str:

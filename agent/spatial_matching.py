@@ -95,9 +95,9 @@ def gate_mask(p_a: np.ndarray, p_b: np.ndarray, radius_m: float) -> np.ndarray:
     return sq <= radius_m * radius_m
 
 
-def bounding_box(p: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(lo, hi)`` corners of the points ``p (n, 3)``, None when there are none."""
-    return (p.min(axis=0), p.max(axis=0)) if p.shape[0] else None
+def bounding_box(p: np.ndarray) -> tuple[list[float], list[float]] | None:
+    """``(lo, hi)`` corners (lists of 3 floats) of the points ``p (n, 3)``, None when there are none."""
+    return (p.min(axis=0).tolist(), p.max(axis=0).tolist()) if p.shape[0] else None
 
 
 def extents_overlap(box_a, box_b, radius_m: float) -> bool:
@@ -105,7 +105,7 @@ def extents_overlap(box_a, box_b, radius_m: float) -> bool:
     if box_a is None or box_b is None:
         return False
     (lo_a, hi_a), (lo_b, hi_b) = box_a, box_b
-    return bool(np.all(lo_a - radius_m <= hi_b) and np.all(lo_b <= hi_a + radius_m))
+    return all(lo_a[c] - radius_m <= hi_b[c] and lo_b[c] <= hi_a[c] + radius_m for c in range(3))
 
 
 def probe_rows(m: int, count: int) -> np.ndarray:

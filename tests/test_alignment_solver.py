@@ -7,15 +7,12 @@ import pytest
 import scipy.linalg
 from scipy.optimize import least_squares
 
+from agent.alignment_numpy import _Evaluation, _Linearization, _reduced_system, _Structure
 from agent.alignment_solver import (
     AlignmentProblem,
     RobustLoss,
     SolverConfig,
     SolverStatus,
-    _Evaluation,
-    _Linearization,
-    _reduced_system,
-    _Structure,
     robust_rho_and_weight,
     solve_alignment,
 )
