@@ -55,7 +55,14 @@ class EndCondition(enum.Enum):
 
 @dataclass(frozen=True)
 class CandidateConfig:
-    """Sampling of candidate trajectories (defaults: the paper's setting)."""
+    """Sampling of candidate trajectories (defaults: the paper's setting).
+
+    ``goal_candidates``: beside the ``n_traj`` samples, this many stops *at the goal* (end
+    velocity and acceleration zero) of increasing duration, added when the goal is within
+    ``range_max_m``. Frustum samples alone rarely end at the goal, so near it a receding-horizon
+    agent circles it; the goal stops let it arrive (they still pass every check: a goal out
+    of view fails the depth check like any other candidate). 0 gives the paper's candidate set.
+    """
 
     n_traj: int = 100
     range_min_m: float = 1.0
@@ -65,9 +72,11 @@ class CandidateConfig:
     image_margin_frac: float = 0.0
     end_velocity: EndCondition = EndCondition.FREE
     end_acceleration: EndCondition = EndCondition.FREE
+    goal_candidates: int = 4
 
     def __post_init__(self) -> None:
         require(self.n_traj >= 1, "n_traj", "must be >= 1")
+        require(self.goal_candidates >= 0, "goal_candidates", "must be >= 0")
         require(self.range_min_m > 0.0, "range_min_m", "must be positive")
         require(self.range_max_m >= self.range_min_m, "range_max_m", "must be >= range_min_m")
         require(self.duration_min_s > 0.0, "duration_min_s", "must be positive")
@@ -190,3 +199,25 @@ def sample_candidates(p0_W, v0_W, a0_W, T_W_B, camera: CameraConfig, config: Can
     vf = None if config.end_velocity is EndCondition.FREE else zero
     af = None if config.end_acceleration is EndCondition.FREE else zero
     return MinJerkTrajectory.from_boundary(p0_W, v0_W, a0_W, p_W, durations, vf=vf, af=af)
+
+
+GOAL_DURATION_FACTORS = (1.0, 1.3, 1.7, 2.2, 3.0, 4.0)
+
+
+def goal_candidates(p0_W, v0_W, a0_W, goal_W, config: CandidateConfig,
+                    limits: DynamicLimits | None = None) -> MinJerkTrajectory | None:
+    """Stops at the goal (end velocity and acceleration zero), or None when the goal is farther
+    than ``range_max_m`` or none are asked for. Durations start at the rest-to-rest time that
+    keeps the speed limit (``1.875 d / v_max``, not below ``duration_min_s``) and grow by the
+    factors of :data:`GOAL_DURATION_FACTORS`."""
+    k = min(config.goal_candidates, len(GOAL_DURATION_FACTORS))
+    p0 = np.asarray(p0_W, dtype=float).reshape(3)
+    goal = np.asarray(goal_W, dtype=float).reshape(3)
+    d = float(np.linalg.norm(goal - p0))
+    if k == 0 or d > config.range_max_m or d < 1e-6:
+        return None
+    v_max = limits.max_speed_mps if limits is not None and limits.limits_speed else np.inf
+    t_rest = max(config.duration_min_s, 1.875 * d / v_max if np.isfinite(v_max) else 0.0)
+    durations = t_rest * np.asarray(GOAL_DURATION_FACTORS[:k])
+    zero = np.zeros((k, 3))
+    return MinJerkTrajectory.from_boundary(p0, v0_W, a0_W, np.broadcast_to(goal, (k, 3)), durations, vf=zero, af=zero)

@@ -40,8 +40,9 @@ from agent.active_plan import ActivePlan, PlanKind, hold_plan, to_vehicle_frame
 from agent.agent_config import AgentConfig, VehicleFrame
 from agent.alignment import align
 from agent.alignment_types import AgentMapInput, AlignmentResult, AlignmentStatus
+from agent.brake import brake_trajectory
 from agent.collision import DepthView
-from agent.feasibility import InputFeasibility, input_feasibility
+from agent.feasibility import InputFeasibility
 from agent.geometry import invert_transform, transform_points, wrap_angle, yaw_of
 from agent.mavlink_frames import TrackingSetpoint
 from agent.neighbours import NeighbourTable
@@ -392,8 +393,8 @@ class AgentCore:
         else:
             p, v, a, yaw = est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
         if active is None or active.kind is PlanKind.PLANNED or float(np.linalg.norm(v)) > 0.05:
-            new = ActivePlan(brake(p, v, a, self.config), now_ns, YawPolicy.HOLD, yaw, self._next_seq("plan"),
-                             PlanKind.BRAKE)
+            new = ActivePlan(brake_trajectory(p, v, a, self.config.planner.limits), now_ns, YawPolicy.HOLD, yaw,
+                             self._next_seq("plan"), PlanKind.BRAKE)
             record["decision"] = Decision.BRAKE.value
             self.counters["brakes"] += 1
             return PlanProposal(now_ns, Decision.BRAKE, new, record, result)
@@ -473,18 +474,3 @@ class AgentCore:
         return AgentStatus(agent=self.id, seq=self._next_seq("status"), stamp_ns=now_ns, mode=self.mode,
                            goal_W=self.goal_W, p_W=np.zeros(3) if est is None else est[0],
                            health=int(health | extra_health), counters=counters)
-
-
-def brake(p_W, v_W, a_W, config: AgentConfig) -> MinJerkTrajectory:
-    """A trajectory to rest from ``(p, v, a)``: zero end velocity and acceleration, ending where
-    a uniform deceleration would (``p + v T / 2``), with the shortest duration on a 0.1 s grid
-    from 0.5 s that is input feasible (the longest one if none is)."""
-    durations = np.arange(0.5, 4.01, 0.1)
-    n = durations.size
-    p = np.broadcast_to(np.asarray(p_W, dtype=float), (n, 3))
-    v = np.broadcast_to(np.asarray(v_W, dtype=float), (n, 3))
-    a = np.broadcast_to(np.asarray(a_W, dtype=float), (n, 3))
-    traj = MinJerkTrajectory.from_boundary(p, v, a, p + v * durations[:, None] / 2.0, durations,
-                                           vf=np.zeros((n, 3)), af=np.zeros((n, 3)))
-    ok = input_feasibility(traj, config.planner.limits) == int(InputFeasibility.FEASIBLE)
-    return traj.take(int(np.argmax(ok)) if ok.any() else n - 1)

@@ -35,7 +35,7 @@ import numpy as np
 
 from agent.attitude import camera_poses, sample_poses
 from agent.camera import CameraConfig
-from agent.candidates import sample_candidates
+from agent.candidates import goal_candidates, sample_candidates
 from agent.collision import DepthView, inter_agent_clear, peak_speed, static_free
 from agent.feasibility import GRAVITY_W, InputFeasibility, dynamic_feasibility, peak_speeds, position_feasible
 from agent.planner_config import CheckStrategy, PlannerConfig
@@ -367,6 +367,9 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator)
     """One planning step (Algorithm 1); see the module docstring."""
     cands = sample_candidates(inputs.p0_W, inputs.v0_W, inputs.a0_W, inputs.T_W_B, config.camera, config.sampling, rng,
                               limits=config.limits, up_W=-GRAVITY_W / np.linalg.norm(GRAVITY_W))
+    stops = goal_candidates(inputs.p0_W, inputs.v0_W, inputs.a0_W, inputs.goal_W, config.sampling, config.limits)
+    if stops is not None:
+        cands = MinJerkTrajectory.concatenate([cands, stops])
     scores = score_trajectories(cands, inputs, config)
     n = cands.n
     order = scores.ranking()

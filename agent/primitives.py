@@ -214,6 +214,13 @@ class MinJerkTrajectory:
             object.__setattr__(obj, name, a)
         return obj
 
+    @classmethod
+    def concatenate(cls, batches) -> MinJerkTrajectory:
+        """One batch holding the trajectories of ``batches`` in order."""
+        batches = list(batches)
+        return cls(*(np.concatenate([getattr(b, f) for b in batches]) for f in
+                     ("p0", "v0", "a0", "alpha", "beta", "gamma", "duration_s")))
+
     def tail(self, t0_s) -> MinJerkTrajectory:
         """The remaining part after ``t0_s`` (scalar or ``(n,)``, ``0 <= t0 < T``), re-timed to start at 0.
 

@@ -11,9 +11,8 @@ import pytest
 from agent.active_plan import PlanKind
 from agent.agent_config import AgentConfig, BehaviourConfig, VehicleFrame
 from agent.camera import CameraConfig
-from agent.core import AgentCore, Decision, brake
+from agent.core import AgentCore, Decision
 from agent.descriptors import random_descriptors
-from agent.feasibility import InputFeasibility, input_feasibility
 from agent.geometry import invert_transform, make_transform, rot_z, transform_points
 from agent.neighbours import NeighbourTable
 from protocol.messages import AgentMode, DepthImage, FeatureMap, TrajectoryPlan, VioEstimate, VioHealth
@@ -179,15 +178,6 @@ def test_brakes_to_rest_when_nothing_is_free():
     np.testing.assert_allclose(a[0, 0], 0.0, atol=1e-9)
     np.testing.assert_allclose(traj.v0[0], [1.0, 0, 0])
     assert core.status(2 * S).health & 128  # NO_FEASIBLE_PLAN
-
-
-def test_brake_is_the_shortest_feasible_stop():
-    cfg = AgentConfig()
-    traj = brake(np.zeros(3), np.array([3.0, 0, 0]), np.zeros(3), cfg)
-    assert input_feasibility(traj, cfg.planner.limits)[0] == int(InputFeasibility.FEASIBLE)
-    shorter = brake(np.zeros(3), np.array([3.0, 0, 0]), np.zeros(3),
-                    replace(cfg, planner=replace(cfg.planner, limits=replace(cfg.planner.limits, f_max_mps2=12.0))))
-    assert shorter.duration_s[0] > traj.duration_s[0]  # weaker limits need longer to stop
 
 
 def test_goal_reached_then_hover_then_land():

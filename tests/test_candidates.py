@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from agent.camera import CameraConfig
-from agent.candidates import RETIME_MARGIN, CandidateConfig, EndCondition, admissible_fractions, sample_candidates
+from agent.candidates import (
+    RETIME_MARGIN,
+    CandidateConfig,
+    EndCondition,
+    admissible_fractions,
+    goal_candidates,
+    sample_candidates,
+)
 from agent.feasibility import DynamicLimits, InputFeasibility, dynamic_feasibility, peak_speeds
 from agent.geometry import make_transform, rot_z
 from agent.information import camera_point
@@ -78,3 +85,22 @@ def test_fractions_batch_equals_loop(rng):
     for k in range(20):
         one = admissible_fractions([1.0, 0.2, 0.1], [0.3, -0.2, 0.4], d[k:k + 1], T[k:k + 1], CFG, LIM)
         assert one[0] == lam[k]
+
+
+def test_goal_candidates_stop_at_the_goal_within_the_speed_limit():
+    cfg, limits = CandidateConfig(goal_candidates=4), DynamicLimits()
+    p0, goal = np.zeros(3), np.array([3.0, 1.0, 0.5])
+    stops = goal_candidates(p0, np.zeros(3), np.zeros(3), goal, cfg, limits)
+    assert stops.n == 4
+    T = stops.duration_s
+    p, v, a = stops.sample_clamped(T[:, None])
+    np.testing.assert_allclose(p[:, 0], np.broadcast_to(goal, (4, 3)), atol=1e-9)
+    np.testing.assert_allclose(v[:, 0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(a[:, 0], 0.0, atol=1e-9)
+    # rest to rest: the shortest one peaks exactly at the speed limit (1.875 d / T)
+    d = np.linalg.norm(goal)
+    assert T[0] == pytest.approx(1.875 * d / limits.max_speed_mps)
+    assert np.all(np.diff(T) > 0)
+    assert peak_speeds(stops)[0][0] == pytest.approx(limits.max_speed_mps, rel=1e-6)
+    assert goal_candidates(p0, np.zeros(3), np.zeros(3), [10.0, 0, 0], cfg, limits) is None  # beyond range
+    assert goal_candidates(p0, np.zeros(3), np.zeros(3), goal, CandidateConfig(goal_candidates=0), limits) is None

@@ -1,0 +1,208 @@
+"""``covis launch``: a world server and N agent processes, each its own OS process.
+
+    covis launch --world room --agents N [--swarm S] [--duration-s 120] [--seed 0] [--px4]
+                 [--run-dir DIR] [--config FILE] [--set agent.planner.k_perc=0 ...]
+
+It starts ``covis sim`` (simulated PX4-like vehicles that fly on their VIO, one MAVLink
+endpoint each) and one ``covis agent`` per vehicle with its goal, VIO origin and autopilot link
+from the world, on free loopback ports (Zenoh TCP, MAVLink UDP), so several launches can run
+side by side. It waits until every agent has landed (or exited) or ``--duration-s`` passes,
+then stops everything in order (agents first, so they land, then the world), leaving no
+orphan process even if the launcher itself is killed. Ctrl-C or SIGTERM stop the run the same
+way. It prints a summary per agent and writes it, the records and a top-view plot into the
+run folder.
+
+``--px4`` attaches the agents to external PX4 SITL instances instead (instance i: offboard
+link on UDP 14540+i, system id i+1, spawned at the world's start i) and makes the world read
+their poses from the ground-station stream on UDP 14550.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from launch_scripts.bench_report import emit
+from launch_scripts.cli_common import parse_sets
+from protocol.errors import ConfigError
+from protocol.keys import validate_ident
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--world", default="room", help="world name (room, hallway, outdoor, sparse, wall)")
+    parser.add_argument("--agents", type=int, default=2, help="number of agents (default 2)")
+    parser.add_argument("--swarm", default=None, help="swarm name (default: one made up for this run)")
+    parser.add_argument("--duration-s", type=float, default=120.0, help="stop after this long (default 120)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the world and of the agents (default 0)")
+    parser.add_argument("--px4", action="store_true", help="fly external PX4 SITL instances (14540+i, 14550)")
+    parser.add_argument("--run-dir", default=None, help="run folder (default runs/<world>-<time>)")
+    parser.add_argument("--config", metavar="FILE", help="covis TOML passed to every agent ([agent], [transport])")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override passed to the agents (agent.*, transport.*) or the world (sim.*)")
+    parser.add_argument("--quiet", action="store_true", help="print only the summary")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Everything the launcher decided before starting processes."""
+
+    run_dir: Path
+    swarm: str
+    zenoh_endpoint: str
+    mavlink_base: int
+    sim_argv: list[str]
+    agent_argv: dict[str, list[str]]
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_base(n: int, tries: int = 200) -> int:
+    """A base port such that UDP ports base..base+n-1 on 127.0.0.1 were all free a moment ago."""
+    rng = np.random.default_rng()
+    for _ in range(tries):
+        base = int(rng.integers(20000, 60000 - n))
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise OSError("no free range of UDP ports on 127.0.0.1")
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "launch_scripts.cli", *args]
+
+
+def make_plan(args: argparse.Namespace) -> Plan:
+    from sim_world.world import SimConfig, World
+
+    if args.agents < 1:
+        raise ConfigError("--agents", "must be at least 1")
+    if not args.duration_s > 0:
+        raise ConfigError("--duration-s", "must be positive")
+    sets = parse_sets(args.set, ("agent", "transport", "sim", "mavlink"))
+    made_up = f"run-{int(time.time()) % 100000:05d}-{np.random.default_rng().integers(1000)}"
+    swarm = validate_ident(args.swarm or made_up, "--swarm")
+    run_dir = Path(args.run_dir or f"runs/{args.world}-{time.strftime('%Y%m%d-%H%M%S')}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    # The placements the world server will use (same world file, same seed).
+    world = World(args.world, args.agents, seed=args.seed, config=SimConfig(render_depth=False))
+    zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
+    base = 14540 if args.px4 else free_udp_base(args.agents)
+    common_sets = [f"{k}" for k in args.set if not k.startswith(("sim.", "mavlink."))]
+    sim_argv = _cli("sim", "--world", args.world, "--agents", str(args.agents), "--swarm", swarm,
+                    "--seed", str(args.seed), "--zenoh-listen", zenoh, "--record-dir", str(run_dir),
+                    "--vehicles", "px4" if args.px4 else "mavlink", "--duration-s", str(args.duration_s + 30))
+    if not args.px4:
+        sim_argv += ["--set", f"mavlink.offboard_remote_port_base={base}",
+                     "--set", "mavlink.offboard_local_port_base=0", "--set", "mavlink.gcs_enabled=false"]
+    for k, v in sets["sim"].items():
+        sim_argv += ["--set", f"sim.{k}={v}"]
+    for k, v in sets["mavlink"].items():
+        sim_argv += ["--set", f"mavlink.{k}={v}"]
+    agent_argv = {}
+    for i, a in enumerate(world.agents):
+        T = world.initial_T_W_V(i)
+        yaw = float(np.arctan2(T[1, 0], T[0, 0]))
+        start_z = float(world.starts[i][2])
+        argv = _cli("agent", "--id", a, "--swarm", swarm, "--goal", ",".join(f"{g:.4f}" for g in world.goals[i]),
+                    "--mavlink", f"udpin:127.0.0.1:{base + i}" if not args.px4 else f"udpin:0.0.0.0:{base + i}",
+                    "--target-system", str(i + 1), "--zenoh-connect", zenoh, "--zenoh-listen", "tcp/127.0.0.1:0",
+                    f"--vio-origin={T[0, 3]:.4f},{T[1, 3]:.4f},{T[2, 3]:.4f},{yaw:.6f}",
+                    "--takeoff-altitude-m", f"{max(start_z - T[2, 3], 0.5):.3f}",
+                    "--run-dir", str(run_dir), "--seed", str(args.seed * 1000 + i),
+                    "--duration-s", str(args.duration_s))
+        if args.px4:
+            argv += ["--vehicle-frame", "fixed", f"--local-origin={T[0, 3]:.4f},{T[1, 3]:.4f},{T[2, 3]:.4f},0"]
+        if args.config:
+            argv += ["--config", args.config]
+        for item in common_sets:
+            argv += ["--set", item]
+        agent_argv[a] = argv
+    return Plan(run_dir, swarm, zenoh, base, sim_argv, agent_argv)
+
+
+def _wait_for_line(path: Path, text: str, timeout_s: float, proc) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.1)
+    return False
+
+
+def run(plan: Plan, duration_s: float, *, quiet: bool = False, on_started=None) -> dict:
+    """Start the world and the agents, wait, stop them, and return the run's summary."""
+    from launch_scripts.process_group import ProcessGroup
+    from launch_scripts.run_summary import summarize, write_outputs
+
+    stop = {"flag": False}
+
+    def on_signal(*_):
+        stop["flag"] = True
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    group = ProcessGroup(plan.run_dir / "logs")
+    say = (lambda *_: None) if quiet else (lambda msg: print(f"covis launch: {msg}", flush=True))
+    try:
+        sim = group.start("sim", plan.sim_argv)
+        if not _wait_for_line(group.children["sim"].log_path, "covis sim: running", 60.0, sim.process):
+            raise RuntimeError(f"the world server did not start; see {group.children['sim'].log_path}")
+        say(f"world running (swarm {plan.swarm}, zenoh {plan.zenoh_endpoint}); starting {len(plan.agent_argv)} agents")
+        for name, argv in plan.agent_argv.items():
+            group.start(name, argv)
+        if on_started is not None:
+            on_started(group)
+        t0 = time.monotonic()
+        agents = list(plan.agent_argv)
+        while not stop["flag"] and time.monotonic() - t0 < duration_s + 20.0:
+            if all(group.children[a].returncode() is not None for a in agents):
+                break
+            if group.children["sim"].returncode() is not None:
+                say("the world server stopped")
+                break
+            time.sleep(0.2)
+        say("stopping" + (" (signal)" if stop["flag"] else ""))
+        group.stop(agents, grace_s=20.0)  # agents land first
+        group.stop(["sim"], grace_s=10.0)
+    finally:
+        group.stop(grace_s=5.0)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    summary = summarize(plan.run_dir)
+    summary["exit_codes"] = {n: c.returncode() for n, c in group.children.items()}
+    plot = write_outputs(plan.run_dir, summary)
+    summary["topview_png"] = None if plot is None else str(plot)
+    return summary
+
+
+def main(args: argparse.Namespace) -> int:
+    from launch_scripts.bench_report import BenchReport
+    from launch_scripts.run_summary import summary_table
+
+    plan = make_plan(args)
+    summary = run(plan, args.duration_s, quiet=args.quiet)
+    emit(BenchReport("launch", [summary_table(summary)]), as_json=False)
+    print(f"covis launch: run folder {plan.run_dir}" +
+          (f", top view {summary['topview_png']}" if summary.get("topview_png") else ""), flush=True)
+    return 0 if all(a["reached_goal"] for a in summary["agents"]) else 1
