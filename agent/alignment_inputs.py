@@ -1,11 +1,13 @@
 """Checking the inputs of :func:`agent.alignment.align`: each map, its features, and the order of maps.
 
-An unusable map (non-finite or non-rigid pose, an invalid pose covariance, wrong shapes) gives
-a reason string instead of a :class:`CheckedAgent`; unusable features (non-finite position or
-covariance, a covariance that is not positive definite after the floor) are dropped and
-counted. The feature check is one pass over the features (a compiled kernel, or its numpy
-twin with LAPACK eigenvalues); it also gives each covariance's largest eigenvalue, which RANSAC
-uses as an isotropic bound (rotation invariant, so the same in the body frame and in W).
+An unusable map (non-finite or non-rigid pose, a translation beyond 1e9 m, an invalid pose
+covariance, wrong shapes) gives a reason string instead of a :class:`CheckedAgent`; unusable
+features (non-finite position or covariance, a coordinate beyond 1e6 m, a covariance that is
+not positive definite after the floor) are dropped and counted. The feature check is one pass
+over the features (a compiled kernel, or its numpy twin with LAPACK eigenvalues); it also gives
+each covariance's largest eigenvalue, which RANSAC uses as an isotropic bound (rotation
+invariant, so the same in the body frame and in W). Frozen (message) arrays are copied once,
+so the kernels always see the writable arrays they were compiled (and warmed up) for.
 """
 
 from __future__ import annotations
@@ -21,6 +23,15 @@ from agent.alignment_types import AgentMapInput, AlignmentConfig
 from agent.descriptors import DESCRIPTOR_BYTES
 
 _RIGID_TOLERANCE = 1e-6
+# Bounds that keep every position in W far below the spatial grid's limits: no camera measures
+# a feature 1000 km away, and W is local (ENU around the launch site).
+MAX_FEATURE_RANGE_M = 1e6
+MAX_TRANSLATION_M = 1e9
+
+
+def _writable(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a)
+    return a if a.flags.writeable else a.copy()
 
 
 @jit()
@@ -128,7 +139,13 @@ def check_input(inp: AgentMapInput, cfg: AlignmentConfig) -> CheckedAgent | str:
         if ids.shape != (m,) or ids.dtype.kind not in "iu":
             return "landmark_ids must be (m,) integers"
         ids = ids.astype(np.int64)
+    if np.abs(T[:3, 3]).max() > MAX_TRANSLATION_M:
+        return f"T_W_B translation is beyond {MAX_TRANSLATION_M:g} m"
+    # Writable, contiguous copies of frozen (message) arrays: the kernels are compiled for
+    # writable arrays, and a read-only one would make numba compile a second version in flight.
+    desc, p, C = _writable(desc), _writable(p), _writable(C)
     C, lmax, ok = check_features(p, C, cfg.point_sigma_floor_m**2, cfg.backend)
+    ok &= np.abs(p).max(axis=1, initial=0.0) <= MAX_FEATURE_RANGE_M
     keep = np.flatnonzero(ok)
     if keep.size == m:  # the usual case: nothing to drop, no copies
         return CheckedAgent(inp=inp, T=T, cov=cov, desc=np.ascontiguousarray(desc), p_B=p, cov_B=C, ids=ids,

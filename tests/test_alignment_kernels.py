@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -10,8 +12,8 @@ from agent.alignment_inputs import check_features
 from agent.alignment_jit import HAVE_NUMBA, Backend
 from agent.alignment_outputs import map_features
 from agent.alignment_solver import AlignmentProblem, RobustLoss, SolverConfig, make_ops, solve_alignment
-from agent.alignment_types import AlignmentConfig
-from agent.geometry import rot_z
+from agent.alignment_types import AgentMapInput, AlignmentConfig, AlignmentStatus
+from agent.geometry import make_transform, rot_z
 from agent.matching import VerificationConfig, VerificationStatus, verify_rigid
 from agent.se3_jacobian import se3_exp_and_left_jacobian
 from agent.tracks import PairMatches, build_tracks
@@ -186,3 +188,34 @@ def test_align_backends_agree_end_to_end(rng):
     assert np.array_equal(a.union.feature_index, b.union.feature_index)
     assert np.abs(a.union.points_W - b.union.points_W).max() < 1e-9
     assert _close(b.union.cov_W, a.union.cov_W, rel=1e-7)
+
+
+def test_frozen_message_arrays_compile_no_second_kernel_version(rng):
+    from agent import alignment_inputs, alignment_kernel, alignment_outputs, ransac_kernel, spatial_matching, tracks
+    from protocol.messages import FeatureMap
+
+    scene = make_swarm_scene(rng, 3, features=120)
+    align(scene.maps)  # writable inputs (what a warm-up passes)
+    kernels = [spatial_matching._match_kernel, spatial_matching._probe_kernel, alignment_inputs._check_features,
+               ransac_kernel.ransac_kernel, tracks._tracks_kernel, alignment_outputs._map_features,
+               alignment_kernel._evaluate, alignment_kernel._linearize, alignment_kernel._reduce]
+    before = [len(k.signatures) for k in kernels]
+    msgs = [FeatureMap(agent=m.agent, seq=1, stamp_ns=1, T_W_B=m.T_W_B, pose_cov=m.pose_cov,
+                       descriptors=m.descriptors, points_B=m.points_B, point_cov_B=m.point_cov_B,
+                       landmark_ids=m.landmark_ids) for m in scene.maps]
+    assert not msgs[0].points_B.flags.writeable and not msgs[0].descriptors.flags.writeable
+    res = align([AgentMapInput.from_feature_map(m) for m in msgs])
+    assert res.any_aligned
+    assert [len(k.signatures) for k in kernels] == before  # nothing compiled in flight
+
+
+def test_absurd_positions_are_dropped_before_the_grid(rng):
+    scene = make_swarm_scene(rng, 2, features=120)
+    a, b = scene.maps
+    pts = np.array(b.points_B, copy=True)
+    pts[:3] = [[2e6, 0.0, 0.0], [0.0, -1e300, 0.0], [0.0, 0.0, 1.5e6]]
+    far = AgentMapInput("uav09", make_transform(np.eye(3), [2e9, 0.0, 0.0]), a.pose_cov, a.descriptors, a.points_B,
+                        a.point_cov_B)
+    res = align([a, dataclasses.replace(b, points_B=pts), far])
+    assert res.agent("uav01").n_dropped == 3 and res.agent("uav01").status is AlignmentStatus.ALIGNED
+    assert res.agent("uav09").status is AlignmentStatus.INVALID_INPUT and "translation" in res.agent("uav09").reason
