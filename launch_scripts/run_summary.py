@@ -1,9 +1,10 @@
 """Summarise a run folder: the agents' records (``a*.jsonl``) and the world's truth (``sim.jsonl``).
 
 Per agent: whether it reached its goal (by its own estimate, as it decides), its final true
-distance to the goal, mean visible and covisible landmark counts while flying (ground truth),
-planning time p50/p99, its final alignment correction, messages received and dropped, and the
-closest approach to any other vehicle. Also writes ``summary.json`` and ``topview.png``.
+distance to the goal (when it ended its flight by asking to land, else at the end), mean visible
+and covisible landmark counts while flying (ground truth), planning time p50/p99, its final
+alignment correction, messages received and dropped, and the closest approach to any other
+vehicle. Also writes ``summary.json`` and ``topview.png``.
 """
 
 from __future__ import annotations
@@ -43,7 +44,12 @@ def summarize(run_dir: str | Path) -> dict[str, Any]:
         goal = np.array(start.get("goal_W", goals[i] if goals is not None else [np.nan] * 3))
         reached = any(p.get("mode") == "landing" and p.get("reason") == "goal" for p in phases)
         flying = _flying_mask(phases, frames)
-        final_err = float(np.linalg.norm(p_true[-1, i] - goal)) if len(p_true) else float("nan")
+        # Where the agent was when it ended its flight (asked to land), else at the end of the run:
+        # after landing it stands on the ground below its goal.
+        t_end = next((p["t_ns"] for p in phases if p.get("mode") in ("landing", "failed")), None)
+        k_end = len(frames) - 1 if t_end is None or not frames else int(
+            np.searchsorted([f["stamp_ns"] for f in frames], t_end).clip(0, len(frames) - 1))
+        final_err = float(np.linalg.norm(p_true[k_end, i] - goal)) if len(p_true) else float("nan")
         vis = np.array([f["visible"][i] for f in frames]) if frames else np.zeros(0)
         covis = np.array([_pair_sum(f["covisible"], i, len(agents)) for f in frames]) if frames else np.zeros(0)
         plan_ms = np.array([p["duration_ms"] for p in plans]) if plans else np.zeros(0)
@@ -67,7 +73,7 @@ def summarize(run_dir: str | Path) -> dict[str, Any]:
             "correction_m": float(np.linalg.norm(last_T - T0[:3, 3])),
             "messages_received": int(rx), "messages_dropped": int(dropped),
             "min_separation_m": min_sep,
-            "flight_s": float(t_frames[flying].ptp()) if flying.sum() > 1 else 0.0,
+            "flight_s": float(np.ptp(t_frames[flying])) if flying.sum() > 1 else 0.0,
         })
     return {"run_dir": str(run_dir), "world": world["name"] if world else None, "agents": out_agents,
             "min_separation_m": min((a["min_separation_m"] for a in out_agents), default=float("inf")),
