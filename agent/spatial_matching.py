@@ -8,9 +8,11 @@ second nearest neighbours over the candidates only; see ``allowed`` there, which
 reference definition). It costs time in proportion to the candidates, not to ``m x n``:
 
 * a pair whose mapped extents (plus the gate) do not overlap is not compared at all;
-* otherwise b's features are put in a sorted grid of cells of the gate's size, and each of a's
-  features visits the 3 x 3 columns of cells around it (3 cells of one column are contiguous
-  in the sort order, so each column is one binary search).
+* otherwise b's features are sorted into a grid of cells of half the gate's size (keys in x,
+  y, z order, so the z cells of one column are one contiguous run, found through a dense table
+  of cell starts), and each of a's features visits the columns whose rectangle comes within
+  the gate and, in each, the z cells still within reach: first collecting the points inside
+  the gate without branches, then comparing their descriptors (hardware popcount).
 
 **Out-of-gate probe.** A gate alone cannot tell a neighbour that is not covisible from one
 whose map is wildly wrong (offset by more than the gate): both give no candidates. So each
