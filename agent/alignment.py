@@ -4,9 +4,12 @@ Pipeline, per call (the agent runtime calls it every communication step, 0.1 s):
 
 1. Check and order the inputs by agent id; an unusable map is ``INVALID_INPUT``, unusable
    features (non-finite, invalid covariance) are dropped and counted.
-2. For every pair: descriptor matching, then RANSAC verification of the matched points
-   mapped into W through each agent's current estimate (:mod:`agent.matching`), then the
-   consistency gate on the relative correction RANSAC found (:class:`GateConfig`).
+2. For every pair: descriptor matching among the spatially plausible pairs of features
+   (:mod:`agent.spatial_matching`: a sorted grid, pairs whose maps do not come within the
+   gate are skipped, an out-of-gate probe falls back to ungated matching for maps that are far
+   off), then RANSAC verification of the matched points mapped into W through each agent's
+   current estimate (:mod:`agent.matching`), then the consistency gate on the relative
+   corrections RANSAC found (:class:`GateConfig`, all pairs at once).
 3. Accepted pairs' inliers are merged into tracks (:mod:`agent.tracks`).
 4. One joint solve over the agents with accepted edges (:mod:`agent.alignment_solver`).
 5. Outputs: corrections and marginal covariances, fused landmarks, singly observed features
@@ -19,6 +22,9 @@ agents holding the same maps compute the same consensus.
 
 ``align`` never raises: bad inputs give a per-agent status with a reason, and an unexpected
 internal failure is caught and reported in ``AlignmentResult.error``.
+
+Speed: the inner loops run as compiled kernels with numpy twins (``AlignmentConfig.backend``;
+see :mod:`agent.alignment_jit`); :func:`warm_up` compiles or loads them before flight.
 """
 
 from __future__ import annotations
@@ -213,7 +219,7 @@ def warm_up() -> float:
     """Compile (or load from numba's on-disk cache) every alignment kernel; returns the seconds it took.
 
     The agent runtime calls this once at start-up, so the first communication step does not
-    pay the JIT (several seconds on a fresh install, ~0.1 s from the cache).
+    pay the JIT (~17 s on a fresh install, ~0.2 s from numba's cache).
     """
     t0 = time.perf_counter()
     if use_kernels(Backend.COMPILED):
