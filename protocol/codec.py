@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -43,7 +44,8 @@ import numpy as np
 
 from protocol.config import require
 from protocol.errors import DecodeError, LimitError, ProtocolError, SchemaError, ValidationError
-from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, MessageKind, Spec
+from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, Spec
+from protocol.wire_fast import decode_canonical
 
 MAGIC = "covis"
 MiB = 1024 * 1024
@@ -91,7 +93,6 @@ DEFAULT_LIMITS = DecodeLimits()
 
 # The symbolic array dimensions of the message specs, and the limit each is held to.
 _DIM_LIMITS = {"m": "max_features", "n": "max_agents"}
-_PIXEL_DIMS = ("h", "w")
 
 
 def wire_dtype(dtype: np.dtype) -> str:
@@ -108,21 +109,57 @@ class _Field(NamedTuple):
     dtype: np.dtype | None  # little-endian dtype of an array field
     wire_dtype: str | None
     shape: tuple[int | str, ...]
+    key: bytes  # the packed field name
+    array_head: bytes  # packed: the [dtype, shape, data] array header, dtype, and a fixed shape
+    fixed_shape: bool  # no symbolic dimension: the packed shape is part of array_head
+
+
+class _Layout(NamedTuple):
+    """Everything the codec precomputes about one message class."""
+
+    cls: type[Message]
+    fields: tuple[_Field, ...]
+    names: frozenset[str]
+    head: bytes  # packed: envelope array header, magic, version, kind, field-map header
+    counters: tuple[str, ...]  # fields held to max_counters
+    idents: tuple[str, ...]  # fields held to max_agents
 
 
 @functools.cache
-def _layout(cls: type[Message]) -> tuple[_Field, ...]:
+def _layout(cls: type[Message]) -> _Layout:
     fields = []
     for name, spec in cls.specs().items():
+        key = msgpack.packb(name)
         if spec.kind == "array":
             le = spec.dtype.newbyteorder("<")
-            fields.append(_Field(name, spec, (), le, le.str, spec.shape))
+            head = b"\x93" + msgpack.packb(le.str)
+            fixed = all(isinstance(d, int) for d in spec.shape)
+            if fixed:
+                head += msgpack.packb(list(spec.shape))  # constant: no per-message packing
+            fields.append(_Field(name, spec, (), le, le.str, spec.shape, key, head, fixed))
         else:
-            fields.append(_Field(name, spec, _WIRE_TYPES[spec.kind], None, None, ()))
-    return tuple(fields)
+            fields.append(_Field(name, spec, _WIRE_TYPES[spec.kind], None, None, (), key, b"", False))
+    head = b"\x94" + msgpack.packb(MAGIC) + msgpack.packb(SCHEMA_VERSION) + msgpack.packb(cls.KIND.value)
+    head += _map_header(len(fields))
+    return _Layout(cls, tuple(fields), frozenset(f.name for f in fields), head,
+                   tuple(f.name for f in fields if f.spec.kind == "counters"),
+                   tuple(f.name for f in fields if f.spec.kind == "idents"))
+
+
+_TYPES_BY_TAG: dict[str, type[Message]] = {kind.value: cls for kind, cls in MESSAGE_TYPES.items()}
+
+
+def _map_header(n: int) -> bytes:
+    return bytes([0x80 | n]) if n < 16 else (b"\xde" + n.to_bytes(2, "big") if n < 65536 else
+                                             b"\xdf" + n.to_bytes(4, "big"))
 
 
 # --- encoding ---------------------------------------------------------------------------
+#
+# The envelope is assembled from precomputed msgpack pieces and the arrays' own buffers in
+# one b"".join: the array bytes are copied once, into the payload, where msgpack.packb would
+# copy them twice (into its buffer, then into the bytes it returns). The output is exactly
+# what msgpack.packb(envelope, use_bin_type=True) writes (tests compare the bytes).
 
 
 def encode(msg: Message) -> bytes:
@@ -131,71 +168,113 @@ def encode(msg: Message) -> bytes:
     Raises ``TypeError`` for an object that is not a covis message: that is a programming error
     of the caller, not bad wire input.
     """
-    cls = type(msg)
-    if MESSAGE_TYPES.get(getattr(cls, "KIND", None)) is not cls:
-        raise TypeError(f"not a covis message: {cls.__name__}")
-    fields: dict[str, Any] = {}
-    for f in _layout(cls):
-        fields[f.name] = _encode_value(getattr(msg, f.name), f)
-    return msgpack.packb([MAGIC, SCHEMA_VERSION, cls.KIND.value, fields], use_bin_type=True)
+    plan = _ENCODE_PLANS.get(type(msg))
+    if plan is None:
+        raise TypeError(f"not a covis message: {type(msg).__name__}")
+    head, steps = plan
+    parts: list[Any] = [head]
+    values = msg.__dict__
+    for name, key, how, array_head, dtype in steps:
+        value = values[name]
+        parts.append(key)
+        if how is _SCALAR:
+            parts.append(packb(value))
+        elif value is None:
+            parts.append(b"\xc0")
+        elif how is _ENUM:
+            parts.append(packb(value.value))
+        elif how is _IDENTS:
+            parts.append(packb(list(value)))
+        else:
+            if not _LITTLE_ENDIAN_HOST:  # message arrays are native and C-contiguous; the wire is little endian
+                value = np.ascontiguousarray(value, dtype=dtype)
+            parts.append(array_head)
+            if how is _ARRAY:  # a symbolic dimension: the shape varies
+                parts.append(packb(list(value.shape)))
+            n = value.nbytes
+            parts.append(b"\xc4" + n.to_bytes(1, "big") if n < 256 else b"\xc5" + n.to_bytes(2, "big") if n < 65536
+                         else b"\xc6" + n.to_bytes(4, "big"))
+            parts.append(value.data)  # the buffer of a C-contiguous array is its C-order bytes
+    return b"".join(parts)
 
 
-def _encode_value(value: Any, f: _Field) -> Any:
-    kind = f.spec.kind
-    if kind == "array":
-        if value is None:
-            return None
-        if not (value.dtype == f.dtype and value.flags.c_contiguous):  # a big-endian host, or a strided view
-            value = np.ascontiguousarray(value, dtype=f.dtype)
-        # A memoryview is packed as one msgpack bin without an intermediate bytes copy.
-        return [f.wire_dtype, list(value.shape), memoryview(value)]
-    if kind == "enum":
-        return value.value
-    if kind == "idents":
-        return list(value)
-    return value
+# How encode() writes each field: the msgpack form of its value, or an array's pieces.
+_SCALAR, _ENUM, _IDENTS, _ARRAY, _FIXED_ARRAY = "scalar", "enum", "idents", "array", "fixed_array"
+_LITTLE_ENDIAN_HOST = sys.byteorder == "little"
+packb = msgpack.packb  # a fresh packer per call: encode() may run on several threads at once
+
+
+def _encode_plan(cls: type[Message]) -> tuple[bytes, tuple[tuple[str, bytes, str, bytes, np.dtype | None], ...]]:
+    layout = _layout(cls)
+    steps = []
+    for f in layout.fields:
+        kind = f.spec.kind
+        how = (_FIXED_ARRAY if f.fixed_shape else _ARRAY) if kind == "array" else \
+            _ENUM if kind == "enum" else _IDENTS if kind == "idents" else _SCALAR
+        steps.append((f.name, f.key, how, f.array_head, f.dtype))
+    return layout.head, tuple(steps)
+
+
+_ENCODE_PLANS = {cls: _encode_plan(cls) for cls in MESSAGE_TYPES.values()}
 
 
 # --- decoding ---------------------------------------------------------------------------
 
 
-def decode(data: bytes | bytearray | memoryview, limits: DecodeLimits = DEFAULT_LIMITS) -> Message:
+def decode(data: bytes | bytearray | memoryview, limits: DecodeLimits = DEFAULT_LIMITS, *,
+           full_validation: bool = False) -> Message:
     """Decode and validate one envelope; raise a :class:`ProtocolError` subclass on any flaw.
 
-    The returned message's arrays are read-only views on ``data`` when it is immutable
-    ``bytes`` (msgpack hands out each bin as its own ``bytes`` object otherwise).
+    The returned message's arrays are read-only, zero-copy views on the msgpack bins (which
+    msgpack copies out of ``data``). The message is built through a trusted path that runs only
+    the checks the decoder has not already made; ``full_validation=True`` builds it through
+    the public constructor instead, which repeats every check: the reference that tests hold
+    the fast path to (both accept and refuse exactly the same inputs, with the same errors).
     """
     try:
-        return _decode(data, limits)
+        return _decode(data, limits, full_validation)
     except ProtocolError:
         raise
     except Exception as err:  # the contract: nothing but ProtocolError leaves decode()
         raise DecodeError("message", f"internal decoder error ({type(err).__name__}: {err})") from err
 
 
-def _decode(data: Any, limits: DecodeLimits) -> Message:
+def _decode(data: Any, limits: DecodeLimits, full_validation: bool) -> Message:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise DecodeError("payload", f"expected bytes, got {type(data).__name__}")
     size = data.nbytes if isinstance(data, memoryview) else len(data)
     if size > limits.max_bytes:
         raise LimitError("payload", f"{size} bytes exceed the limit of {limits.max_bytes}")
+    if not full_validation and type(data) is bytes:
+        msg = decode_canonical(data, limits.max_features, limits.max_pixels, limits.max_str_len)
+        if msg is not None:
+            return msg
     envelope = _unpack(data, limits)
-    cls = _check_header(envelope)
+    layout = _layout(_check_header(envelope))
     raw_fields = envelope[3]
-    layout = _layout(cls)
-    if len(raw_fields) != len(layout) or any(f.name not in raw_fields for f in layout):
-        missing = [f.name for f in layout if f.name not in raw_fields]
+    if raw_fields.keys() != layout.names:
+        missing = [f.name for f in layout.fields if f.name not in raw_fields]
         if missing:
-            raise SchemaError(missing[0], f"missing from {cls.__name__}")
-        unknown = [name for name in raw_fields if name not in cls.specs()]
-        raise SchemaError(_printable(unknown[0]), f"unknown field of {cls.__name__}")
+            raise SchemaError(missing[0], f"missing from {layout.cls.__name__}")
+        unknown = [name for name in raw_fields if name not in layout.names]
+        raise SchemaError(_printable(unknown[0]), f"unknown field of {layout.cls.__name__}")
     dims: dict[str, tuple[int, str]] = {}
-    kwargs = {f.name: _decode_value(raw_fields[f.name], f, dims) for f in layout}
-    _check_limits(kwargs, cls.specs(), dims, limits)
-    # Hostile but finite values (1e308) may overflow inside the validators' products; that
+    values = {}
+    for f in layout.fields:
+        value = raw_fields[f.name]
+        if f.dtype is not None:
+            values[f.name] = _decode_array(value, f, dims) if value is not None else _decode_nil(f)
+        elif type(value) in f.wire_types:  # exact types: bool is not an int here
+            values[f.name] = value
+        else:
+            values[f.name] = _decode_scalar(value, f)
+    _check_limits(values, layout, dims, limits)
+    if not full_validation:
+        return layout.cls._from_decoded(values)
+    # Hostile but finite values (1e308) may overflow inside numpy validators' products; that
     # must end in a ValidationError, not a floating-point warning turned exception.
     with np.errstate(all="ignore"):
-        return cls(**kwargs)
+        return layout.cls(**values)
 
 
 def _unpack(data: Any, limits: DecodeLimits) -> Any:
@@ -233,22 +312,23 @@ def _check_header(envelope: Any) -> type[Message]:
         raise SchemaError("schema", f"version {version} is not supported (this build speaks {SCHEMA_VERSION})")
     if not isinstance(kind, str):
         raise SchemaError("type", f"message type must be a string, got {type(kind).__name__}")
-    try:
-        cls = MESSAGE_TYPES[MessageKind(kind)]
-    except ValueError:
-        raise SchemaError("type", f"unknown message type {_printable(kind)}") from None
+    cls = _TYPES_BY_TAG.get(kind)
+    if cls is None:
+        raise SchemaError("type", f"unknown message type {_printable(kind)}")
     if not isinstance(fields, dict):
         raise DecodeError("fields", f"expected a map of fields, got {type(fields).__name__}")
     return cls
 
 
-def _decode_value(value: Any, f: _Field, dims: dict[str, tuple[int, str]]) -> Any:
-    if f.dtype is not None:
-        if value is None:
-            if f.spec.optional:
-                return None
-            raise ValidationError(f.name, "is required but nil on the wire")
-        return _decode_array(value, f, dims)
+def _decode_nil(f: _Field) -> None:
+    if f.spec.optional:
+        return None
+    raise ValidationError(f.name, "is required but nil on the wire")
+
+
+def _decode_scalar(value: Any, f: _Field) -> Any:
+    # msgpack hands out exactly str, int, float, dict, list (and bool, bytes, None): anything
+    # that failed the exact type test above is the wrong wire type.
     if isinstance(value, bool) or not isinstance(value, f.wire_types):
         raise ValidationError(f.name, f"expected {_WIRE_NAMES[f.spec.kind]} on the wire, got {type(value).__name__}")
     return value
@@ -264,7 +344,7 @@ def _decode_array(value: Any, f: _Field, dims: dict[str, tuple[int, str]]) -> np
     if type(shape) is not list or len(shape) != len(f.shape):
         raise ValidationError(name, f"shape must be a list of {len(f.shape)} sizes")
     for axis, (got, expected) in enumerate(zip(shape, f.shape, strict=True)):
-        if isinstance(got, bool) or not isinstance(got, int) or got < 0:
+        if type(got) is not int or got < 0:
             raise ValidationError(name, f"shape[{axis}] is not a non-negative integer")
         if isinstance(expected, str):
             bound = dims.setdefault(expected, (got, name))
@@ -279,25 +359,26 @@ def _decode_array(value: Any, f: _Field, dims: dict[str, tuple[int, str]]) -> np
     expected_len = math.prod(shape) * f.dtype.itemsize
     if len(data) != expected_len:
         raise DecodeError(name, f"{len(data)} data bytes for shape {tuple(shape)} (expected {expected_len})")
-    return np.frombuffer(data, dtype=f.dtype).reshape(shape)
+    return np.ndarray(shape, f.dtype, data)  # read-only and C-contiguous: a view of the immutable bin
 
 
-def _check_limits(kwargs: Mapping[str, Any], specs: Mapping[str, Spec], dims: dict[str, tuple[int, str]],
+def _check_limits(values: Mapping[str, Any], layout: _Layout, dims: dict[str, tuple[int, str]],
                   limits: DecodeLimits) -> None:
     for dim, limit_name in _DIM_LIMITS.items():
         if dim in dims:
             got, field = dims[dim]
             if got > getattr(limits, limit_name):
                 raise LimitError(field, f"{got} entries exceed {limit_name}={getattr(limits, limit_name)}")
-    if all(d in dims for d in _PIXEL_DIMS):
+    if "h" in dims and "w" in dims:
         pixels = dims["h"][0] * dims["w"][0]
         if pixels > limits.max_pixels:
             raise LimitError(dims["h"][1], f"{pixels} pixels exceed max_pixels={limits.max_pixels}")
-    for name, spec in specs.items():
-        if spec.kind == "counters" and len(kwargs[name]) > limits.max_counters:
-            raise LimitError(name, f"{len(kwargs[name])} counters exceed max_counters={limits.max_counters}")
-        if spec.kind == "idents" and len(kwargs[name]) > limits.max_agents:
-            raise LimitError(name, f"{len(kwargs[name])} ids exceed max_agents={limits.max_agents}")
+    for name in layout.counters:
+        if len(values[name]) > limits.max_counters:
+            raise LimitError(name, f"{len(values[name])} counters exceed max_counters={limits.max_counters}")
+    for name in layout.idents:
+        if len(values[name]) > limits.max_agents:
+            raise LimitError(name, f"{len(values[name])} ids exceed max_agents={limits.max_agents}")
 
 
 def _printable(value: Any, width: int = 40) -> str:

@@ -22,15 +22,20 @@ from dataclasses import dataclass
 from protocol.errors import KeyExprError
 
 ROOT = "covis"
-_IDENT = re.compile(r"^[a-z0-9_-]{1,64}$")
+_IDENT = re.compile(r"[a-z0-9_-]{1,64}")  # always fullmatch: "$" would accept a trailing newline
 
 # The per-agent topics, in the order used for documentation and tests.
 AGENT_TOPICS = ("vio", "depth", "features", "trajectory", "status")
 
 
+def ident_ok(value: str) -> bool:
+    """Whether the string ``value`` is a valid swarm name or agent id."""
+    return _IDENT.fullmatch(value) is not None
+
+
 def validate_ident(value: object, field: str) -> str:
     """Return ``value`` if it is a valid swarm name or agent id, else raise KeyExprError."""
-    if not isinstance(value, str) or not _IDENT.match(value):
+    if not isinstance(value, str) or not _IDENT.fullmatch(value):
         raise KeyExprError(
             field,
             f"{value!r} is not a valid name (1-64 of lowercase letters, digits, '_' and '-')",

@@ -2,8 +2,10 @@
 
 Every message validates itself on construction (types, dtypes, shapes, one feature count ``m``
 across a map's arrays, finite values, rigid transforms, symmetric covariances), so a message
-that exists is a valid one: the codec decodes by constructing, and a publisher cannot send
-garbage. Arrays are stored read-only. Equality compares arrays exactly (dtype, shape, values).
+that exists is a valid one: a publisher cannot send garbage, and the codec builds decoded
+messages through a trusted path that skips only what the decoder has already checked (see
+the validators below). Arrays are stored read-only and C-contiguous. Equality compares arrays
+exactly (dtype, shape, values).
 
 Frames follow the project conventions: ``T_V_B`` is the body pose in the VIO's own frame V,
 ``T_W_B`` in the consensus world W (ENU), ``T_B_C`` the camera in the FLU body. Pose
@@ -16,22 +18,21 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
-from collections.abc import Mapping
+import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
+from protocol import array_checks
 from protocol.errors import KeyExprError, ValidationError
-from protocol.keys import validate_ident
+from protocol.keys import ident_ok, validate_ident
 
 SCHEMA_VERSION = 1
 DESCRIPTOR_BYTES = 32  # 256-bit binary descriptors
 
 _INT64_MAX = 2**63 - 1
-_ROTATION_TOLERANCE = 1e-6
-_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
-_EYE3 = np.eye(3)
 
 
 class MessageKind(enum.Enum):
@@ -136,114 +137,161 @@ def choice(enum_type) -> Any:
     return field(metadata=_spec(kind="enum", enum_type=enum_type))
 
 
-def _check_array(value: Any, spec: Spec, name: str, dims: dict[str, int]) -> np.ndarray:
-    if type(value) is np.ndarray:  # the common case (and every decoded array): skip the ABC checks
-        arr = value
-    elif isinstance(value, (str, bytes, Mapping)) or value is None:
-        raise ValidationError(name, f"expected an array, got {type(value).__name__}")
-    else:
-        arr = value if isinstance(value, np.ndarray) else np.asarray(value)
-    if arr.dtype != spec.dtype:
-        same_family = (spec.dtype.kind == "f" and arr.dtype.kind in "fiu") or (
-            spec.dtype.kind in "iu" and arr.dtype.kind in "iu"
-        )
-        if arr.dtype == object or not same_family or not np.can_cast(arr.dtype, spec.dtype, "same_kind"):
-            raise ValidationError(name, f"dtype {arr.dtype} where {spec.dtype} is expected")
-        if spec.dtype.kind in "iu" and arr.size and (
-            arr.min() < np.iinfo(spec.dtype).min or arr.max() > np.iinfo(spec.dtype).max
-        ):
-            raise ValidationError(name, f"values out of range for {spec.dtype}")
-        arr = arr.astype(spec.dtype)
-    if arr.ndim != len(spec.shape):
-        raise ValidationError(name, f"shape {arr.shape} where {_shape_text(spec.shape)} is expected")
-    for axis, (got, want) in enumerate(zip(arr.shape, spec.shape, strict=True)):
-        if isinstance(want, str):
-            bound = dims.setdefault(want, got)
+# --- validators, compiled once per message class ---------------------------------------
+#
+# Each field gets two checks, chosen from its spec when the class is first validated:
+#
+# * ``full(value, dims)``: everything, for values from any caller (the public constructor):
+#   Python types, dtype (safe casts allowed), shape and the shared dimensions, then the value
+#   checks; the result is normalised (a read-only, C-contiguous array of the spec's dtype; an
+#   int, float or enum member).
+# * ``trusted(value)``: only the value checks, for what the decoder has already established:
+#   the wire type of a scalar, and an array's exact dtype, shape, shared dimensions and byte
+#   length (a read-only, C-contiguous view of the received bytes). Finiteness, rigid
+#   transforms, covariances, id syntax, integer ranges, positive floats, enum values, counter
+#   and id lists are checked here exactly as in ``full``.
+#
+# Both raise ValidationError naming the field; both run the same value checks in the same
+# field order, so a message is refused by the decoder's fast path exactly when the public
+# constructor would refuse it (tests/test_codec_fast_path.py checks this differentially).
+
+
+def _array_value_check(spec: Spec) -> Callable[[np.ndarray], str | None] | None:
+    """The value check of an array field (one compiled pass), or None for integer arrays."""
+    if spec.rigid:
+        return array_checks.rigid_problem
+    if spec.covariance:
+        return array_checks.covariance_problem
+    if spec.dtype.kind == "f":
+        return array_checks.finite_problem
+    return None
+
+
+def _full_array(spec: Spec, name: str) -> Callable[[Any, dict[str, int]], np.ndarray | None]:
+    value_check = _array_value_check(spec)
+    info = np.iinfo(spec.dtype) if spec.dtype.kind in "iu" else None
+
+    def check(value: Any, dims: dict[str, int]) -> np.ndarray | None:
+        if value is None and spec.optional:
+            return None
+        if type(value) is np.ndarray:  # the common case: skip the ABC checks
+            arr = value
+        elif isinstance(value, (str, bytes, Mapping)) or value is None:
+            raise ValidationError(name, f"expected an array, got {type(value).__name__}")
+        else:
+            arr = value if isinstance(value, np.ndarray) else np.asarray(value)
+        if arr.dtype != spec.dtype:
+            same_family = (spec.dtype.kind == "f" and arr.dtype.kind in "fiu") or (
+                spec.dtype.kind in "iu" and arr.dtype.kind in "iu"
+            )
+            if arr.dtype == object or not same_family or not np.can_cast(arr.dtype, spec.dtype, "same_kind"):
+                raise ValidationError(name, f"dtype {arr.dtype} where {spec.dtype} is expected")
+            if info is not None and arr.size and (arr.min() < info.min or arr.max() > info.max):
+                raise ValidationError(name, f"values out of range for {spec.dtype}")
+            arr = arr.astype(spec.dtype)
+        _check_shape(arr.shape, spec.shape, name, dims)
+        if arr.flags.writeable or not arr.flags.c_contiguous:  # own a frozen, contiguous copy
+            arr = np.array(arr, order="C")
+            arr.flags.writeable = False
+        if value_check is not None and (problem := value_check(arr)) is not None:
+            raise ValidationError(name, problem)
+        return arr
+
+    return check
+
+
+def _check_shape(shape: tuple[int, ...], want: tuple[int | str, ...], name: str, dims: dict[str, int]) -> None:
+    if len(shape) != len(want):
+        raise ValidationError(name, f"shape {shape} where {_shape_text(want)} is expected")
+    for axis, (got, expected) in enumerate(zip(shape, want, strict=True)):
+        if isinstance(expected, str):
+            bound = dims.setdefault(expected, got)
             if bound != got:
                 raise ValidationError(
-                    name, f"axis {axis} has {got} entries but {want}={bound} elsewhere in the message"
+                    name, f"axis {axis} has {got} entries but {expected}={bound} elsewhere in the message"
                 )
-        elif got != want:
-            raise ValidationError(name, f"shape {arr.shape} where {_shape_text(spec.shape)} is expected")
-    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
-        raise ValidationError(name, "contains NaN or infinite values")
-    if spec.rigid:
-        _check_rigid(arr, name)
-    if spec.covariance:
-        _check_covariance(arr, name)
-    if arr.flags.writeable:
-        arr = arr.copy()
-        arr.flags.writeable = False
-    return arr
+        elif got != expected:
+            raise ValidationError(name, f"shape {shape} where {_shape_text(want)} is expected")
+
+
+def _trusted_array(spec: Spec, name: str) -> Callable[[Any], Any] | None:
+    value_check = _array_value_check(spec)
+    if value_check is None:
+        return None  # an integer array of the right dtype and shape has nothing left to check
+
+    def check(value: np.ndarray | None) -> np.ndarray | None:
+        if value is not None and (problem := value_check(value)) is not None:
+            raise ValidationError(name, problem)
+        return value
+
+    return check
 
 
 def _shape_text(shape) -> str:
     return "(" + ", ".join(str(s) for s in shape) + ")"
 
 
-def _check_rigid(T: np.ndarray, name: str) -> None:
-    if T.size == 0:
-        return
-    if np.abs(T[..., 3, :] - _LAST_ROW).max() > 1e-9:
-        raise ValidationError(name, "last row of a transform must be [0, 0, 0, 1]")
-    R = T[..., :3, :3]
-    err = np.abs(R.swapaxes(-1, -2) @ R - _EYE3).max()
-    if err > _ROTATION_TOLERANCE or np.abs(np.linalg.det(R) - 1.0).max() > _ROTATION_TOLERANCE:
-        raise ValidationError(name, f"rotation is not orthonormal with det +1 (error {err:.2e})")
-
-
-@functools.lru_cache(maxsize=8)
-def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Row and column indices of the strict upper triangle of an n x n matrix (cached)."""
-    return np.triu_indices(n, 1)
-
-
-def _check_covariance(C: np.ndarray, name: str) -> None:
-    if C.size == 0:
-        return
-    # Compare only the off-diagonal pairs: a gather of n(n-1)/2 entries per matrix is several
-    # times faster than subtracting the whole transposed stack (10,000-feature maps).
-    rows, cols = _upper_pairs(C.shape[-1])
-    asym = np.abs(C[..., rows, cols] - C[..., cols, rows]).max(initial=0.0)
-    scale = 1.0 + np.abs(C).max()
-    if asym > 1e-6 * scale:
-        raise ValidationError(name, f"covariance is not symmetric (asymmetry {asym:.2e})")
-    if C.diagonal(0, -2, -1).min() < -1e-12 * scale:
-        raise ValidationError(name, "covariance has a negative variance")
-
-
-def _check_scalar(value: Any, spec: Spec, name: str) -> Any:
-    if spec.kind == "ident":
+def _ident_check(name: str) -> Callable[[Any], str]:
+    def check(value: Any) -> str:
+        if type(value) is str and ident_ok(value):
+            return value
         try:
             return validate_ident(value, name)
         except KeyExprError as err:  # report it as the message's own error type
             raise ValidationError(name, err.problem) from None
-    if spec.kind == "int":
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-            raise ValidationError(name, f"expected an integer, got {type(value).__name__}")
-        value = int(value)
-        if not (0 if spec.minimum is not None else -_INT64_MAX - 1) <= value <= _INT64_MAX:
+
+    return check
+
+
+def _int_check(spec: Spec, name: str) -> Callable[[Any], int]:
+    low = 0 if spec.minimum is not None else -_INT64_MAX - 1
+
+    def check(value: Any) -> int:
+        if type(value) is not int:
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+                raise ValidationError(name, f"expected an integer, got {type(value).__name__}")
+            value = int(value)
+        if not low <= value <= _INT64_MAX:
             raise ValidationError(name, f"{value} is out of range")
         return value
-    if spec.kind == "float":
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
-            raise ValidationError(name, f"expected a number, got {type(value).__name__}")
-        value = float(value)
-        if not np.isfinite(value):
+
+    return check
+
+
+def _float_check(spec: Spec, name: str) -> Callable[[Any], float]:
+    def check(value: Any) -> float:
+        if type(value) is not float:
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ValidationError(name, f"expected a number, got {type(value).__name__}")
+            value = float(value)
+        if not math.isfinite(value):
             raise ValidationError(name, "must be finite")
         if spec.positive and value <= 0.0:
             raise ValidationError(name, f"must be positive, got {value}")
         if spec.minimum is not None and value < spec.minimum:
             raise ValidationError(name, f"must be >= {spec.minimum}, got {value}")
         return value
-    if spec.kind == "enum":
-        if isinstance(value, spec.enum_type):
+
+    return check
+
+
+def _enum_check(spec: Spec, name: str) -> Callable[[Any], enum.Enum]:
+    enum_type = spec.enum_type
+    by_value = {member.value: member for member in enum_type}
+
+    def check(value: Any) -> enum.Enum:
+        if isinstance(value, enum_type):
             return value
         try:
-            return spec.enum_type(value)
-        except (ValueError, TypeError):
-            raise ValidationError(name, f"{value!r} is not a valid {spec.enum_type.__name__}") from None
-    if spec.kind == "counters":
+            return by_value[value]  # what enum_type(value) does, without its overhead
+        except (KeyError, TypeError):  # TypeError: an unhashable value
+            raise ValidationError(name, f"{value!r} is not a valid {enum_type.__name__}") from None
+
+    return check
+
+
+def _counters_check(name: str) -> Callable[[Any], dict[str, int]]:
+    def check(value: Any) -> dict[str, int]:
         if not isinstance(value, Mapping):
             raise ValidationError(name, f"expected a mapping, got {type(value).__name__}")
         out = {}
@@ -254,30 +302,86 @@ def _check_scalar(value: Any, spec: Spec, name: str) -> Any:
                 raise ValidationError(f"{name}[{k}]", f"expected a non-negative integer, got {v!r}")
             out[k] = int(v)
         return out
-    if spec.kind == "idents":
+
+    return check
+
+
+def _idents_check(name: str) -> Callable[[Any], tuple[str, ...]]:
+    def check(value: Any) -> tuple[str, ...]:
         if not isinstance(value, (list, tuple)):
             raise ValidationError(name, f"expected a list of ids, got {type(value).__name__}")
-        return tuple(_check_scalar(v, Spec(kind="ident"), f"{name}[{i}]") for i, v in enumerate(value))
+        return tuple(_ident_check(f"{name}[{i}]")(v) for i, v in enumerate(value))
+
+    return check
+
+
+def _scalar_check(spec: Spec, name: str) -> Callable[[Any], Any]:
+    if spec.kind == "ident":
+        return _ident_check(name)
+    if spec.kind == "int":
+        return _int_check(spec, name)
+    if spec.kind == "float":
+        return _float_check(spec, name)
+    if spec.kind == "enum":
+        return _enum_check(spec, name)
+    if spec.kind == "counters":
+        return _counters_check(name)
+    if spec.kind == "idents":
+        return _idents_check(name)
     raise AssertionError(spec.kind)
+
+
+class _Validator(NamedTuple):
+    """The compiled checks of one message class, in field order."""
+
+    full: tuple[tuple[str, bool, Callable], ...]  # (name, is_array, check)
+    trusted: tuple[tuple[str, Callable], ...]  # only fields that have something left to check
+
+
+@functools.cache
+def _validator(cls: type[Message]) -> _Validator:
+    full, trusted = [], []
+    for name, spec in cls.specs().items():
+        if spec.kind == "array":
+            full.append((name, True, _full_array(spec, name)))
+            check = _trusted_array(spec, name)
+        else:
+            check = _scalar_check(spec, name)
+            full.append((name, False, check))
+        if check is not None:
+            trusted.append((name, check))
+    return _Validator(tuple(full), tuple(trusted))
 
 
 class Message:
     """Base of all covis messages: validation on construction and exact equality."""
 
     KIND: ClassVar[MessageKind]
-    SPECS: ClassVar[dict[str, Spec]]
 
     def __post_init__(self) -> None:
         dims: dict[str, int] = {}
-        for name, spec in type(self).specs().items():
-            value = getattr(self, name)
-            if spec.kind == "array":
-                if value is None and spec.optional:
-                    continue
-                value = _check_array(value, spec, name, dims)
-            else:
-                value = _check_scalar(value, spec, name)
-            object.__setattr__(self, name, value)
+        values = self.__dict__
+        for name, is_array, check in _validator(type(self)).full:
+            values[name] = check(values[name], dims) if is_array else check(values[name])
+        self._check_relations()
+
+    @classmethod
+    def _from_decoded(cls, values: dict[str, Any]) -> Message:
+        """Build a message from decoded wire values, running only the checks left to do.
+
+        For :mod:`protocol.codec` only: ``values`` must hold every field, scalars of their wire
+        type and arrays of the exact dtype and shape (with consistent shared dimensions), C
+        contiguous and read-only. ``values`` becomes the message's attribute dict.
+        """
+        for name, check in _validator(cls).trusted:
+            values[name] = check(values[name])
+        msg = object.__new__(cls)
+        object.__setattr__(msg, "__dict__", values)  # frozen: no __init__, no per-field setattr
+        msg._check_relations()
+        return msg
+
+    def _check_relations(self) -> None:
+        """Checks that tie several fields together (beyond the shared dimensions)."""
 
     @classmethod
     def specs(cls) -> dict[str, Spec]:
@@ -433,8 +537,7 @@ class GroundTruth(Message):
     T_W_B: np.ndarray = array(np.float64, ("n", 4, 4), rigid=True)
     v_W: np.ndarray = array(np.float64, ("n", 3))
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
+    def _check_relations(self) -> None:
         if len(self.agents) != self.T_W_B.shape[0]:
             raise ValidationError("agents", f"{len(self.agents)} ids for {self.T_W_B.shape[0]} poses")
 

@@ -42,6 +42,7 @@ import zenoh
 from protocol.codec import decode, encode
 from protocol.errors import ConfigError, InputError, KeyExprError, ProtocolError
 from protocol.keys import (
+    ParsedKey,
     agent_key,
     agent_topic_wildcard,
     alive_key,
@@ -57,6 +58,7 @@ from protocol.zenoh_config import TransportConfig, build_zenoh_config
 log = logging.getLogger("covis.transport")
 
 MAX_REASONS_PER_KIND = 32  # distinct drop reasons kept per kind; hostile input cannot grow the table
+MAX_CACHED_KEYS = 4096  # parsed keys and built keys kept per transport (bounded against hostile keys)
 
 # Transports not yet closed. At interpreter exit they are closed before Python finalizes:
 # a worker thread still waiting inside Zenoh when the interpreter tears down daemon threads
@@ -152,6 +154,9 @@ class Transport:
                                                  "callback_errors")}
         self._dropped: defaultdict[str, defaultdict[str, int]] = defaultdict(lambda: defaultdict(int))
         self._logged: set[tuple[str, str]] = set()
+        # Keys repeat (one per agent and topic): parse and build each once, not per sample.
+        self._parsed_keys: dict[str, ParsedKey] = {}
+        self._built_keys: dict[tuple[MessageKind, str], str] = {}
         self._closed = False
         try:
             self.session = zenoh.open(build_zenoh_config(self.config))
@@ -213,9 +218,15 @@ class Transport:
 
     def key_of(self, msg: Message) -> str:
         """The key ``msg`` is published on."""
-        if msg.KIND is MessageKind.TRUTH:
-            return truth_key(self.swarm)
-        return agent_key(self.swarm, msg.agent, msg.KIND.value)
+        agent = getattr(msg, "agent", "")
+        key = self._built_keys.get((msg.KIND, agent))
+        if key is None:
+            key = truth_key(self.swarm) if msg.KIND is MessageKind.TRUTH else \
+                agent_key(self.swarm, agent, msg.KIND.value)
+            if len(self._built_keys) >= MAX_CACHED_KEYS:
+                self._built_keys.clear()
+            self._built_keys[(msg.KIND, agent)] = key
+        return key
 
     def publish(self, msg: Message) -> PublishOutcome:
         """Encode and publish ``msg``; never blocks on receivers (congestion control DROP)."""
@@ -291,10 +302,11 @@ class Transport:
             return None
         key = str(sample.key_expr)
         try:
-            parsed = parse_key(key)
-            if len(sample.payload) > self.config.decode_limits.max_bytes:  # refuse before copying
-                return self._drop(kind.value, "LimitError:payload", f"{len(sample.payload)} bytes on {key}")
-            msg = decode(sample.payload.to_bytes(), self.config.decode_limits)
+            parsed = self._parsed_keys.get(key) or self._parse_key(key)
+            payload = sample.payload
+            if len(payload) > self.config.decode_limits.max_bytes:  # refuse before copying
+                return self._drop(kind.value, "LimitError:payload", f"{len(payload)} bytes on {key}")
+            msg = decode(payload.to_bytes(), self.config.decode_limits)
         except ProtocolError as err:
             return self._drop(kind.value, err.reason, f"on {key}: {err}")
         if msg.KIND is not kind:
@@ -306,6 +318,14 @@ class Transport:
         with self._lock:
             self._counts["received"][kind.value] += 1
         return msg
+
+    def _parse_key(self, key: str) -> ParsedKey:
+        parsed = parse_key(key)  # raises KeyExprError: nothing invalid is cached
+        with self._lock:
+            if len(self._parsed_keys) >= MAX_CACHED_KEYS:
+                self._parsed_keys.clear()
+            self._parsed_keys[key] = parsed
+        return parsed
 
     def _drop(self, label: str, reason: str, detail: str) -> None:
         """Count a dropped sample under ``label`` (a kind, or "presence") and its reason; log the first."""

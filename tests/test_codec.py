@@ -150,15 +150,20 @@ def test_round_trip_of_generated_messages(kind, rng):
         assert decode(encode(msg)) == msg
 
 
-def test_decoded_arrays_are_views_on_the_received_bytes(rng):
+@pytest.mark.parametrize("full_validation", [False, True], ids=["fast", "reference"])
+def test_decoded_arrays_are_read_only_views_that_cannot_be_made_writable(rng, full_validation):
     msg = random_message(MessageKind.FEATURES, rng, m=50, with_ids=True)
-    back = decode(encode(msg))
-    for arr in (back.descriptors, back.points_B, back.point_cov_B, back.landmark_ids):
+    back = decode(encode(msg), full_validation=full_validation)
+    for arr in (back.T_W_B, back.descriptors, back.points_B, back.point_cov_B, back.landmark_ids):
+        assert not arr.flags.writeable and not arr.flags.owndata
+        assert arr.flags.c_contiguous and arr.flags.aligned
+        with pytest.raises(ValueError):
+            arr.flags.writeable = True
         owner = arr
-        while isinstance(owner, np.ndarray):
-            assert not owner.flags.owndata and not owner.flags.writeable
+        while isinstance(owner, np.ndarray) and owner.base is not None:
             owner = owner.base
-        assert isinstance(owner, bytes)  # no copy between the msgpack bin and the array
+        # one buffer per message: msgpack's immutable bin, or the fast path's frozen copy
+        assert isinstance(owner, bytes) or (isinstance(owner, np.ndarray) and not owner.flags.writeable)
 
 
 def test_bytearray_and_memoryview_inputs_decode(rng):

@@ -20,7 +20,7 @@ def test_build_and_parse_round_trip():
     assert keys.alive_wildcard("s") == "covis/s/alive/*"
 
 
-@pytest.mark.parametrize("bad", ["", "A", "a/b", "a*", "$x", "a?", "a#", "a b", "x" * 65, None, 3])
+@pytest.mark.parametrize("bad", ["", "A", "a/b", "a*", "$x", "a?", "a#", "a b", "x" * 65, None, 3, "a0\n", "\na0"])
 def test_bad_names_are_rejected(bad):
     with pytest.raises(KeyExprError):
         keys.agent_key("s", bad, "vio")

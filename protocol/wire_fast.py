@@ -1,0 +1,178 @@
+"""The decoder's fast path: one compiled pass over a canonical envelope.
+
+:func:`protocol.codec.decode` first offers every ``bytes`` payload to :func:`decode_canonical`.
+It handles the large, frequent kinds (VioEstimate, FeatureMap, DepthImage, TrajectoryPlan)
+when they are encoded exactly as :func:`protocol.codec.encode` writes them (fields in spec
+order, the shortest msgpack forms), which is what every covis publisher sends. One kernel
+call (:func:`protocol.wire_kernels.scan_envelope`) parses the fields, checks every value as
+the message validators do, and copies each array to an 8-byte aligned offset of one fresh
+buffer; Python then only slices the id and enum strings and wraps the arrays.
+
+Why: a received 1,000-feature map decoded by msgpack and the Python validators runs some
+hundred Python operations and a dozen numpy calls, each slow after the idle gap between two
+maps (cold caches); the scanner is one call of compact machine code (see docs/protocol.md
+for the measured effect).
+
+It is an accelerator, never a second definition: it accepts an envelope only when the
+general decoder would accept it and build the equal message, and returns ``None`` for
+everything else (another kind, a valid but unusual encoding, or any flaw), which then takes
+the general path and gets its precise error. ``tests/test_codec_fast_path.py`` checks this
+differentially over the fuzz corpus.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import msgpack
+import numpy as np
+
+from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, Spec
+
+try:
+    from protocol import wire_kernels as _k
+except ImportError:  # pragma: no cover - without numba every envelope takes the general path
+    _k = None
+
+_SYMBOLS = {"m": 0, "h": 1, "w": 2}  # the shared dimensions the scanner bounds (n: not eligible)
+_MIN_STR_LEN = 255  # the scanner reads fixstr and str8 only: strings up to 255 bytes
+
+
+class _FastField(NamedTuple):
+    name: str
+    code: int  # wire_kernels.KIND_*
+    dtype: np.dtype | None  # arrays
+    ndim: int
+    members: dict[bytes, Any] | None  # enums: the value's UTF-8 bytes -> member
+
+
+class _FastLayout(NamedTuple):
+    cls: type[Message]
+    fields: tuple[_FastField, ...]
+    table: np.ndarray  # (F, TABLE_COLUMNS) int64, read-only
+    blob: np.ndarray  # packed keys and array heads, uint8, read-only
+    start: int  # header length: the scan starts here
+    has_floats: bool
+
+
+def _array_check(spec: Spec) -> int:
+    if spec.rigid:
+        return _k.CHECK_RIGID
+    if spec.covariance:
+        return _k.CHECK_COVARIANCE
+    if spec.dtype == np.float64:
+        return _k.CHECK_FINITE8
+    if spec.dtype == np.float32:
+        return _k.CHECK_FINITE4
+    return _k.CHECK_NONE
+
+
+def _row(spec: Spec, name: str, blob: bytearray) -> tuple[list[int], _FastField] | None:
+    """The scanner's table row of one field, or None if the scanner cannot check it."""
+    key = msgpack.packb(name)
+    row = [0] * _k.TABLE_COLUMNS
+    row[1], row[2] = len(blob), len(key)
+    blob += key
+    if spec.kind == "ident":
+        row[0] = _k.KIND_IDENT
+        return row, _FastField(name, _k.KIND_IDENT, None, 0, None)
+    if spec.kind == "int" and spec.minimum == 0:
+        row[0] = _k.KIND_UINT
+        return row, _FastField(name, _k.KIND_UINT, None, 0, None)
+    if spec.kind == "float" and spec.minimum is None:
+        row[0], row[13] = _k.KIND_FLOAT, int(spec.positive)
+        return row, _FastField(name, _k.KIND_FLOAT, None, 0, None)
+    if spec.kind == "enum" and all(isinstance(m.value, str) for m in spec.enum_type):
+        row[0] = _k.KIND_ENUM
+        members = {m.value.encode(): m for m in spec.enum_type}
+        return row, _FastField(name, _k.KIND_ENUM, None, 0, members)
+    if spec.kind == "array" and len(spec.shape) <= 4 and all(
+            isinstance(d, int) or d in _SYMBOLS for d in spec.shape):
+        le = spec.dtype.newbyteorder("<")
+        head = b"\x93" + msgpack.packb(le.str)
+        row[0], row[3], row[4], row[5] = _k.KIND_ARRAY, len(blob), len(head), len(spec.shape)
+        blob += head
+        for axis, d in enumerate(spec.shape):
+            row[6 + axis] = d if isinstance(d, int) else -1 - _SYMBOLS[d]
+        row[10], row[11], row[12] = le.itemsize, _array_check(spec), int(spec.optional)
+        return row, _FastField(name, _k.KIND_ARRAY, le, len(spec.shape), None)
+    return None
+
+
+@functools.cache
+def _fast_layouts() -> dict[bytes, _FastLayout]:
+    """The eligible message classes, by the exact header bytes their canonical envelope starts with."""
+    if _k is None or sys.byteorder != "little":  # the arrays are little endian on the wire
+        return {}
+    out = {}
+    for cls in MESSAGE_TYPES.values():
+        blob = bytearray()
+        rows = [_row(spec, name, blob) for name, spec in cls.specs().items()]
+        if any(r is None for r in rows) or len(rows) > 15 or cls._check_relations is not Message._check_relations:
+            continue  # 15: the scanner expects a fixmap; cross-field checks are the validators' job
+        head = (b"\x94" + msgpack.packb("covis") + msgpack.packb(SCHEMA_VERSION) + msgpack.packb(cls.KIND.value)
+                + bytes([0x80 | len(rows)]))
+        table = np.array([r for r, _ in rows], dtype=np.int64)
+        table.flags.writeable = False
+        blob_arr = np.frombuffer(bytes(blob), dtype=np.uint8)
+        fields = tuple(f for _, f in rows)
+        out[head] = _FastLayout(cls, fields, table, blob_arr, len(head),
+                                any(f.code == _k.KIND_FLOAT for f in fields))
+    return out
+
+
+def decode_canonical(data: bytes, max_features: int, max_pixels: int, max_str_len: int) -> Message | None:
+    """The message in ``data`` if it is a valid canonical envelope of an eligible kind, else None.
+
+    ``data`` must be ``bytes`` no larger than the decoder's ``max_bytes`` (the caller checks);
+    the limits are those of :class:`protocol.codec.DecodeLimits`.
+    """
+    layouts = _fast_layouts()
+    if len(data) < 10 or max_str_len < _MIN_STR_LEN or not layouts:
+        return None
+    # The header is 0x94 "covis" 1 <kind> <map header>: its length follows from the kind's.
+    layout = layouts.get(data[:10 + data[8] - 0xA0]) if 0xA0 <= data[8] <= 0xBF else None
+    if layout is None:
+        return None
+    count = len(layout.fields)
+    res = np.empty((count, _k.RESULT_COLUMNS), dtype=np.int64)
+    out = np.empty(len(data) + 8 * count, dtype=np.uint8)  # bins (<= data) plus alignment padding
+    buf = np.frombuffer(data, dtype=np.uint8)
+    if _k.scan_envelope(buf, layout.start, layout.table, layout.blob, res, out, max_features, max_pixels):
+        return None
+    out.flags.writeable = False  # the arrays are views of it: read-only, and cannot be made writable
+    rows = res.tolist()
+    floats = res.view(np.float64)[:, 0].tolist() if layout.has_floats else None
+    values: dict[str, Any] = {}
+    for i, (f, row) in enumerate(zip(layout.fields, rows, strict=True)):
+        code = f.code
+        if code == _k.KIND_ARRAY:
+            values[f.name] = None if row[0] < 0 else np.ndarray(tuple(row[1:1 + f.ndim]), f.dtype, out, row[0])
+        elif code == _k.KIND_UINT:
+            values[f.name] = row[0]
+        elif code == _k.KIND_FLOAT:
+            values[f.name] = floats[i]
+        elif code == _k.KIND_IDENT:
+            values[f.name] = data[row[0]:row[0] + row[1]].decode("ascii")
+        else:
+            member = f.members.get(data[row[0]:row[0] + row[1]])
+            if member is None:
+                return None
+            values[f.name] = member
+    return _build(layout.cls)(values)
+
+
+@functools.cache
+def _build(cls: type[Message]) -> Callable[[dict[str, Any]], Message]:
+    """A constructor that adopts ``values`` as the attributes of a new ``cls`` (all checked)."""
+    new, setattr_ = object.__new__, object.__setattr__
+
+    def build(values: dict[str, Any]) -> Message:
+        msg = new(cls)
+        setattr_(msg, "__dict__", values)
+        return msg
+
+    return build
