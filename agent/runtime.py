@@ -245,7 +245,8 @@ class AgentRuntime:
         status = self.core.status(time.time_ns(), self._counters(transport, client), health)
         transport.publish(status)
         self.record.write("status", t_ns=status.stamp_ns, mode=status.mode.value, health=status.health,
-                          p_W=status.p_W, vehicle_phase=client.phase.value, counters=status.counters)
+                          p_W=status.p_W, vehicle_phase=client.phase.value, cpu_s=time.process_time(),
+                          counters=status.counters)
 
 
 def _advance(deadline: float, period: float, now: float) -> float:

@@ -151,8 +151,12 @@ def _wait_for_line(path: Path, text: str, timeout_s: float, proc) -> bool:
     return False
 
 
-def run(plan: Plan, duration_s: float, *, quiet: bool = False, on_started=None) -> dict:
-    """Start the world and the agents, wait, stop them, and return the run's summary."""
+def run(plan: Plan, duration_s: float, *, quiet: bool = False, on_started=None, on_tick=None) -> dict:
+    """Start the world and the agents, wait, stop them, and return the run's summary.
+
+    ``on_started(group)`` runs once every process is started, ``on_tick(group, elapsed_s)`` every
+    0.2 s while waiting (tests inject faults there).
+    """
     from launch_scripts.process_group import ProcessGroup
     from launch_scripts.run_summary import summarize, write_outputs
 
@@ -181,6 +185,8 @@ def run(plan: Plan, duration_s: float, *, quiet: bool = False, on_started=None) 
             if group.children["sim"].returncode() is not None:
                 say("the world server stopped")
                 break
+            if on_tick is not None:
+                on_tick(group, time.monotonic() - t0)
             time.sleep(0.2)
         say("stopping" + (" (signal)" if stop["flag"] else ""))
         group.stop(agents, grace_s=20.0)  # agents land first
