@@ -6,6 +6,12 @@ It runs until SIGINT or SIGTERM, then closes its session and exits with status 0
 
 ``--config FILE`` reads the ``[transport]`` table of a covis TOML file (the same table an
 agent reads); ``--listen`` flags replace its ``listen`` endpoints. The mode is always router.
+
+A secure swarm's router (certificates from ``covis certs --out certs``) listens on TLS with
+mutual authentication and enforces the swarm's access control::
+
+    covis router --listen tls/0.0.0.0:7447 --tls-ca certs/ca.pem --tls-cert certs/router.pem \
+        --tls-key certs/router.key --access-control certs/access_control.json5
 """
 
 from __future__ import annotations
@@ -16,11 +22,13 @@ import signal
 import sys
 import threading
 
+from launch_scripts.tls_flags import add_tls_arguments, apply_tls_arguments
 from protocol.config import load_config
 from protocol.errors import ConfigError
 from protocol.zenoh_config import Mode, TransportConfig, validate_endpoint
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+DEFAULT_TLS_LISTEN = "tls/0.0.0.0:7447"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,6 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="covis TOML file whose [transport] table configures Zenoh")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override one [transport] setting, e.g. --set lease_ms=2000 (repeatable)")
+    add_tls_arguments(parser)
 
 
 def router_config(args: argparse.Namespace) -> TransportConfig:
@@ -41,10 +50,18 @@ def router_config(args: argparse.Namespace) -> TransportConfig:
         overrides[key.strip()] = value.strip()
     cfg = load_config(TransportConfig, args.config, section="transport", overrides=overrides)
     listen = tuple(validate_endpoint(e, f"--listen[{i}]") for i, e in enumerate(args.listen or ()))
+    tls = cfg.tls or args.tls_ca is not None
     if not listen:
-        listen = cfg.listen or (DEFAULT_LISTEN,)
+        listen = cfg.listen or ((DEFAULT_TLS_LISTEN if tls else DEFAULT_LISTEN),)
     # The admin space lets the router report the endpoints it really bound (port 0, 0.0.0.0).
-    return dataclasses.replace(cfg, mode=Mode.ROUTER, listen=listen, admin_space=True)
+    try:
+        cfg = dataclasses.replace(cfg, mode=Mode.ROUTER, listen=listen, admin_space=True)
+    except ConfigError as err:
+        raise ConfigError(err.field.replace("listen", "--listen"), err.problem) from None
+    try:
+        return apply_tls_arguments(cfg, args)
+    except ConfigError as err:
+        raise ConfigError(err.field.replace("listen", "--listen"), err.problem) from None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -59,6 +76,9 @@ def main(args: argparse.Namespace) -> int:
             locators = router.locators() or list(cfg.listen)
             print(f"covis router: zid {router.zid}", flush=True)
             print(f"covis router: listening on {' '.join(locators)}", flush=True)
+            if cfg.tls:
+                acl = f"access control {cfg.access_control}" if cfg.access_control else "no access control"
+                print(f"covis router: mutual TLS with CA {cfg.tls_ca} as {router.tls_identity}; {acl}", flush=True)
             print("covis router: running until SIGINT or SIGTERM", flush=True)
             while not stop.wait(0.5):
                 pass

@@ -53,7 +53,7 @@ from protocol.keys import (
 )
 from protocol.messages import Message, MessageKind
 from protocol.qos import KIND_QOS, ZENOH_CONGESTION, TokenBucket, bucket_for
-from protocol.zenoh_config import TransportConfig, build_zenoh_config
+from protocol.zenoh_config import TransportConfig, build_zenoh_config, check_tls_files
 
 log = logging.getLogger("covis.transport")
 
@@ -158,6 +158,7 @@ class Transport:
         self._parsed_keys: dict[str, ParsedKey] = {}
         self._built_keys: dict[tuple[MessageKind, str], str] = {}
         self._closed = False
+        check_tls_files(self.config)
         try:
             self.session = zenoh.open(build_zenoh_config(self.config))
             """The underlying Zenoh session, for tools that need raw Zenoh (covis code uses this class)."""
@@ -199,6 +200,16 @@ class Transport:
     @property
     def zid(self) -> str:
         return str(self.session.zid())
+
+    @property
+    def tls_identity(self) -> str | None:
+        """The common name of this node's TLS certificate (who the access control sees), or None."""
+        if not self.config.tls:
+            return None
+        from protocol.certs import common_name  # cryptography only where TLS is used
+
+        with open(self.config.tls_cert, "rb") as fh:
+            return common_name(fh.read())
 
     def locators(self, timeout_s: float = 5.0) -> list[str]:
         """The endpoints this session actually listens on (needs ``admin_space``; else [])."""

@@ -24,6 +24,16 @@ Defaults and why:
   router and reconnect after it restarts.
 - Zenoh's receive limit is set to ``decode_limits.max_bytes`` plus headroom, so a hostile
   peer cannot make Zenoh reassemble a gigabyte before the codec could refuse it.
+
+Secure swarms (``tls_ca``, ``tls_cert``, ``tls_key``; see docs/secure_swarm.md): every link is
+TLS with mutual authentication: this node presents its certificate when it listens and when
+it connects, and accepts only peers whose certificate the swarm CA signed. Zenoh is then
+restricted to the ``tls`` protocol, so no plain TCP link can be opened or accepted, and every
+endpoint must be ``tls/``. The connecting side checks the host it dialled against the
+certificate's names (``tls_verify_name``), and a link is closed when the peer's certificate
+expires. ``access_control`` names a JSON5 file holding a Zenoh ``access_control`` section
+(``covis certs`` writes one), which this node then enforces on its links by certificate
+common name (:mod:`protocol.access_control`).
 """
 
 from __future__ import annotations
@@ -31,7 +41,9 @@ from __future__ import annotations
 import enum
 import ipaddress
 import json
+import os
 import re
+import stat
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -139,7 +151,11 @@ class TransportConfig:
     thread; when full the oldest is dropped (latest value wins), never blocking Zenoh.
     ``admin_space``: expose Zenoh's read-only admin space (used by ``covis router`` to print
     the endpoints it actually listens on). ``tls_ca``/``tls_cert``/``tls_key``: PEM files for
-    mutually authenticated TLS (all three or none); endpoints must then use ``tls/``.
+    mutually authenticated TLS (all three or none): the swarm CA, this node's certificate and
+    its private key (readable by its owner only); endpoints must then use ``tls/``.
+    ``tls_verify_name``: check that a dialled host name or address is one of the certificate's
+    names (``covis certs --hosts``). ``access_control``: a JSON5 file with the Zenoh access
+    control to enforce on this node's links (needs TLS: subjects are certificate names).
     """
 
     mode: Mode = Mode.PEER
@@ -156,6 +172,8 @@ class TransportConfig:
     tls_ca: str | None = None
     tls_cert: str | None = None
     tls_key: str | None = None
+    tls_verify_name: bool = True
+    access_control: str | None = None
 
     def __post_init__(self) -> None:
         require(isinstance(self.mode, Mode), "mode", f"must be one of {', '.join(m.value for m in Mode)}")
@@ -170,6 +188,15 @@ class TransportConfig:
         tls = (self.tls_ca, self.tls_cert, self.tls_key)
         require(all(t is None for t in tls) or all(isinstance(t, str) and t for t in tls), "tls_ca",
                 "tls_ca, tls_cert and tls_key are given together or not at all")
+        if self.tls:
+            for name in ("listen", "connect"):
+                for i, endpoint in enumerate(getattr(self, name)):
+                    require(endpoint.startswith("tls/"), f"{name}[{i}]",
+                            f"{endpoint!r}: a TLS node accepts and opens tls/ links only (e.g. tls/10.0.0.2:7447)")
+        require(self.access_control is None or (isinstance(self.access_control, str) and self.access_control),
+                "access_control", "must be the path of a JSON5 file")
+        require(self.access_control is None or self.tls, "access_control",
+                "needs tls_ca, tls_cert and tls_key: its subjects are certificate common names")
 
     @property
     def tls(self) -> bool:
@@ -192,7 +219,7 @@ def zenoh_config_entries(cfg: TransportConfig) -> dict[str, Any]:
         "adminspace/enabled": cfg.admin_space,
         "adminspace/permissions": {"read": True, "write": False},
     }
-    if cfg.listen:
+    if cfg.listen or cfg.tls:  # a TLS node without listen endpoints listens nowhere (not on plain TCP)
         entries["listen/endpoints"] = list(cfg.listen)
     if cfg.tls:
         entries["transport/link/tls"] = {
@@ -202,16 +229,55 @@ def zenoh_config_entries(cfg: TransportConfig) -> dict[str, Any]:
             "connect_certificate": cfg.tls_cert,
             "connect_private_key": cfg.tls_key,
             "enable_mtls": True,
+            "verify_name_on_connect": cfg.tls_verify_name,
+            "close_link_on_expiration": True,
         }
+        entries["transport/link/protocols"] = ["tls"]
     return entries
 
 
 def build_zenoh_config(cfg: TransportConfig) -> zenoh.Config:
-    """A ``zenoh.Config`` for ``cfg``; Zenoh's own rejection of a value becomes a ConfigError."""
+    """A ``zenoh.Config`` for ``cfg``; Zenoh's own rejection of a value becomes a ConfigError.
+
+    The ``access_control`` file, if any, is read here and inserted as the ``access_control``
+    section (JSON5 text, as Zenoh reads its own config files).
+    """
     config = zenoh.Config()
     for path, value in zenoh_config_entries(cfg).items():
         try:
             config.insert_json5(path, json.dumps(value))
         except Exception as err:  # zenoh raises its own ZError for values it refuses
             raise ConfigError(f"transport.{path.replace('/', '.')}", f"refused by Zenoh: {err}") from None
+    if cfg.access_control is not None:
+        text = _read_text(cfg.access_control, "transport.access_control")
+        try:
+            config.insert_json5("access_control", text)
+        except Exception as err:
+            raise ConfigError("transport.access_control", f"{cfg.access_control}: refused by Zenoh: "
+                              f"{str(err).splitlines()[0] if str(err) else type(err).__name__}") from None
     return config
+
+
+def check_tls_files(cfg: TransportConfig) -> None:
+    """Refuse, naming the field, TLS files that are missing or a private key others can read.
+
+    Zenoh would otherwise fail later with a less specific error (or, for the key, not at all).
+    """
+    if not cfg.tls:
+        return
+    for name in ("tls_ca", "tls_cert", "tls_key"):
+        _read_text(getattr(cfg, name), f"transport.{name}")
+    mode = os.stat(cfg.tls_key).st_mode
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise ConfigError("transport.tls_key", f"{cfg.tls_key} is accessible by other users "
+                          f"(mode {stat.S_IMODE(mode):04o}); run chmod 600 on it")
+
+
+def _read_text(path: str, field_name: str) -> str:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return fh.read()
+    except FileNotFoundError:
+        raise ConfigError(field_name, f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(field_name, f"{path}: cannot be read ({err})") from None
