@@ -66,20 +66,47 @@ def load_config(
     ``overrides`` maps dotted paths to values (``{"planner.k_perc": 0.0}``); string values are
     parsed as TOML literals when they look like one, so CLI ``--set`` strings work.
     """
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            with p.open("rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ConfigError(str(p), "no such config file") from None
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(str(p), f"not valid TOML ({err})") from None
-        if section is not None:
-            data = data.get(section, {})
-            if not isinstance(data, dict):
-                raise ConfigError(section, "expected a table")
+    if path is None:
+        return _from_toml_data(cls, {}, section=section, overrides=overrides)
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            raw = fh.read()
+    except FileNotFoundError:
+        raise ConfigError(str(p), "no such config file") from None
+    except IsADirectoryError:
+        raise ConfigError(str(p), "is a directory, not a config file") from None
+    except OSError as err:
+        raise ConfigError(str(p), f"cannot be read ({err.strerror or err})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(str(p), f"not valid TOML (not UTF-8 at byte {err.start})") from None
+    return loads_config(cls, text, section=section, overrides=overrides, source=str(p))
+
+
+def loads_config(
+    cls: type[C],
+    text: str,
+    *,
+    section: str | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    source: str = "<string>",
+) -> C:
+    """:func:`load_config` from TOML text; ``source`` names it in errors (a file name)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(source, f"not valid TOML ({err})") from None
+    return _from_toml_data(cls, data, section=section, overrides=overrides)
+
+
+def _from_toml_data(cls: type[C], data: dict[str, Any], *, section: str | None,
+                    overrides: Mapping[str, Any] | None) -> C:
+    if section is not None:
+        data = data.get(section, {})
+        if not isinstance(data, dict):
+            raise ConfigError(section, "expected a table")
     for dotted, value in (overrides or {}).items():
         _set_dotted(data, dotted, parse_literal(value) if isinstance(value, str) else value)
     return config_from_dict(cls, data, prefix=section or "")
