@@ -75,6 +75,22 @@ def _close_open_transports() -> None:
             log.exception("closing a transport at exit failed")
 
 
+_ROLE_NAMES = ("router", "world", "observer")  # protocol.certs.ROLES: members that are not agents
+
+
+def _certificate_name(cfg: TransportConfig) -> str | None:
+    if not cfg.tls:
+        return None
+    from protocol.certs import common_name  # cryptography is imported only where TLS is used
+
+    try:
+        with open(cfg.tls_cert, "rb") as fh:
+            return common_name(fh.read())
+    except (ValueError, IndexError) as err:  # not a PEM certificate, or one without a common name
+        raise ConfigError("transport.tls_cert", f"{cfg.tls_cert}: not a certificate with a common name "
+                          f"({type(err).__name__})") from None
+
+
 def _first_line(err: Exception) -> str:
     """Zenoh's message without the Rust source locations it appends ("... at file.rs:61.")."""
     text = str(err).splitlines()[0] if str(err) else type(err).__name__
@@ -151,7 +167,7 @@ class Transport:
         self._tokens: list[zenoh.LivelinessToken] = []
         self._counts: dict[str, defaultdict[str, int]] = {
             name: defaultdict(int) for name in ("published", "rate_limited", "publish_failed", "received",
-                                                 "callback_errors")}
+                                                 "callback_errors", "foreign_publish")}
         self._dropped: defaultdict[str, defaultdict[str, int]] = defaultdict(lambda: defaultdict(int))
         self._logged: set[tuple[str, str]] = set()
         # Keys repeat (one per agent and topic): parse and build each once, not per sample.
@@ -159,6 +175,7 @@ class Transport:
         self._built_keys: dict[tuple[MessageKind, str], str] = {}
         self._closed = False
         check_tls_files(self.config)
+        self._tls_identity = _certificate_name(self.config)
         try:
             self.session = zenoh.open(build_zenoh_config(self.config))
             """The underlying Zenoh session, for tools that need raw Zenoh (covis code uses this class)."""
@@ -204,12 +221,7 @@ class Transport:
     @property
     def tls_identity(self) -> str | None:
         """The common name of this node's TLS certificate (who the access control sees), or None."""
-        if not self.config.tls:
-            return None
-        from protocol.certs import common_name  # cryptography only where TLS is used
-
-        with open(self.config.tls_cert, "rb") as fh:
-            return common_name(fh.read())
+        return self._tls_identity
 
     def locators(self, timeout_s: float = 5.0) -> list[str]:
         """The endpoints this session actually listens on (needs ``admin_space``; else [])."""
@@ -240,9 +252,18 @@ class Transport:
         return key
 
     def publish(self, msg: Message) -> PublishOutcome:
-        """Encode and publish ``msg``; never blocks on receivers (congestion control DROP)."""
+        """Encode and publish ``msg``; never blocks on receivers (congestion control DROP).
+
+        In a secure swarm an agent's certificate names the one agent it may publish for; a
+        message for another agent is still handed to Zenoh (the router's access control refuses
+        it), and the first one is logged, since it usually means a wrong ``--id`` or certificate.
+        """
         key = self.key_of(msg)
         kind = msg.KIND.value
+        identity = self._tls_identity
+        if identity is not None and identity not in _ROLE_NAMES and getattr(msg, "agent", identity) != identity:
+            self._count_once("foreign_publish", kind, f"publishing as {msg.agent!r} with the certificate of "
+                             f"{identity!r}: the swarm's access control refuses it (wrong --id or certificate?)")
         with self._lock:
             if self._closed:
                 raise RuntimeError("publish() on a closed Transport")
@@ -393,7 +414,8 @@ class Transport:
 
     def stats(self) -> dict[str, Any]:
         """Plain-dict counters: ``published``, ``rate_limited``, ``publish_failed``,
-        ``received`` and ``callback_errors`` by kind, ``dropped`` by kind and reason."""
+        ``received``, ``callback_errors`` and ``foreign_publish`` (messages for another agent
+        than the certificate's) by kind, ``dropped`` by kind and reason."""
         with self._lock:
             out: dict[str, Any] = {name: dict(table) for name, table in self._counts.items()}
             out["dropped"] = {kind: dict(reasons) for kind, reasons in self._dropped.items()}
@@ -404,7 +426,7 @@ class Transport:
         ``tx.features``, ``rx.trajectory``, ``drop.features.agent_mismatch``..."""
         s = self.stats()
         names = {"published": "tx", "rate_limited": "rate_limited", "publish_failed": "tx_failed",
-                 "received": "rx", "callback_errors": "callback_errors"}
+                 "received": "rx", "callback_errors": "callback_errors", "foreign_publish": "tx_foreign"}
         flat = {f"{short}.{kind}": n for table, short in names.items() for kind, n in s[table].items()}
         for kind, reasons in s["dropped"].items():
             flat.update({f"drop.{kind}.{reason}"[:128]: n for reason, n in reasons.items()})

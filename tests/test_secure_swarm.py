@@ -27,6 +27,7 @@ from netutil import Child, free_tcp_port, wait_until
 
 from launch_scripts import cmd_certs
 from protocol import certs
+from protocol import transport as transport_module
 from protocol.codec import encode
 from protocol.config import config_from_dict
 from protocol.errors import ConfigError
@@ -250,6 +251,8 @@ def test_an_agent_may_not_publish_under_another_agents_key(pki, router):
         assert got.seqs("a1") == [] and got.seqs("a2") == [] and got.seqs("observer") == []
         assert "a1" not in present  # a1's own session is not announced; a0 may not announce it
         assert a1.stats()["dropped"] == {}  # refused by the router: nothing reached a1 at all
+        assert a0.stats()["foreign_publish"] == {"status": 5}  # the sender is told (logged once)
+        assert transport_module._ROLE_NAMES == certs.ROLES
 
 
 def test_forged_ids_the_access_control_lets_through_are_dropped_and_counted(pki, router):
