@@ -7,6 +7,7 @@ Loadable from TOML (``covis agent --config FILE``; every table is optional)::
     [planner]     see agent.planner_config.PlannerConfig
     [alignment]   see agent.alignment_types.AlignmentConfig
     [correction]  see agent.persistent_correction.CorrectionConfig
+    [obstacles]   see agent.obstacle_memory.ObstacleMemoryConfig
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import enum
 from dataclasses import dataclass, field
 
 from agent.alignment_types import AlignmentConfig
+from agent.obstacle_memory import ObstacleMemoryConfig
 from agent.persistent_correction import CorrectionConfig
 from agent.planner_config import PlannerConfig
 from protocol.config import require
@@ -108,4 +110,5 @@ class AgentConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
+    obstacles: ObstacleMemoryConfig = field(default_factory=ObstacleMemoryConfig)
     vehicle_frame: VehicleFrame = VehicleFrame.VIO

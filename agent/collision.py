@@ -38,6 +38,7 @@ from protocol.errors import InputError
 from protocol.messages import DepthImage
 
 MAX_TABLE_WIDTH_PX = 160
+CONTAINED_FROM_DEPTH_M = 1.0  # beyond this depth a path point's body footprint must lie inside the image
 _SPEED_SLACK = 1e-9  # relative, on the exact peak speed (root-finding accuracy)
 
 
@@ -66,6 +67,19 @@ class DepthView:
         """``(min table, fx, fy, cx, cy, shape)`` of the pooled image, built once per view."""
         img, fx, fy, cx, cy = _pooled(self)
         return _MinTable(img), fx, fy, cx, cy, img.shape
+
+    def surface_points_C(self) -> np.ndarray:
+        """The observed surface points ``(k, 3)`` in the camera frame C: every pixel with a return
+        short of the maximum range, back-projected through its centre."""
+        return surface_points_C(self.depth_m, self.fx_px, self.fy_px, self.cx_px, self.cy_px, self.max_range_m)
+
+    @functools.cached_property
+    def _surface(self):
+        """A k-d tree of :meth:`surface_points_C`, built once per view; None when nothing is seen."""
+        from scipy.spatial import cKDTree
+
+        pts = self.surface_points_C()
+        return cKDTree(pts) if len(pts) else None
 
     @classmethod
     def from_message(cls, msg: DepthImage, T_W_B: np.ndarray) -> DepthView:
@@ -103,6 +117,17 @@ class _MinTable:
         t = self.table
         return np.minimum(np.minimum(t[ky, kx, v0, u0], t[ky, kx, v0, ue]),
                           np.minimum(t[ky, kx, ve, u0], t[ky, kx, ve, ue]))
+
+
+def surface_points_C(depth_m: np.ndarray, fx_px: float, fy_px: float, cx_px: float, cy_px: float,
+                     max_range_m: float = np.inf) -> np.ndarray:
+    """Back-project the pixels of a depth image with a return (``0 < d < max_range_m``), ``(k, 3)`` in C."""
+    d = np.asarray(depth_m, dtype=float)
+    h, w = d.shape
+    v, u = np.mgrid[0:h, 0:w]
+    hit = np.isfinite(d) & (d > 0.0) & (d < max_range_m)
+    z = d[hit]
+    return np.stack([(u[hit] + 0.5 - cx_px) / fx_px * z, (v[hit] + 0.5 - cy_px) / fy_px * z, z], axis=1)
 
 
 def _pooled(depth: DepthView):
@@ -147,10 +172,14 @@ def path_samples(traj: MinJerkTrajectory, spacing_m: float, speed_bound=None) ->
 
 
 def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, vehicle_radius_m: float,
-                depth_margin_m: float, start_free_radius_m: float, spacing_m: float, speed_bound=None) -> np.ndarray:
+                depth_margin_m: float, start_free_radius_m: float, spacing_m: float, speed_bound=None,
+                remembered=None) -> np.ndarray:
     """True where every sampled point of a trajectory is known free in the depth image, ``(n,)``.
 
     ``speed_bound``: optional ``(n,)`` upper bounds on the trajectories' speeds (see :func:`path_samples`).
+    ``remembered``: optional k-d tree (``scipy.spatial.cKDTree``) of surface points in W seen in
+    recent depth images (:mod:`agent.obstacle_memory`): every point also keeps the clearance to
+    them, which covers obstacles that have just left the view (a corner the vehicle turns around).
     """
     if depth is None:
         return np.zeros(traj.n, dtype=bool)
@@ -169,12 +198,29 @@ def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, 
     rv = np.where(inside, np.ceil(clearance * fy / zs), 0)
     ui = np.clip(np.where(inside, u, 0).astype(int), 0, w - 1)
     vi = np.clip(np.where(inside, v, 0).astype(int), 0, h - 1)
+    # The vehicle's body must be in view horizontally: beside the image nothing is known, and an
+    # obstacle just outside it is what a path along the image border would hit (seen in the
+    # room world, cutting the block's corner). Nearer than CONTAINED_FROM_DEPTH_M the body's
+    # footprint spans much of the image, so there only the part in view is checked (that space
+    # was mostly in view on the way in); above and below, the floor and ceiling half-spaces
+    # bound the path instead.
+    rb = np.where(inside, np.ceil(vehicle_radius_m * fx / zs), 0)  # the body itself, without the margin
+    contained = inside & (((ui - rb >= 0) & (ui + rb <= w - 1)) | (z < CONTAINED_FROM_DEPTH_M))
     u0 = np.clip(ui - ru, 0, w - 1).astype(int)
     u1 = np.clip(ui + ru, 0, w - 1).astype(int)
     v0 = np.clip(vi - rv, 0, h - 1).astype(int)
     v1 = np.clip(vi + rv, 0, h - 1).astype(int)
     dmin = table.query(u0, u1, v0, v1)
-    free = near_start | (inside & (z < dmin - clearance))
+    # In view: nearer than the depth over the footprint. Near the start (which the camera, ahead
+    # of the body, cannot see): free by definition, since the vehicle is there.
+    free = (contained & (z < dmin - clearance)) | near_start
+    # Depth along the camera axis understates the distance to a surface seen at a grazing angle
+    # (a wall beside the path), and the start ball must not reach into a wall the vehicle is
+    # creeping towards: every point also keeps the Euclidean clearance to every observed point.
+    for tree, pts_frame in ((depth._surface, p_C), (remembered, pts)):
+        if tree is not None and tree.n and free.any():
+            gap, _ = tree.query(pts_frame[free], k=1, distance_upper_bound=clearance)
+            free[np.flatnonzero(free)] = ~np.isfinite(gap) | (gap >= clearance)
     return np.bincount(owner, weights=~free, minlength=traj.n) == 0
 
 

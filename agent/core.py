@@ -46,6 +46,7 @@ from agent.feasibility import InputFeasibility
 from agent.geometry import invert_transform, transform_points, wrap_angle, yaw_of
 from agent.mavlink_frames import TrackingSetpoint
 from agent.neighbours import NeighbourTable
+from agent.obstacle_memory import ObstacleMemory
 from agent.persistent_correction import PersistentCorrection
 from agent.planner import Neighbour, PlannerInputs, PlanResult, check_trajectories, plan, score_trajectories
 from agent.primitives import MinJerkTrajectory
@@ -113,6 +114,7 @@ class AgentCore:
         self.correction = PersistentCorrection(self.config.correction, T_W_V0)
         self._T_W_L_fixed = np.eye(4) if T_W_L is None else np.array(T_W_L, dtype=float)
         self.neighbours = NeighbourTable(agent_id, self.config.behaviour.neighbour_timeout_s)
+        self.obstacles = ObstacleMemory(self.config.obstacles)
         self.mode = AgentMode.INIT
         self.active: ActivePlan | None = None
         self._own = _Own()
@@ -149,7 +151,20 @@ class AgentCore:
             self.counters["depth_out_of_order"] += 1
             return False
         own.depth, own.depth_rx_ns = msg, now_ns
+        T_V_B = self._pose_at(msg.stamp_ns)
+        if T_V_B is not None:
+            self.obstacles.add(msg, T_V_B)
         return True
+
+    def _pose_at(self, stamp_ns: int) -> np.ndarray | None:
+        """The VIO pose ``T_V_B`` at ``stamp_ns``, or the nearest one kept (None before any)."""
+        poses = self._own.poses
+        T_V_B = poses.get(stamp_ns)
+        if T_V_B is None and poses:
+            stamps = np.fromiter(poses.keys(), dtype=np.int64)
+            T_V_B = poses[int(stamps[np.argmin(np.abs(stamps - stamp_ns))])]
+            self.counters["depth_pose_nearest"] += 1
+        return T_V_B
 
     def on_feature_map(self, msg: FeatureMap, now_ns: int) -> bool:
         return self.neighbours.ingest_map(msg, now_ns)
@@ -293,15 +308,9 @@ class AgentCore:
 
     def _depth_view(self) -> DepthView | None:
         depth = self._own.depth
-        if depth is None:
+        T_V_B = None if depth is None else self._pose_at(depth.stamp_ns)
+        if T_V_B is None:
             return None
-        T_V_B = self._own.poses.get(depth.stamp_ns)
-        if T_V_B is None:  # no VIO pose at exactly that stamp: use the nearest one
-            if not self._own.poses:
-                return None
-            stamps = np.fromiter(self._own.poses.keys(), dtype=np.int64)
-            T_V_B = self._own.poses[int(stamps[np.argmin(np.abs(stamps - depth.stamp_ns))])]
-            self.counters["depth_pose_nearest"] += 1
         return DepthView.from_message(depth, self.correction.T_W_V @ T_V_B)
 
     def _goal_reached(self, p_W: np.ndarray) -> bool:
@@ -338,7 +347,8 @@ class AgentCore:
         record.update(start=start, tracking_error_m=tracking_err)
         inputs = PlannerInputs(p0_W=p0, v0_W=v0, a0_W=a0, yaw0_rad=yaw0, T_W_B=T_W_B, goal_W=self.goal_W,
                                points_W=self._map_W, depth=self._depth_view() if depth_ok else None,
-                               neighbours=self._neighbour_inputs(now_ns))
+                               neighbours=self._neighbour_inputs(now_ns),
+                               obstacle_points_W=self.obstacles.points_W(now_ns, self.correction.T_W_V))
         result = plan(inputs, self.config.planner, self.rng)
         record.update(status=result.status.value, n_map=int(inputs.points_W.shape[0]),
                       n_neighbours=len(inputs.neighbours), counters=result.counters)

@@ -29,6 +29,7 @@ neighbours' trajectories carry their start relative to now.
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -98,6 +99,7 @@ class PlannerInputs:
     depth: DepthView | None = None
     neighbours: tuple[Neighbour, ...] = ()
     point_cov_W: np.ndarray | None = None
+    obstacle_points_W: np.ndarray | None = None  # (k, 3) surfaces seen recently (agent.obstacle_memory)
 
     def __post_init__(self) -> None:
         for name in ("p0_W", "v0_W", "a0_W", "goal_W"):
@@ -282,6 +284,16 @@ class _Checks:
         self.speed_bound = np.full(n, np.nan)
         self._neighbours = None
 
+    @functools.cached_property
+    def remembered(self):
+        """A k-d tree of the remembered obstacle points (W), or None."""
+        pts = self.inputs.obstacle_points_W
+        if pts is None or len(pts) == 0:
+            return None
+        from scipy.spatial import cKDTree
+
+        return cKDTree(np.asarray(pts, dtype=float).reshape(-1, 3))
+
     def neighbours(self):
         if self._neighbours is None:
             self._neighbours = [(nb.trajectory, nb.start_rel_s, float(peak_speed(nb.trajectory)[0]))
@@ -309,7 +321,8 @@ class _Checks:
         s = self.config.safety
         ok = static_free(self.cands.take(idx), self.inputs.depth, self.inputs.p0_W, vehicle_radius_m=s.vehicle_radius_m,
                          depth_margin_m=s.depth_margin_m, start_free_radius_m=s.start_free_radius_m,
-                         spacing_m=s.collision_spacing_m, speed_bound=self.speed_bound[idx])
+                         spacing_m=s.collision_spacing_m, speed_bound=self.speed_bound[idx],
+                         remembered=self.remembered)
         self._mark(self.static, idx, ok)
         return ok
 

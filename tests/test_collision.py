@@ -124,3 +124,40 @@ def test_bounds_do_not_depend_on_the_batch(rng):
     q = nb.position_clamped((tt + 0.3)[None])
     dense = np.linalg.norm(p - q, axis=-1).min(axis=1)
     assert np.all(dense >= bound)
+
+
+def test_a_path_hugging_the_image_border_is_rejected_beyond_the_near_field():
+    # Heading 1.0 rad to the left of the camera axis, 40 deg off a 45 deg half field of view:
+    # the path itself projects inside the image, the vehicle's body (0.25 m) does not.
+    ends = [[4.0 * np.cos(0.70), 4.0 * np.sin(0.70), 1.5]]
+    edge = _line_to(ends)
+    assert not static_free(edge, _view(), P0, **KW)[0]
+    inward = _line_to([[4.0 * np.cos(0.5), 4.0 * np.sin(0.5), 1.5]])
+    assert static_free(inward, _view(), P0, **KW)[0]
+
+
+def test_clearance_is_euclidean_to_a_surface_seen_at_a_grazing_angle():
+    # A wall 0.3 m to the left of a straight path, seen almost edge-on: its depth along the camera
+    # axis is far beyond each path point, but it is within the 0.4 m clearance.
+    wall = ((1.0, 0.3, 0.0), (6.0, 0.4, 3.0))
+    straight = _line_to([[5.0, 0.0, 1.5]])
+    assert not static_free(straight, _view([wall]), P0, **KW)[0]
+    far_wall = ((1.0, 0.9, 0.0), (6.0, 1.0, 3.0))  # 0.9 m away: clear
+    assert static_free(straight, _view([far_wall]), P0, **KW)[0]
+
+
+def test_the_start_ball_does_not_reach_into_a_wall_in_view():
+    wall = ((0.3, -2.0, 0.0), (0.4, 2.0, 3.0))  # a wall 0.3 m ahead of the body, seen by the camera
+    tiny = _line_to([[0.2, 0.0, 1.5]])  # a short hop, all of it inside the 0.4 m start ball
+    assert static_free(tiny, _view(), P0, **KW)[0]
+    assert not static_free(tiny, _view([wall]), P0, **KW)[0]
+
+
+def test_remembered_surfaces_count_although_the_image_no_longer_shows_them():
+    from scipy.spatial import cKDTree
+
+    straight = _line_to([[4.0, 0.0, 1.5]])
+    assert static_free(straight, _view(), P0, **KW)[0]
+    corner = np.array([[2.0, 0.3, 1.5], [2.0, 0.3, 1.2]])  # just beside the path, 0.3 m away
+    assert not static_free(straight, _view(), P0, **KW, remembered=cKDTree(corner))[0]
+    assert static_free(straight, _view(), P0, **KW, remembered=cKDTree(corner + np.array([0, 0.2, 0])))[0]

@@ -1,0 +1,57 @@
+"""The obstacle memory: newest point per voxel, horizon, near range, frames."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.camera import CameraConfig
+from agent.geometry import make_transform, rot_z
+from agent.obstacle_memory import ObstacleMemory, ObstacleMemoryConfig, newest_per_key, voxel_keys
+from protocol.messages import DepthImage
+
+CAM = CameraConfig()
+S = 1_000_000_000
+
+
+def _wall_image(distance_m: float, stamp_ns: int) -> DepthImage:
+    small = CAM.scaled(64, 48)
+    return DepthImage(agent="a", seq=stamp_ns // S, stamp_ns=stamp_ns, fx_px=small.fx_px, fy_px=small.fy_px,
+                      cx_px=small.cx_px, cy_px=small.cy_px, max_range_m=10.0, T_B_C=CAM.T_B_C,
+                      depth_m=np.full((48, 64), distance_m, np.float32))
+
+
+def test_voxel_keys_and_newest_entry_per_key():
+    p = np.array([[0.01, 0.02, 0.03], [0.09, 0.01, 0.05], [0.11, 0.0, 0.0], [-0.01, 0.0, 0.0]])
+    k = voxel_keys(p, 0.1)
+    assert k[0] == k[1] and len(set(k.tolist())) == 3
+    keep = newest_per_key(k, np.array([5, 7, 1, 1]))
+    assert sorted(keep.tolist()) == [1, 2, 3]
+
+
+def test_memory_keeps_near_surfaces_in_v_and_forgets_them_after_the_horizon():
+    mem = ObstacleMemory(ObstacleMemoryConfig(horizon_s=1.0, near_range_m=4.0, voxel_m=0.1))
+    T_V_B = make_transform(rot_z(0.3), [1.0, 2.0, 1.5])
+    mem.add(_wall_image(2.0, 1 * S), T_V_B)
+    mem.add(_wall_image(6.0, 1 * S), T_V_B)  # beyond the near range: not remembered
+    n = len(mem)
+    assert 0 < n <= 64 * 48
+    pts = mem.points_W(int(1.5 * S), np.eye(4))
+    # every point lies on the wall 2 m ahead of the camera, at most ~2.7 m from it (image corners)
+    cam = (T_V_B @ CAM.T_B_C)
+    d_axis = (pts - cam[:3, 3]) @ cam[:3, 2]
+    np.testing.assert_allclose(d_axis, 2.0, atol=1e-6)
+    # W through a correction: the same points moved rigidly
+    T_W_V = make_transform(rot_z(-0.2), [0.5, 0.0, 0.0])
+    moved = mem.points_W(int(1.5 * S), T_W_V)
+    np.testing.assert_allclose(moved, pts @ T_W_V[:3, :3].T + T_W_V[:3, 3])
+    # seeing the same wall again does not grow the memory (one point per voxel, the newest)
+    mem.add(_wall_image(2.0, int(1.8 * S)), T_V_B)
+    assert len(mem) == n
+    assert len(mem.points_W(int(2.5 * S), np.eye(4))) == n  # refreshed at 1.8 s: still remembered
+    assert len(mem.points_W(int(3.0 * S), np.eye(4))) == 0  # forgotten after the horizon
+
+
+def test_disabled_memory_stays_empty():
+    mem = ObstacleMemory(ObstacleMemoryConfig(horizon_s=0.0))
+    mem.add(_wall_image(2.0, S), np.eye(4))
+    assert len(mem) == 0 and mem.points_W(S, np.eye(4)).shape == (0, 3)
