@@ -180,10 +180,15 @@ class AgentRuntime:
             self.record.write("phase", mode="flying", t_ns=time.time_ns())
         if core.wants_to_land:
             self._request_land(client, "goal")
-        if phase is ClientPhase.LANDED and core.mode is not AgentMode.LANDED and self._land_requested:
+        if phase is ClientPhase.LANDED and core.mode is not AgentMode.LANDED:
             core.landed()
-            self.record.write("phase", mode="landed", t_ns=time.time_ns())
-            return 0
+            if self._land_requested:
+                self.record.write("phase", mode="landed", t_ns=time.time_ns())
+                return 0
+            # On the ground without having asked: a crash, a fail-safe landing or a pilot.
+            self.record.write("phase", mode="failed", reason="vehicle landed on its own", t_ns=time.time_ns(),
+                              events=[e.text for e in client.events][-5:])
+            return 4
         if phase is ClientPhase.FAILED:
             self.record.write("phase", mode="failed", t_ns=time.time_ns(), events=[e.text for e in client.events][-5:])
             return 3
