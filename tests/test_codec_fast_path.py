@@ -297,3 +297,23 @@ def test_hostile_big_rotations_are_refused_not_overflowed():
     T[:3, :3] = [[1e308, 1e308, 0], [1e308, -1e308, 0], [0, 0, 1]]  # R^T R overflows to inf - inf = NaN
     for check in (array_checks.rigid_problem, array_checks.reference_rigid_problem):
         assert "not orthonormal" in check(T)
+
+
+def test_without_numba_the_numpy_twins_decide_the_same(monkeypatch):
+    rng = np.random.default_rng(123)
+    corpus = seed_corpus(rng, per_kind=3, max_features=30)
+    inputs = [*corpus, *fuzz_inputs(rng, 1500, corpus)]
+    with_kernels = [outcome(data, full_validation=True) for data in inputs]
+    monkeypatch.setattr(array_checks, "HAVE_NUMBA", False)
+    monkeypatch.setattr(wire_fast, "_k", None)
+    wire_fast._fast_layouts.cache_clear()
+    try:
+        assert wire_fast._fast_layouts() == {}
+        for data, expected in zip(inputs, with_kernels, strict=True):
+            for full in (True, False):
+                got = outcome(data, full_validation=full)
+                assert got == expected  # the same message, or the same error text
+    finally:
+        monkeypatch.undo()
+        wire_fast._fast_layouts.cache_clear()
+    assert wire_fast._fast_layouts()
