@@ -44,7 +44,11 @@ class LoopConfig:
     step). ``plan_period_s``: receding horizon (0.1 s: execute 0.1 s, then replan).
     ``plan_budget_s``: a planning step that takes longer is discarded and logged, and the
     previous trajectory continues. ``setpoint_rate_hz``: MAVLink setpoint stream.
-    ``status_rate_hz``: AgentStatus messages.
+    ``status_rate_hz``: AgentStatus messages. ``align_cpu_share``: the map is shared at
+    ``comm_rate_hz``, and aligned at that rate too unless an alignment takes more than this
+    share of the time: then alignments are spaced to ``duration / share`` (a swarm of many
+    agents has many maps to match; the persistent correction carries the alignment between
+    solves). The lockstep evaluator aligns at every communication step.
     """
 
     comm_rate_hz: float = 10.0
@@ -52,10 +56,12 @@ class LoopConfig:
     plan_budget_s: float = 0.1
     setpoint_rate_hz: float = 50.0
     status_rate_hz: float = 1.0
+    align_cpu_share: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("comm_rate_hz", "plan_period_s", "plan_budget_s", "setpoint_rate_hz", "status_rate_hz"):
             require(getattr(self, name) > 0.0, name, "must be positive")
+        require(0.0 < self.align_cpu_share <= 1.0, "align_cpu_share", "must be in (0, 1]")
 
 
 @dataclass(frozen=True)

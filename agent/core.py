@@ -245,8 +245,9 @@ class AgentCore:
         return AgentMapInput(self.id, T_W_B, cov, vio.descriptors, vio.points_B, vio.point_cov_B,
                              vio.landmark_ids, vio.seq, vio.stamp_ns)
 
-    def communicate(self, now_ns: int) -> CommOutcome:
-        """Align with the live neighbours' latest maps, update the correction, share our map."""
+    def communicate(self, now_ns: int, *, run_alignment: bool = True) -> CommOutcome:
+        """Align with the live neighbours' latest maps (unless ``run_alignment`` is False: the runtime
+        paces alignments by their cost), update the correction, and share our map."""
         b = self.config.behaviour
         dropped = self.neighbours.prune(now_ns)
         own = self._own_map_input()
@@ -255,7 +256,9 @@ class AgentCore:
             return CommOutcome(None, None, {**record, "skipped": "no_vio"})
         result = None
         maps = self.neighbours.live_maps(now_ns) if b.share_maps else []
-        if maps:
+        if maps and not run_alignment:
+            record.update(neighbours=[m.agent for m in maps], status="not_this_step")
+        elif maps:
             inputs = [own] + [AgentMapInput.from_feature_map(m) for m in maps]
             result = align(inputs, self.config.alignment)
             vio = self._own.vio

@@ -101,6 +101,16 @@ class PlannerInputs:
     point_cov_W: np.ndarray | None = None
     obstacle_points_W: np.ndarray | None = None  # (k, 3) surfaces seen recently (agent.obstacle_memory)
 
+    @functools.cached_property
+    def obstacle_tree(self):
+        """A k-d tree of ``obstacle_points_W``, built once for every check on these inputs (None if empty)."""
+        pts = self.obstacle_points_W
+        if pts is None or len(pts) == 0:
+            return None
+        from scipy.spatial import cKDTree
+
+        return cKDTree(np.asarray(pts, dtype=float).reshape(-1, 3))
+
     def __post_init__(self) -> None:
         for name in ("p0_W", "v0_W", "a0_W", "goal_W"):
             object.__setattr__(self, name, _vec3(getattr(self, name), name))
@@ -284,15 +294,9 @@ class _Checks:
         self.speed_bound = np.full(n, np.nan)
         self._neighbours = None
 
-    @functools.cached_property
+    @property
     def remembered(self):
-        """A k-d tree of the remembered obstacle points (W), or None."""
-        pts = self.inputs.obstacle_points_W
-        if pts is None or len(pts) == 0:
-            return None
-        from scipy.spatial import cKDTree
-
-        return cKDTree(np.asarray(pts, dtype=float).reshape(-1, 3))
+        return self.inputs.obstacle_tree
 
     def neighbours(self):
         if self._neighbours is None:

@@ -78,7 +78,10 @@ class AgentRuntime:
         self._land_requested = False
         self._landing_since: float | None = None
         self.record: RunRecord | None = None
-        self.plan_times_s: list[float] = []
+        # A planning slot is missed when it passes unserved (the loop was busy for a whole
+        # period) or its step overran the budget (the result was discarded).
+        self.plan_deadline_misses = 0
+        self._next_align = 0.0  # perf_counter time of the next alignment
 
     # --- the provider runs in the offboard client's thread --------------------------------
 
@@ -142,8 +145,11 @@ class AgentRuntime:
                 next_comm = _advance(next_comm, comm_period, now_mono)
                 self._communicate(transport)
             if now_mono >= next_plan:
+                late_s = now_mono - next_plan
+                missed = int(late_s // plan_period)  # whole planning slots that passed unserved
+                self.plan_deadline_misses += missed
                 next_plan = _advance(next_plan, plan_period, now_mono)
-                self._plan(transport)
+                self._plan(transport, late_s, missed)
             if now_mono >= next_status:
                 next_status = _advance(next_status, status_period, now_mono)
                 self._status(transport, client)
@@ -212,12 +218,19 @@ class AgentRuntime:
 
     def _communicate(self, transport: Transport) -> None:
         t0 = time.perf_counter()
-        out = self.core.communicate(time.time_ns())
+        align = t0 >= self._next_align
+        out = self.core.communicate(time.time_ns(), run_alignment=align)
         if out.feature_map is not None:
             transport.publish(out.feature_map)
-        self.record.write("comm", duration_ms=(time.perf_counter() - t0) * 1e3, **out.record)
+        elapsed = time.perf_counter() - t0
+        if align and out.alignment is not None:
+            # Pace the alignment by its cost: at most align_cpu_share of this agent's time, so a
+            # large swarm (many maps to match) cannot starve the planning loop.
+            share = self.o.config.loops.align_cpu_share
+            self._next_align = t0 + max(1.0 / self.o.config.loops.comm_rate_hz, elapsed / share) - 1e-3
+        self.record.write("comm", duration_ms=elapsed * 1e3, **out.record)
 
-    def _plan(self, transport: Transport) -> None:
+    def _plan(self, transport: Transport, late_s: float = 0.0, missed: int = 0) -> None:
         core = self.core
         t0 = time.perf_counter()
         proposal = core.propose_plan(time.time_ns())
@@ -226,16 +239,17 @@ class AgentRuntime:
         msg = core.discard(proposal) if overrun else core.commit(proposal)
         if msg is not None and proposal.decision.value != "skip":
             transport.publish(msg)
-        if proposal.decision.value != "skip":
-            self.plan_times_s.append(elapsed)
         if overrun:
             log.warning("%s: planning step took %.1f ms (budget %.0f ms); the previous trajectory continues",
                         self.o.agent, elapsed * 1e3, self.o.config.loops.plan_budget_s * 1e3)
-        self.record.write("plan", duration_ms=elapsed * 1e3, overrun=overrun, **proposal.record)
+        self.plan_deadline_misses += int(overrun)
+        self.record.write("plan", duration_ms=elapsed * 1e3, overrun=overrun, late_ms=late_s * 1e3,
+                          missed_slots=missed, **proposal.record)
 
     def _counters(self, transport: Transport, client: OffboardClient) -> dict[str, int]:
         out = {f"transport_{k}": v for k, v in transport.counters().items()}
         out.update({f"mavlink_{k}": v for k, v in client.counters.as_dict().items()})
+        out["plan_deadline_misses"] = self.plan_deadline_misses
         return out
 
     def _status(self, transport: Transport, client: OffboardClient) -> None:
