@@ -214,8 +214,9 @@ TARGETS: dict[str, Callable[[argparse.Namespace], FuzzResult]] = {
 def run(args: argparse.Namespace) -> BenchReport:
     if args.quick:
         args.inputs, args.config_inputs = min(args.inputs, 3000), min(args.config_inputs, 200)
-    if args.inputs < 1 or args.config_inputs < 1:
-        raise ConfigError("--inputs", "must be at least 1")
+    for flag, value in (("--inputs", args.inputs), ("--config-inputs", args.config_inputs)):
+        if value < 1:
+            raise ConfigError(flag, f"must be at least 1, got {value}")
     if args.differential_every < 0:
         raise ConfigError("--differential-every", "must be >= 0")
     targets = list(TARGETS) if args.target == "all" else [args.target]

@@ -98,6 +98,7 @@ ROWS = [
     # covis bench
     Row(("bench",), ("nosuch",), "nosuch"),
     Row(("bench", "fuzz"), ("--inputs", "0"), "--inputs"),
+    Row(("bench", "fuzz"), ("--config-inputs", "-5"), "--config-inputs"),
     Row(("bench", "fuzz"), ("--target", "toaster"), "--target"),
     Row(("bench", "protocol"), ("--reps", "many"), "--reps"),
 ]
