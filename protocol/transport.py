@@ -40,7 +40,7 @@ from typing import Any
 import zenoh
 
 from protocol.codec import decode, encode
-from protocol.errors import ConfigError, InputError, KeyExprError, ProtocolError
+from protocol.errors import ConfigError, ProtocolError
 from protocol.keys import (
     ParsedKey,
     agent_key,
@@ -53,6 +53,7 @@ from protocol.keys import (
 )
 from protocol.messages import Message, MessageKind
 from protocol.qos import KIND_QOS, ZENOH_CONGESTION, TokenBucket, bucket_for
+from protocol.subscription import PresenceWatch, Subscription  # re-exported: part of the transport API
 from protocol.zenoh_config import TransportConfig, build_zenoh_config, check_tls_files
 
 log = logging.getLogger("covis.transport")
@@ -103,53 +104,6 @@ class PublishOutcome(enum.Enum):
     SENT = "sent"  # handed to Zenoh (which may still drop it on a full link: congestion DROP)
     RATE_LIMITED = "rate_limited"  # faster than the key's rate limit: dropped and counted
     FAILED = "failed"  # Zenoh refused it (e.g. the session is closing): counted and logged once
-
-
-class Subscription:
-    """One covis subscription: a Zenoh subscriber with a bounded channel and a worker thread.
-
-    The worker drains the channel and calls ``handle(sample)``; it ends when the subscriber
-    is undeclared (``close()``, or closing the transport). The worker is a daemon thread that
-    covis owns (Zenoh's own Python callback threads are not daemons, so a process that forgot
-    to close its transport could never exit).
-    """
-
-    def __init__(self, key: str, label: str, zsub: zenoh.Subscriber, handle: Callable[[zenoh.Sample], None]):
-        self.key = key
-        self.label = label
-        self._zsub = zsub
-        self._handle = handle
-        self._thread = threading.Thread(target=self._run, name=f"covis-sub-{label}", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def _run(self) -> None:
-        handler = self._zsub.handler
-        while True:
-            try:
-                sample = handler.recv()
-            except zenoh.ZError:  # the channel is closed: the subscriber was undeclared
-                return
-            try:
-                self._handle(sample)
-            except Exception:  # never let one sample end the subscription
-                log.exception("internal error while handling a %s sample", self.label)
-
-    def close(self, timeout_s: float = 2.0) -> None:
-        """Undeclare the subscriber and wait (up to ``timeout_s``) for the worker to finish."""
-        try:
-            self._zsub.undeclare()
-        except zenoh.ZError:
-            pass
-        if self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join(timeout_s)
-
-    def __enter__(self) -> Subscription:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 class Transport:
@@ -431,48 +385,3 @@ class Transport:
         for kind, reasons in s["dropped"].items():
             flat.update({f"drop.{kind}.{reason}"[:128]: n for reason, n in reasons.items()})
         return flat
-
-
-class PresenceWatch:
-    """A liveliness subscription reporting joins and leaves of swarm agents (thread-safe)."""
-
-    def __init__(self, transport: Transport, on_join: Callable[[str], Any], on_leave: Callable[[str], Any]):
-        self._transport = transport
-        self._on_join, self._on_leave = on_join, on_leave
-        self._present: set[str] = set()
-        self._lock = threading.Lock()
-        self._sub: Subscription | None = None
-
-    def attach(self, sub: Subscription) -> None:
-        self._sub = sub
-
-    def start(self) -> None:
-        if self._sub is not None:
-            self._sub.start()
-
-    def present(self) -> set[str]:
-        with self._lock:
-            return set(self._present)
-
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            parsed = parse_key(str(sample.key_expr))
-            if parsed.kind != "alive" or parsed.agent is None:
-                raise KeyExprError("key", f"{sample.key_expr} is not a liveliness key")
-        except InputError as err:
-            self._transport._drop("presence", "KeyExprError:key", str(err))
-            return
-        agent, joined = parsed.agent, sample.kind == zenoh.SampleKind.PUT
-        with self._lock:
-            if joined == (agent in self._present):
-                return  # a duplicate report (history and live declaration overlap)
-            (self._present.add if joined else self._present.discard)(agent)
-        try:
-            (self._on_join if joined else self._on_leave)(agent)
-        except Exception:
-            self._transport._count_once("callback_errors", "presence", "presence callback raised", exc_info=True)
-
-    def close(self) -> None:
-        if self._sub is not None:
-            self._sub.close()
-            self._sub = None
