@@ -2,7 +2,8 @@
 
 A command's TOML file has one table per part (``[transport]``, ``[sim]``, ``[agent]``,
 ``[mavlink]``); ``--set SECTION.KEY=VALUE`` overrides one value; the Zenoh flags
-(``--zenoh-listen``, ``--zenoh-connect``, ``--mode``) override the ``[transport]`` table.
+(``--zenoh-listen``, ``--zenoh-connect``, ``--mode``) and the secure-swarm flags (``--tls-ca``,
+``--tls-cert``, ``--tls-key``, ``--access-control``) override the ``[transport]`` table.
 Every bad value raises :class:`protocol.errors.ConfigError` naming the flag or field.
 """
 
@@ -12,6 +13,7 @@ import argparse
 import dataclasses
 import math
 
+from launch_scripts.tls_flags import add_tls_arguments, apply_tls_arguments
 from protocol.config import load_config
 from protocol.errors import ConfigError
 from protocol.zenoh_config import Mode, TransportConfig, validate_endpoint
@@ -23,6 +25,7 @@ def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
                         help="Zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
     parser.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer)")
+    add_tls_arguments(parser)
 
 
 def add_config_arguments(parser: argparse.ArgumentParser, sections: tuple[str, ...]) -> None:
@@ -57,7 +60,12 @@ def transport_config(args: argparse.Namespace, overrides: dict[str, str]) -> Tra
         changes["connect"] = connect
     if args.mode is not None:
         changes["mode"] = Mode(args.mode)
-    return dataclasses.replace(cfg, **changes) if changes else cfg
+    try:
+        cfg = dataclasses.replace(cfg, **changes) if changes else cfg
+    except ConfigError as err:  # e.g. a tcp/ endpoint while the config file sets TLS
+        raise ConfigError("--zenoh-" + ("connect" if "connect" in err.field else "listen")
+                          if err.field in ("connect", "listen") else err.field, err.problem) from None
+    return apply_tls_arguments(cfg, args)
 
 
 def parse_floats(text: str, n: int, flag: str) -> tuple[float, ...]:

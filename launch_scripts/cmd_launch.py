@@ -99,6 +99,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
     if not args.duration_s > 0:
         raise ConfigError("--duration-s", "must be positive")
     sets = parse_sets(args.set, ("agent", "transport", "sim", "mavlink"))
+    _validate_configs(args.config, sets)  # refuse a bad file or --set before starting any process
     made_up = f"run-{int(time.time()) % 100000:05d}-{np.random.default_rng().integers(1000)}"
     swarm = validate_ident(args.swarm or made_up, "--swarm")
     run_dir = Path(args.run_dir or f"runs/{args.world}-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -138,6 +139,20 @@ def make_plan(args: argparse.Namespace) -> Plan:
             argv += ["--set", item]
         agent_argv[a] = argv
     return Plan(run_dir, swarm, zenoh, base, sim_argv, agent_argv)
+
+
+def _validate_configs(path: str | None, sets: dict[str, dict[str, str]]) -> None:
+    """Load every config the children will load, so a bad one fails here, in one line."""
+    from agent.agent_config import AgentConfig
+    from protocol.config import load_config
+    from protocol.zenoh_config import TransportConfig
+    from sim_world.mavlink_endpoint import EndpointConfig
+    from sim_world.world import SimConfig
+
+    load_config(AgentConfig, path, section="agent", overrides=sets["agent"])
+    load_config(TransportConfig, path, section="transport", overrides=sets["transport"])
+    load_config(SimConfig, None, overrides=sets["sim"])
+    load_config(EndpointConfig, None, overrides=sets["mavlink"])
 
 
 def _wait_for_line(path: Path, text: str, timeout_s: float, proc) -> bool:

@@ -46,7 +46,6 @@ class Row:
 AGENT = ("agent", "--id", "a0", "--goal", "1,2,1")
 # covis launch hands --config to its agents unread: the world and the agents start before the
 # agents refuse the file. Remove the mark once cmd_launch loads the config before starting.
-LAUNCH_CHECKS_LATE = "covis launch starts the swarm before its agents read --config"
 ROWS = [
     # covis router
     Row(("router",), ("--listen", "tcp/127.0.0.1"), "--listen[0]"),
@@ -89,11 +88,10 @@ ROWS = [
     Row(AGENT, ("--set", "agent.loops.comm_rate_hz=-1"), "comm_rate_hz"),
     # covis launch / demo
     Row(("launch",), ("--agents", "x"), "--agents"),
-    *[pytest.param(row, marks=pytest.mark.xfail(run=False, reason=LAUNCH_CHECKS_LATE)) for row in (
-        Row(("launch",), ("--config", MISSING), "no-such-file.toml"),
-        Row(("launch",), ("--config", "{cfg:invalid}"), "not valid TOML"),
-        Row(("launch",), ("--config", "{cfg:agent_unknown}"), "agent.bogus_key"),
-    )],
+    Row(("launch",), ("--config", MISSING), "no-such-file.toml"),
+    Row(("launch",), ("--config", "{cfg:invalid}"), "not valid TOML"),
+    Row(("launch",), ("--config", "{cfg:agent_unknown}"), "agent.bogus_key"),
+    Row(("launch",), ("--set", "sim.camera_rate_hz=-3"), "camera_rate_hz"),
     Row(("demo",), ("--seed", "one"), "--seed"),
     # covis bench
     Row(("bench",), ("nosuch",), "nosuch"),
