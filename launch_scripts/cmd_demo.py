@@ -26,6 +26,7 @@ def main(args: argparse.Namespace) -> int:
     launch_args = argparse.Namespace(
         world=args.world, agents=args.agents, swarm=None, duration_s=args.duration_s, seed=args.seed, px4=False,
         run_dir=args.run_dir or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}", config=None, set=[], quiet=False,
+        secure=False,
     )
     print(f"covis demo: {args.agents} agents in the {args.world} world; each agent, the world server and their "
           "MAVLink links are separate processes talking over Zenoh and UDP on this machine", flush=True)

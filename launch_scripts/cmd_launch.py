@@ -12,6 +12,10 @@ orphan process even if the launcher itself is killed. Ctrl-C or SIGTERM stop the
 way. It prints a summary per agent and writes it, the records and a top-view plot into the
 run folder.
 
+``--secure`` runs the swarm as across machines, secured: it creates a swarm CA and member
+certificates in the run folder (``covis certs``), starts a ``covis router`` with mutual TLS and
+access control, and makes the world and every agent a TLS client of it.
+
 ``--px4`` attaches the agents to external PX4 SITL instances instead (instance i: offboard
 link on UDP 14540+i, system id i+1, spawned at the world's start i) and makes the world read
 their poses from the ground-station stream on UDP 14550.
@@ -42,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration-s", type=float, default=120.0, help="stop after this long (default 120)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the world and of the agents (default 0)")
     parser.add_argument("--px4", action="store_true", help="fly external PX4 SITL instances (14540+i, 14550)")
+    parser.add_argument("--secure", action="store_true",
+                        help="mutual TLS and access control: certificates in the run folder, a covis router, "
+                             "every process a client of it")
     parser.add_argument("--run-dir", default=None, help="run folder (default runs/<world>-<time>)")
     parser.add_argument("--config", metavar="FILE", help="covis TOML passed to every agent ([agent], [transport])")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -59,6 +66,7 @@ class Plan:
     mavlink_base: int
     sim_argv: list[str]
     agent_argv: dict[str, list[str]]
+    router_argv: list[str] | None = None
 
 
 def free_tcp_port() -> int:
@@ -106,11 +114,20 @@ def make_plan(args: argparse.Namespace) -> Plan:
     run_dir.mkdir(parents=True, exist_ok=True)
     # The placements the world server will use (same world file, same seed).
     world = World(args.world, args.agents, seed=args.seed, config=SimConfig(render_depth=False))
-    zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
+    secure = getattr(args, "secure", False)
+    zenoh = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_tcp_port()}"
     base = 14540 if args.px4 else free_udp_base(args.agents)
     common_sets = [f"{k}" for k in args.set if not k.startswith(("sim.", "mavlink."))]
+    router_argv, links = None, {}
+    if secure:
+        certs = _issue_certificates(run_dir / "certs", swarm, list(world.agents))
+        router_argv = _cli("router", "--listen", zenoh, *_tls(certs, "router"),
+                           "--access-control", str(certs / "access_control.json5"))
+        links = {name: ["--mode", "client", "--zenoh-connect", zenoh, *_tls(certs, name)]
+                 for name in ("world", *world.agents)}
+    sim_link = links.get("world", ["--zenoh-listen", zenoh])
     sim_argv = _cli("sim", "--world", args.world, "--agents", str(args.agents), "--swarm", swarm,
-                    "--seed", str(args.seed), "--zenoh-listen", zenoh, "--record-dir", str(run_dir),
+                    "--seed", str(args.seed), *sim_link, "--record-dir", str(run_dir),
                     "--vehicles", "px4" if args.px4 else "mavlink", "--duration-s", str(args.duration_s + 30))
     if not args.px4:
         sim_argv += ["--set", f"mavlink.offboard_remote_port_base={base}",
@@ -126,7 +143,8 @@ def make_plan(args: argparse.Namespace) -> Plan:
         start_z = float(world.starts[i][2])
         argv = _cli("agent", "--id", a, "--swarm", swarm, "--goal", ",".join(f"{g:.4f}" for g in world.goals[i]),
                     "--mavlink", f"udpin:127.0.0.1:{base + i}" if not args.px4 else f"udpin:0.0.0.0:{base + i}",
-                    "--target-system", str(i + 1), "--zenoh-connect", zenoh, "--zenoh-listen", "tcp/127.0.0.1:0",
+                    "--target-system", str(i + 1), *links.get(a, ["--zenoh-connect", zenoh,
+                                                                   "--zenoh-listen", "tcp/127.0.0.1:0"]),
                     f"--vio-origin={T[0, 3]:.4f},{T[1, 3]:.4f},{T[2, 3]:.4f},{yaw:.6f}",
                     "--takeoff-altitude-m", f"{max(start_z - T[2, 3], 0.5):.3f}",
                     "--run-dir", str(run_dir), "--seed", str(args.seed * 1000 + i),
@@ -138,7 +156,22 @@ def make_plan(args: argparse.Namespace) -> Plan:
         for item in common_sets:
             argv += ["--set", item]
         agent_argv[a] = argv
-    return Plan(run_dir, swarm, zenoh, base, sim_argv, agent_argv)
+    return Plan(run_dir, swarm, zenoh, base, sim_argv, agent_argv, router_argv)
+
+
+def _issue_certificates(out: Path, swarm: str, agents: list[str]) -> Path:
+    """A swarm CA, member certificates and the router's access control, via ``covis certs``."""
+    from launch_scripts.cli import main as cli_main
+
+    code = cli_main(["certs", "--swarm", swarm, "--ids", ",".join(agents), "--out", str(out), "--force"])
+    if code != 0:
+        raise ConfigError("--secure", f"could not create certificates in {out}")
+    return out
+
+
+def _tls(certs: Path, name: str) -> list[str]:
+    return ["--tls-ca", str(certs / "ca.pem"), "--tls-cert", str(certs / f"{name}.pem"),
+            "--tls-key", str(certs / f"{name}.key")]
 
 
 def _validate_configs(path: str | None, sets: dict[str, dict[str, str]]) -> None:
@@ -184,6 +217,10 @@ def run(plan: Plan, duration_s: float, *, quiet: bool = False, on_started=None, 
     group = ProcessGroup(plan.run_dir / "logs")
     say = (lambda *_: None) if quiet else (lambda msg: print(f"covis launch: {msg}", flush=True))
     try:
+        if plan.router_argv is not None:
+            router = group.start("router", plan.router_argv)
+            if not _wait_for_line(group.children["router"].log_path, "covis router: running", 30.0, router.process):
+                raise RuntimeError(f"the router did not start; see {group.children['router'].log_path}")
         sim = group.start("sim", plan.sim_argv)
         if not _wait_for_line(group.children["sim"].log_path, "covis sim: running", 60.0, sim.process):
             raise RuntimeError(f"the world server did not start; see {group.children['sim'].log_path}")
@@ -206,6 +243,8 @@ def run(plan: Plan, duration_s: float, *, quiet: bool = False, on_started=None, 
         say("stopping" + (" (signal)" if stop["flag"] else ""))
         group.stop(agents, grace_s=20.0)  # agents land first
         group.stop(["sim"], grace_s=10.0)
+        if plan.router_argv is not None:
+            group.stop(["router"], grace_s=5.0)
     finally:
         group.stop(grace_s=5.0)
         for sig, handler in previous.items():

@@ -1,10 +1,11 @@
-"""Several machines: world, router and two agents in separate network namespaces.
+"""Several machines: world, router and two agents in separate network namespaces, secured.
 
 The test builds its own little network: a bridge in a "switch" namespace and one veth pair per
-host (10.77.x.0/24), so the processes' traffic crosses real interfaces. The world server and
-the agents run in Zenoh client mode through a ``covis router``; each agent reaches its vehicle
-over MAVLink UDP on the world's address. Skipped, with the reason, where namespaces cannot be
-created (not root, no CAP_NET_ADMIN, no iproute2).
+host (10.77.x.0/24), so the processes' traffic crosses real interfaces. As the README's secure
+swarm section describes, ``covis certs`` issues the swarm's certificates, the ``covis router``
+enforces mutual TLS and access control, and the world server and the agents are its TLS
+clients; each agent reaches its vehicle over MAVLink UDP on the world's address. Skipped, with
+the reason, where namespaces cannot be created (not root, no CAP_NET_ADMIN, no iproute2).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 import pytest
 
 from agent.run_record import read_records
+from launch_scripts.cli import main as cli_main
 from launch_scripts.process_group import ProcessGroup
 from launch_scripts.run_summary import summarize
 from sim_world.world import SimConfig, World
@@ -102,15 +104,25 @@ def _wait_for(path, text: str, timeout_s: float) -> bool:
 def test_world_router_and_agents_on_separate_hosts_fly(network, tmp_path):
     net = network
     swarm = f"ns-{uuid.uuid4().hex[:6]}"
-    router_ep = f"tcp/{net.addr['router']}:7447"
+    router_ep = f"tls/{net.addr['router']}:7447"
+    certs = tmp_path / "certs"
+    assert cli_main(["certs", "--swarm", swarm, "--agents", "2", "--out", str(certs),
+                     "--hosts", net.addr["router"]]) == 0
+
+    def tls(name):
+        return ["--tls-ca", str(certs / "ca.pem"), "--tls-cert", str(certs / f"{name}.pem"),
+                "--tls-key", str(certs / f"{name}.key")]
+
     world = World("room", 2, seed=3, config=SimConfig(render_depth=False))
     group = ProcessGroup(tmp_path / "logs")
     try:
-        group.start("router", net.argv("router", "router", "--listen", router_ep))
+        group.start("router", net.argv("router", "router", "--listen", router_ep, *tls("router"),
+                                       "--access-control", str(certs / "access_control.json5")))
         assert _wait_for(group.children["router"].log_path, "covis router", 30), "router did not start"
         group.start("sim", net.argv(
             "world", "sim", "--world", "room", "--agents", "2", "--swarm", swarm, "--seed", "3",
-            "--mode", "client", "--zenoh-connect", router_ep, "--vehicles", "mavlink", "--record-dir", str(tmp_path),
+            "--mode", "client", "--zenoh-connect", router_ep, *tls("world"), "--vehicles", "mavlink",
+            "--record-dir", str(tmp_path),
             "--duration-s", "150", "--set", "mavlink.bind_host=0.0.0.0", "--set", "mavlink.gcs_enabled=false",
             "--set", "mavlink.offboard_local_port_base=24580", "--set", f"mavlink.client_host={net.addr['a0']}"))
         assert _wait_for(group.children["sim"].log_path, "covis sim: running", 60), "world did not start"
@@ -120,7 +132,7 @@ def test_world_router_and_agents_on_separate_hosts_fly(network, tmp_path):
             group.start(a, net.argv(
                 a, "agent", "--id", a, "--swarm", swarm, "--goal", ",".join(f"{g:.4f}" for g in world.goals[i]),
                 "--mavlink", f"udpout:{net.addr['world']}:{24580 + i}", "--target-system", str(i + 1),
-                "--mode", "client", "--zenoh-connect", router_ep,
+                "--mode", "client", "--zenoh-connect", router_ep, *tls(a),
                 f"--vio-origin={T[0, 3]:.4f},{T[1, 3]:.4f},{T[2, 3]:.4f},{yaw:.6f}",
                 "--takeoff-altitude-m", f"{world.starts[i][2] - T[2, 3]:.3f}", "--run-dir", str(tmp_path),
                 "--seed", str(100 + i), "--duration-s", "110"))
