@@ -115,7 +115,9 @@ def test_covis_sim_publishes_over_zenoh_and_reports_its_rate(agents):
     assert {m.agent for m in received["vio"]} == ids
     assert {m.agent for m in received["depth"]} == ids
     assert received["truth"][-1].agents == tuple(sorted(ids, key=lambda a: int(a[1:])))
-    assert "step time p50" in summary and "p99" in summary and "FELL BEHIND" not in summary
+    # The report is there; whether this machine kept the rate is measured by `covis sim` runs and
+    # `covis bench sim`, not asserted here (a test cannot know what else the machine is doing).
+    assert "step time p50" in summary and "p99" in summary and "camera rate" in summary
 
 
 def test_covis_sim_stops_cleanly_on_sigint():

@@ -23,7 +23,8 @@ def _launch(tmp_path, agents: int, *, duration_s: float = 100.0, seed: int = 0, 
 
 
 def _records(tmp_path, agent, kind=None):
-    return list(read_records(tmp_path / f"{agent}.jsonl", kind))
+    path = tmp_path / f"{agent}.jsonl"
+    return list(read_records(path, kind)) if path.exists() else []
 
 
 def test_two_agents_fly_the_room_exchange_maps_and_keep_apart(tmp_path):
