@@ -20,8 +20,10 @@ assumes. Records go to ``<run_dir>/<agent>.jsonl`` (see :mod:`agent.run_record`)
 
 from __future__ import annotations
 
+import collections
 import logging
 import queue
+import random
 import sys
 import threading
 import time
@@ -62,6 +64,9 @@ class AgentOptions:
     T_W_L: np.ndarray | None = None  # the autopilot's fixed local frame (VehicleFrame.FIXED)
     max_duration_s: float | None = None
     land_timeout_s: float = 30.0
+    # Evaluation only (``covis eval latency``): drop this fraction of the neighbours' maps and
+    # trajectories on receipt, whole messages above the transport, as a lossy radio link would.
+    rx_loss: float = 0.0
 
 
 class AgentRuntime:
@@ -82,6 +87,21 @@ class AgentRuntime:
         # period) or its step overran the budget (the result was discarded).
         self.plan_deadline_misses = 0
         self._next_align = 0.0  # perf_counter time of the next alignment
+        self.loss_counters: collections.Counter[str] = collections.Counter()
+
+    def _lossy(self, kind: MessageKind):
+        """An inbox callback that drops ``rx_loss`` of the messages (own generator per kind:
+        each subscription calls back from its own thread)."""
+        rng = random.Random(f"{self.o.seed}/{kind.value}")
+        counter = f"rx_loss_dropped.{kind.value}"
+
+        def put(msg) -> None:
+            if rng.random() < self.o.rx_loss:
+                self.loss_counters[counter] += 1
+                return
+            self.inbox.put(msg)
+
+        return put
 
     # --- the provider runs in the offboard client's thread --------------------------------
 
@@ -104,7 +124,7 @@ class AgentRuntime:
             for kind in (MessageKind.VIO, MessageKind.DEPTH):
                 transport.subscribe(kind, self.inbox.put, agent=o.agent)
             for kind in (MessageKind.FEATURES, MessageKind.TRAJECTORY):
-                transport.subscribe(kind, self.inbox.put)
+                transport.subscribe(kind, self._lossy(kind) if o.rx_loss > 0 else self.inbox.put)
             token = transport.declare_alive(o.agent)
             watch = transport.watch_presence(lambda a: self._presence.put((a, True)),
                                              lambda a: self._presence.put((a, False)))
@@ -219,7 +239,10 @@ class AgentRuntime:
     def _communicate(self, transport: Transport) -> None:
         t0 = time.perf_counter()
         align = t0 >= self._next_align
-        out = self.core.communicate(time.time_ns(), run_alignment=align)
+        now = time.time_ns()
+        # Age of the neighbours' maps at the time they are used (latency and loss make them older).
+        ages = [(now - m.stamp_ns) * 1e-9 for m in self.core.neighbours.live_maps(now)]
+        out = self.core.communicate(now, run_alignment=align)
         if out.feature_map is not None:
             transport.publish(out.feature_map)
         elapsed = time.perf_counter() - t0
@@ -228,12 +251,14 @@ class AgentRuntime:
             # large swarm (many maps to match) cannot starve the planning loop.
             share = self.o.config.loops.align_cpu_share
             self._next_align = t0 + max(1.0 / self.o.config.loops.comm_rate_hz, elapsed / share) - 1e-3
-        self.record.write("comm", duration_ms=elapsed * 1e3, **out.record)
+        self.record.write("comm", duration_ms=elapsed * 1e3, map_age_s=ages, **out.record)
 
     def _plan(self, transport: Transport, late_s: float = 0.0, missed: int = 0) -> None:
         core = self.core
         t0 = time.perf_counter()
-        proposal = core.propose_plan(time.time_ns())
+        now = time.time_ns()
+        ages = [(now - p.t_start_ns) * 1e-9 for p in core.neighbours.live_plans(now)]  # of the plans used
+        proposal = core.propose_plan(now)
         elapsed = time.perf_counter() - t0
         overrun = elapsed > self.o.config.loops.plan_budget_s
         msg = core.discard(proposal) if overrun else core.commit(proposal)
@@ -244,12 +269,13 @@ class AgentRuntime:
                         self.o.agent, elapsed * 1e3, self.o.config.loops.plan_budget_s * 1e3)
         self.plan_deadline_misses += int(overrun)
         self.record.write("plan", duration_ms=elapsed * 1e3, overrun=overrun, late_ms=late_s * 1e3,
-                          missed_slots=missed, **proposal.record)
+                          missed_slots=missed, plan_age_s=ages, **proposal.record)
 
     def _counters(self, transport: Transport, client: OffboardClient) -> dict[str, int]:
         out = {f"transport_{k}": v for k, v in transport.counters().items()}
         out.update({f"mavlink_{k}": v for k, v in client.counters.as_dict().items()})
         out["plan_deadline_misses"] = self.plan_deadline_misses
+        out.update(self.loss_counters)
         return out
 
     def _status(self, transport: Transport, client: OffboardClient) -> None:

@@ -61,6 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the agent's random generator")
     parser.add_argument("--duration-s", type=float, default=None, help="land after this long at the latest")
     parser.add_argument("--log-level", default="WARNING", help="Python logging level (default WARNING)")
+    parser.add_argument("--eval-rx-loss", type=float, default=0.0, metavar="P",
+                        help="evaluation only: drop this fraction of the neighbours' maps and plans on receipt")
     add_transport_arguments(parser)
     add_config_arguments(parser, SECTIONS)
 
@@ -98,11 +100,14 @@ def options(args: argparse.Namespace):
         raise ConfigError(f"--{err.field.replace('_', '-')}", err.problem) from None
     if args.duration_s is not None and not args.duration_s > 0:
         raise ConfigError("--duration-s", "must be positive")
+    if not 0.0 <= args.eval_rx_loss < 1.0:
+        raise ConfigError("--eval-rx-loss", "must be in [0, 1)")
     return AgentOptions(
         agent=agent, swarm=swarm, goal_W=parse_floats(args.goal, 3, "--goal"), mavlink=mav,
         transport=transport_config(args, sets["transport"]), config=config, run_dir=Path(args.run_dir),
         seed=args.seed, T_W_V0=_pose(args.vio_origin, "--vio-origin"),
         T_W_L=_pose(args.local_origin, "--local-origin"), max_duration_s=args.duration_s,
+        rx_loss=args.eval_rx_loss,
     )
 
 

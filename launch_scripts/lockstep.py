@@ -10,7 +10,14 @@ Planning takes no simulated time (the process runtime measures and enforces the 
 Clocks, all on simulated time: the world at its physics rate with camera frames at 20 Hz, the
 setpoint loop at ``control_rate_hz``, communication and planning at the agent's configured
 rates. Vehicles start hovering at their start positions (no take-off). A run ends at
-``duration_s`` or when every agent has reached its goal and hovered there (``LANDING``).
+``duration_s`` or, with ``stop_when_done``, when every agent has either reached its goal and
+hovered there (``LANDING``) or crashed (a crashed vehicle lies on the ground: nothing more
+happens to it, so the evaluation does not pay for simulating it).
+
+Besides the per-plan-step truth, a run records each agent's mode changes (``mode_log``: when it
+started flying, reached its goal, asked to land) and the closest approach of any two vehicles
+at every control step (``min_separation_m``, true positions), which the evaluations use for
+safety (the frames' separation is only sampled at the camera rate).
 """
 
 from __future__ import annotations
@@ -75,6 +82,12 @@ class RunResult:
     world: World
     cores: list[AgentCore]
     duration_s: float
+    mode_log: list[list[tuple[float, str]]] = field(default_factory=list)  # per agent: (t_s, mode) changes
+    min_separation_m: float = float("inf")  # closest true approach over all control steps
+
+    def t_mode_s(self, i: int, mode: AgentMode) -> float | None:
+        """When agent ``i`` first entered ``mode`` (simulated seconds), or None."""
+        return next((t for t, m in self.mode_log[i] if m == mode.value), None) if self.mode_log else None
 
     @property
     def final_true_positions(self) -> np.ndarray:
@@ -159,6 +172,8 @@ def run_lockstep(config: LockstepConfig, *, agent_configs: list[AgentConfig] | N
         core.airborne(world.stamp_ns)
     next_comm, next_plan = 0, plan_ns // 2  # plan half a period after communicating
     end_ns = round(config.duration_s * 1e9)
+    mode_log: list[list[tuple[float, str]]] = [[(world.t_s, c.mode.value)] for c in cores]
+    min_sep = _min_separation(world)
     while world.t_ns < end_ns:
         for frame in world.step(dt_ns * 1e-9):
             _deliver_frame(frame, cores, frame.stamp_ns)
@@ -191,12 +206,25 @@ def run_lockstep(config: LockstepConfig, *, agent_configs: list[AgentConfig] | N
             sp = core.setpoint(now) or core.hold_setpoint(now)
             if sp is not None:
                 world.command_vio(i, _setpoint(sp), armed=True)
+            if core.mode.value != mode_log[i][-1][1]:
+                mode_log[i].append((world.t_s, core.mode.value))
+        min_sep = min(min_sep, _min_separation(world))
         if on_tick is not None:
             on_tick(world, cores, world.t_s)
-        if config.stop_when_done and all(c.mode in (AgentMode.LANDING, AgentMode.LANDED) for c in cores):
+        if config.stop_when_done and all(c.mode in (AgentMode.LANDING, AgentMode.LANDED) or world.crashed[i]
+                                         for i, c in enumerate(cores)):
             break
     return RunResult(config, world.agents, goals_W, steps, plan_records, comm_records, frames_truth, world, cores,
-                     world.t_s)
+                     world.t_s, mode_log, min_sep)
+
+
+def _min_separation(world: World) -> float:
+    """Closest distance between any two vehicles now (true positions; inf for one vehicle)."""
+    if world.n < 2:
+        return float("inf")
+    p = world.fleet.p
+    d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
+    return float(d[np.triu_indices(world.n, 1)].min())
 
 
 def _deliver_frame(frame: Frame, cores: list[AgentCore], now_ns: int) -> None:

@@ -13,7 +13,9 @@ Defaults and why:
   process on the LAN, which is surprising on a shared network, does not cross routed links,
   and is often blocked on radios. Deployments list explicit ``connect`` endpoints or use a
   router; turn it on for zero-configuration discovery on one trusted LAN. Gossip scouting
-  (Zenoh's default) stays on, so peers connected to one seed learn about each other.
+  (Zenoh's default) stays on, so peers connected to one seed learn about each other;
+  ``gossip_scouting = false`` keeps a peer to its explicit ``connect`` links only (a fixed
+  topology, e.g. the latency evaluation's links through a delay proxy).
 - ``lease_ms`` 3000 (Zenoh: 10000): a peer whose process dies is reported gone as soon as its
   TCP link closes (milliseconds on one host); a peer that vanishes without closing the link
   (radio out of range, host powered off) is declared gone after at most one lease. Keep-alives
@@ -162,6 +164,7 @@ class TransportConfig:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
+    gossip_scouting: bool = True
     shared_memory: bool = True
     lease_ms: int = 3000
     congestion: Congestion = Congestion.DROP
@@ -208,6 +211,7 @@ def zenoh_config_entries(cfg: TransportConfig) -> dict[str, Any]:
     entries: dict[str, Any] = {
         "mode": cfg.mode.value,
         "scouting/multicast/enabled": cfg.multicast_scouting,
+        "scouting/gossip/enabled": cfg.gossip_scouting,
         "connect/endpoints": list(cfg.connect),
         "connect/exit_on_failure": False,
         "connect/timeout_ms": -1,
