@@ -82,6 +82,12 @@ class BehaviourConfig:
     the no-sharing baseline). ``max_shared_features``: cap of the published map (the nearest
     features are kept). ``takeoff_altitude_m``: climb to this height above the start.
     ``recovery_turn_rad``: when nothing is feasible at rest, turn in place by this much (0: never).
+    ``max_clock_skew_s``: neighbours' messages stamped further ahead of this agent's clock are
+    dropped (clocks are synchronised; a future stamp would shadow the sender's genuine messages).
+    ``resume_settle_timeout_s``: after the vehicle is back under control, hold at most this long
+    for it to return to the hold point before planning again. ``max_relaunches``: how often a
+    vehicle that came down before the mission ended (a fail-safe after a lost link, a restarted
+    simulator) is taken up again (see :mod:`agent.runtime`).
     """
 
     goal_tolerance_m: float = 0.25
@@ -97,14 +103,19 @@ class BehaviourConfig:
     takeoff_altitude_m: float = 1.5
     hover_plan_duration_s: float = 1.0
     recovery_turn_rad: float = 0.785
+    max_clock_skew_s: float = 0.5
+    resume_settle_timeout_s: float = 10.0
+    max_relaunches: int = 3
 
     def __post_init__(self) -> None:
         for name in ("goal_tolerance_m", "tracking_error_threshold_m", "neighbour_timeout_s", "vio_timeout_s",
-                     "depth_timeout_s", "takeoff_altitude_m", "hover_plan_duration_s"):
+                     "depth_timeout_s", "takeoff_altitude_m", "hover_plan_duration_s", "max_clock_skew_s"):
             require(getattr(self, name) > 0.0, name, "must be positive")
-        for name in ("hover_before_land_s", "switch_margin", "min_remaining_s", "recovery_turn_rad"):
+        for name in ("hover_before_land_s", "switch_margin", "min_remaining_s", "recovery_turn_rad",
+                     "resume_settle_timeout_s"):
             require(getattr(self, name) >= 0.0, name, "must be non-negative")
         require(self.max_shared_features >= 1, "max_shared_features", "must be at least 1")
+        require(self.max_relaunches >= 0, "max_relaunches", "must be non-negative")
 
 
 @dataclass(frozen=True)

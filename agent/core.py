@@ -25,6 +25,21 @@ If no candidate is feasible the agent keeps its current trajectory when that is 
 else brakes to hover (and says so in its status and records); once at rest with still nothing
 feasible in view it turns in place towards the goal's side, since candidates can only be
 sampled in, and checked against, what the camera and depth image currently see.
+
+Missions. ``goal_W`` is one goal, or several waypoints ``(k, 3)`` visited in order; with
+``cycle_goals`` the list repeats for ever (a patrol, ended by the runtime's duration). Reaching a
+waypoint that is not the last switches the goal without stopping; the last one is hovered at,
+then landed on.
+
+Losing and regaining the vehicle. The runtime tells the core when the vehicle stops following
+its setpoints (:meth:`suspend`: MAVLink link lost, a fail-safe or a pilot took it) and when it
+does again (:meth:`resume`). While suspended the core plans nothing: it brakes to a hold where
+its reference was, so the stream carries a safe, motionless setpoint. After :meth:`resume` it
+keeps that hold until the vehicle is back within ``tracking_error_threshold_m`` of it (or
+``resume_settle_timeout_s`` passed), then plans again: a vehicle that a fail-safe let sink
+climbs straight back to where it was instead of being handed a plan from the floor. A vehicle
+that came down before the mission ended is taken up again with :meth:`relaunch` (the runtime
+decides when that is allowed).
 """
 
 from __future__ import annotations
@@ -106,14 +121,20 @@ class AgentCore:
 
     def __init__(self, agent_id: str, goal_W, config: AgentConfig | None = None, *,
                  rng: np.random.Generator, T_W_V0: np.ndarray | None = None,
-                 T_W_L: np.ndarray | None = None):
+                 T_W_L: np.ndarray | None = None, cycle_goals: bool = False):
         self.id = agent_id
-        self.goal_W = np.array(goal_W, dtype=float).reshape(3)
+        self.goals_W = np.array(goal_W, dtype=float).reshape(-1, 3)  # waypoints (k, 3), in order
+        if not (len(self.goals_W) and np.all(np.isfinite(self.goals_W))):
+            raise ValueError("goal_W: need at least one finite goal")
+        self.goal_index = 0
+        self.goal_W = self.goals_W[0].copy()
+        self.cycle_goals = bool(cycle_goals)
         self.config = config or AgentConfig()
         self.rng = rng
         self.correction = PersistentCorrection(self.config.correction, T_W_V0)
         self._T_W_L_fixed = np.eye(4) if T_W_L is None else np.array(T_W_L, dtype=float)
-        self.neighbours = NeighbourTable(agent_id, self.config.behaviour.neighbour_timeout_s)
+        self.neighbours = NeighbourTable(agent_id, self.config.behaviour.neighbour_timeout_s,
+                                         self.config.behaviour.max_clock_skew_s)
         self.obstacles = ObstacleMemory(self.config.obstacles)
         self.mode = AgentMode.INIT
         self.active: ActivePlan | None = None
@@ -125,6 +146,8 @@ class AgentCore:
         self._turn_sign = 0.0  # direction of an ongoing recovery turn (0: none)
         self.health = HealthFlags.NONE
         self.counters: collections.Counter[str] = collections.Counter()
+        self._suspended: str | None = None  # why the vehicle is not following our setpoints
+        self._settle_since_ns: int | None = None  # resumed: holding until the vehicle is back
 
     # --- inputs ----------------------------------------------------------------------------
 
@@ -203,6 +226,54 @@ class AgentCore:
 
     def landed(self) -> None:
         self.mode = AgentMode.LANDED
+
+    @property
+    def mission_done(self) -> bool:
+        """The last waypoint was reached (hovering there, landing or landed after it)."""
+        return self._hover_since_ns is not None
+
+    def relaunch(self) -> None:
+        """The vehicle came down before the mission ended: take off again, towards the current goal.
+
+        The correction, the neighbours and the goal are kept (the VIO went on); the trajectory,
+        the hold and any suspension are dropped. The runtime calls :meth:`airborne` when the
+        vehicle is back in the air, as after the first takeoff.
+        """
+        self.mode = AgentMode.TAKEOFF
+        self.active = None
+        self._suspended = None
+        self._settle_since_ns = None
+        self._turn_sign = 0.0
+        self.counters["relaunches"] += 1
+
+    @property
+    def suspended(self) -> str | None:
+        """Why the vehicle does not follow our setpoints now (None: it does)."""
+        return self._suspended
+
+    def suspend(self, reason: str) -> None:
+        """The vehicle stopped following our setpoints (``reason``: e.g. ``link_lost``,
+        ``overridden``): brake to a hold and plan nothing until :meth:`resume`."""
+        if self._suspended is None:
+            self.counters["suspensions"] += 1
+        self._suspended = reason
+        self._settle_since_ns = None
+
+    def resume(self) -> None:
+        """The vehicle follows our setpoints again: hold until it is back at the hold, then plan."""
+        if self._suspended is not None:
+            self._suspended = None
+            self._settle_since_ns = -1  # set to the first planning step's time
+
+    def _advance_goal(self) -> bool:
+        """Switch to the next waypoint, if any (patrols wrap around); False at the last one."""
+        k = len(self.goals_W)
+        if self.goal_index + 1 >= k and not self.cycle_goals:
+            return False
+        self.goal_index = (self.goal_index + 1) % k
+        self.goal_W = self.goals_W[self.goal_index].copy()
+        self.counters["waypoints_reached"] += 1
+        return True
 
     # --- state ----------------------------------------------------------------------------
 
@@ -330,11 +401,21 @@ class AgentCore:
             return PlanProposal(now_ns, Decision.SKIP, None, record)
         p_est, v_est, T_W_B, _ = est
         record["p_W"] = p_est
-        if self._goal_reached(p_est):
-            self.mode = AgentMode.HOVER
-            self._hover_since_ns = now_ns
-            record["goal_reached"] = True
-            return self._hover_proposal(now_ns, record)
+        if self._suspended is not None:  # the vehicle is not ours right now: hold, plan nothing
+            return self._brake_or_hold(now_ns, record, reason=f"vehicle_{self._suspended}")
+        if self._settle_since_ns is not None:
+            settling = self._settling(now_ns, p_est)
+            if settling is not None:
+                return settling
+        for _ in range(len(self.goals_W)):  # bounded: a patrol whose points all lie here cannot spin
+            if not self._goal_reached(p_est):
+                break
+            if not self._advance_goal():
+                self.mode = AgentMode.HOVER
+                self._hover_since_ns = now_ns
+                record["goal_reached"] = True
+                return self._hover_proposal(now_ns, record)
+            record["waypoint_reached"] = int(self.goal_index)
         vio_ok, depth_ok = self._fresh(now_ns)
         self._set_health(HealthFlags.DEPTH_STALE, not depth_ok)
         if not vio_ok:  # flying blind: stop where the current plan would be now
@@ -372,6 +453,21 @@ class AgentCore:
             record.update(decision=Decision.KEEP.value, current_total=current[1])
             return PlanProposal(now_ns, Decision.KEEP, None, record, result)
         return self._brake_or_hold(now_ns, record, reason=result.status.value, result=result)
+
+    def _settling(self, now_ns: int, p_est: np.ndarray) -> PlanProposal | None:
+        """After :meth:`resume`: a HOLD proposal while the vehicle is still away from the hold point."""
+        if self._settle_since_ns < 0:
+            self._settle_since_ns = now_ns
+        ref = None if self.active is None else self.active.reference(now_ns)[0]
+        err = 0.0 if ref is None else float(np.linalg.norm(p_est - ref))
+        waited_s = (now_ns - self._settle_since_ns) * 1e-9
+        if err <= self.config.behaviour.tracking_error_threshold_m or \
+                waited_s >= self.config.behaviour.resume_settle_timeout_s:
+            self._settle_since_ns = None
+            return None
+        record = {"t_ns": now_ns, "mode": self.mode.value, "p_W": p_est, "decision": Decision.KEEP.value,
+                  "reason": "settling", "tracking_error_m": err}
+        return PlanProposal(now_ns, Decision.KEEP, None, record)
 
     def _current_tail(self, now_ns: int, inputs: PlannerInputs) -> tuple[MinJerkTrajectory, float] | None:
         """The current trajectory's remaining part and its objective, if it still passes every check."""
@@ -411,7 +507,7 @@ class AgentCore:
             record["decision"] = Decision.BRAKE.value
             self.counters["brakes"] += 1
             return PlanProposal(now_ns, Decision.BRAKE, new, record, result)
-        if reason == "vio_stale" or b.recovery_turn_rad == 0.0:
+        if reason == "vio_stale" or self._suspended is not None or b.recovery_turn_rad == 0.0:
             record["decision"] = Decision.KEEP.value  # hold where we are
             return PlanProposal(now_ns, Decision.KEEP, None, record, result)
         measured_yaw = float(yaw_of(est[2][:3, :3]))

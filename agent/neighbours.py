@@ -6,6 +6,14 @@ A repeat of the newest (same stamp and seq) is a duplicate: it proves the sender
 changes nothing. Ordering is by stamp first so that a neighbour that restarted (its ``seq``
 starts again at 0, its clock does not go back) is accepted at once.
 
+Age. Clocks are synchronised across the swarm (see :mod:`agent.runtime`), so a message's own
+stamp tells how old it is. A map stamped more than ``timeout_s`` ago, or a trajectory that
+ended more than ``timeout_s`` ago, is stale: dropped, counted, and it does not count as hearing
+from the sender (a replay of captured traffic cannot keep a dead neighbour alive, nor bring
+back one that left). A message stamped more than ``max_clock_skew_s`` in the future is dropped
+too: accepted, it would make every genuine message of that sender look out of order until the
+clock caught up.
+
 Liveness. A neighbour is live while its liveliness token exists (when presence is known) and
 it was heard from within ``timeout_s`` (local arrival time): a process that hangs keeps its
 token but stops talking. A neighbour that leaves is forgotten entirely, so one that comes back
@@ -34,9 +42,10 @@ class NeighbourState:
 class NeighbourTable:
     """Latest map and plan per neighbour, with ordering, duplicates and liveness (see module doc)."""
 
-    def __init__(self, own_id: str, timeout_s: float):
+    def __init__(self, own_id: str, timeout_s: float, max_clock_skew_s: float = 0.5):
         self.own_id = own_id
         self.timeout_ns = int(timeout_s * 1e9)
+        self.max_skew_ns = int(max_clock_skew_s * 1e9)
         self._table: dict[str, NeighbourState] = {}
         self.counters: Counter[str] = Counter()
 
@@ -46,9 +55,17 @@ class NeighbourTable:
             st = self._table[agent] = NeighbourState(agent)
         return st
 
-    def _admit(self, agent: str, old_key: tuple[int, int], key: tuple[int, int], kind: str, now_ns: int) -> bool:
+    def _admit(self, agent: str, old_key: tuple[int, int], key: tuple[int, int], kind: str, now_ns: int,
+               fresh_until_ns: int) -> bool:
+        """``key``: (stamp, seq) ordering key; ``fresh_until_ns``: when the message goes stale."""
         if agent == self.own_id:
             self.counters[f"{kind}_own_echo"] += 1
+            return False
+        if key[0] > now_ns + self.max_skew_ns:
+            self.counters[f"{kind}_future"] += 1
+            return False
+        if now_ns - fresh_until_ns > self.timeout_ns:
+            self.counters[f"{kind}_stale"] += 1
             return False
         st = self._state(agent)
         st.last_heard_ns = max(st.last_heard_ns, now_ns)
@@ -62,10 +79,10 @@ class NeighbourTable:
         return True
 
     def ingest_map(self, msg: FeatureMap, now_ns: int) -> bool:
-        """Store a neighbour's map; False if it was dropped (own, duplicate, out of order)."""
+        """Store a neighbour's map; False if it was dropped (own, future, stale, duplicate, out of order)."""
         old = self._table[msg.agent].map_key if msg.agent in self._table else (-1, -1)
         key = (msg.stamp_ns, msg.seq)
-        if not self._admit(msg.agent, old, key, "map", now_ns):
+        if not self._admit(msg.agent, old, key, "map", now_ns, msg.stamp_ns):
             return False
         st = self._table[msg.agent]
         st.feature_map, st.map_key = msg, key
@@ -75,7 +92,7 @@ class NeighbourTable:
         """Store a neighbour's trajectory; False if it was dropped."""
         old = self._table[msg.agent].plan_key if msg.agent in self._table else (-1, -1)
         key = (msg.t_start_ns, msg.seq)
-        if not self._admit(msg.agent, old, key, "plan", now_ns):
+        if not self._admit(msg.agent, old, key, "plan", now_ns, msg.t_start_ns + int(msg.duration_s * 1e9)):
             return False
         st = self._table[msg.agent]
         st.plan, st.plan_key = msg, key

@@ -24,6 +24,18 @@ noticed itself (:class:`ReclaimPolicy`). A link without heartbeat for ``link_tim
 reported and the client keeps streaming and listening; FAILED means a command was refused
 for good (the reason is in the events).
 
+Bad input. Datagrams that do not parse, frames from other systems, telemetry with non-finite
+or absurd values (beyond ``_MAX_POSITION_M`` / ``_MAX_SPEED_MPS``) are ignored and counted
+(:class:`ClientCounters`, :class:`~agent.mavlink_wire.WireCounters`). On UDP the client listens
+only to its vehicle's address once it knows it (the source of the target's heartbeat, or the
+``udpout`` destination): datagrams from anywhere else are dropped and counted as
+``foreign_address``, so a stranger on the network cannot feed it telemetry (this guards against
+strangers, it is no authentication: MAVLink 2 signing is). A listening client moves to a new
+address when a frame of the target system arrives from there while the known one has been
+silent for ``_PEER_SILENCE_S`` (the vehicle, or its simulator, restarted on another port); a move
+counts as a link loss and restoration, so the reclaim policy applies to what the vehicle did
+in between.
+
 NED exists only in :mod:`agent.mavlink_frames`; here everything is W (ENU) through a
 :class:`~agent.mavlink_frames.LocalFrame` that places PX4's local origin in W.
 """
@@ -72,6 +84,13 @@ _PX4_OFFBOARD_MAIN_MODE = 6
 _MODE_FLAG_CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _ARMED_FLAG = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 _PREARM_BIT = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+_AIRBORNE_STATES = (mavlink2.MAV_LANDED_STATE_IN_AIR, mavlink2.MAV_LANDED_STATE_TAKEOFF,
+                    mavlink2.MAV_LANDED_STATE_LANDING)
+_MAX_POSITION_M = 1e5  # telemetry beyond 100 km of the local origin is corrupt, not a position
+_MAX_SPEED_MPS = 1e3
+_OFFBOARD_PHASES = (ClientPhase.TAKEOFF, ClientPhase.TRACKING, ClientPhase.SET_OFFBOARD, ClientPhase.ARMING,
+                    ClientPhase.OVERRIDDEN)
+_PEER_SILENCE_S = 0.5  # PX4 streams telemetry at >= 30 Hz: half a second of silence means it is gone
 
 
 class OffboardClient:
@@ -90,7 +109,9 @@ class OffboardClient:
         self.events: collections.deque[ClientEvent] = collections.deque(maxlen=200)
         self.statustexts: collections.deque[tuple[float, int, str]] = collections.deque(maxlen=50)
         self._text_chunks: dict[int, list[str]] = {}
-        self.send_times = collections.deque(maxlen=1 << 16)  # setpoint send instants (s), for timing stats
+        # Setpoint send instants (s), for timing statistics: the last 8192 (164 s at 50 Hz), so a
+        # long flight's memory stays flat.
+        self.send_times = collections.deque(maxlen=8192)
         self._lock = threading.RLock()  # re-entrant: providers and event callbacks may call back in
         self._changed = threading.Condition(self._lock)
         self._stop = threading.Event()
@@ -106,6 +127,7 @@ class OffboardClient:
         self._phase = ClientPhase.DISCONNECTED
         self._phase_t = self._t0
         self._hb_t: float | None = None
+        self._peer_heard_t = -math.inf  # last datagram with a valid frame from the vehicle's address
         self._link_ok = False
         self._link_lost_since_offboard = False
         self._armed = False
@@ -285,15 +307,54 @@ class OffboardClient:
             msgs = codec.decode_datagram(data) if transport.udp else codec.feed_stream(data)
             if msgs:
                 now = self._clock()
+                if not self._from_vehicle(transport, addr, msgs, now):
+                    self._count_foreign(msgs)
+                    continue
                 with self._changed:
                     for msg in msgs:
                         try:
                             if self._handle(msg, now) and transport.listening:
                                 transport.peer = addr  # the vehicle's address: answer it only
+                                self._peer_heard_t = now
                         except Exception:  # a message the handlers choke on is dropped, never fatal
                             self.counters.internal_errors += 1
                             log.exception("offboard client: handling %s failed", msg.get_type())
                     self._changed.notify_all()
+
+    def _from_vehicle(self, transport: MavlinkTransport, addr, msgs: list, now: float) -> bool:
+        """Whether a datagram's frames come from the vehicle's address (see the module doc)."""
+        peer = transport.peer
+        if addr is None or peer is None or addr == peer:
+            if addr is not None and peer is not None:
+                self._peer_heard_t = now
+            return True
+        if not transport.listening or now - self._peer_heard_t < _PEER_SILENCE_S:
+            return False
+        cfg = self.config
+        if not any(m.get_srcSystem() == cfg.target_system and m.get_srcComponent() == cfg.target_component
+                   for m in msgs):
+            return False
+        # The vehicle's link restarted elsewhere (any of its frames will do: waiting for its 1 Hz
+        # heartbeat could outlast PX4's offboard-loss timeout). A link that went away and came back.
+        with self._changed:
+            transport.peer = addr
+            self._peer_heard_t = now
+            self.counters.link_losses += 1
+            if self._phase in _OFFBOARD_PHASES:
+                self._link_lost_since_offboard = True
+            self._event(EventKind.LINK_RESTORED, now, f"vehicle now at {addr[0]}:{addr[1]} (was {peer[0]}:{peer[1]})")
+        return True
+
+    def _count_foreign(self, msgs: list) -> None:
+        """Frames from a stranger's address: counted by what is wrong with them, never applied."""
+        c = self.counters
+        for msg in msgs:
+            if msg.get_srcSystem() != self.config.target_system:
+                c.wrong_system += 1
+            elif _unusable(msg.get_type(), msg):
+                c.bad_values += 1
+            else:
+                c.foreign_address += 1
 
     def _send(self, msg) -> None:
         try:
@@ -310,6 +371,9 @@ class OffboardClient:
             self.counters.wrong_system += 1
             return False
         kind = msg.get_type()
+        if _unusable(kind, msg):
+            self.counters.bad_values += 1
+            return False
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() != cfg.target_component or msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
                 return False  # another component of the vehicle (camera, gimbal, ...)
@@ -331,33 +395,22 @@ class OffboardClient:
             return True
         elif kind == "LOCAL_POSITION_NED":
             pv = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz])
-            if not np.all(np.isfinite(pv)):
-                self.counters.bad_values += 1
-                return False
             self._p = position_from_ned(self.frame, pv[:3])
             self._v = vector_from_ned(self.frame, pv[3:])
             self._p_t = now
         elif kind == "ATTITUDE_QUATERNION":
             q_wxyz = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
-            rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
-            if not (np.all(np.isfinite(q_wxyz)) and np.all(np.isfinite(rates)) and np.linalg.norm(q_wxyz) > 0.5):
-                self.counters.bad_values += 1
-            else:
-                self._R = attitude_from_ned(self.frame, q_wxyz)
-                self._q = quat_xyzw_from_matrix(self._R)
-                self._w = np.array([msg.rollspeed, -msg.pitchspeed, -msg.yawspeed])  # FRD -> FLU rates
-                self._R_t = now
+            self._R = attitude_from_ned(self.frame, q_wxyz)
+            self._q = quat_xyzw_from_matrix(self._R)
+            self._w = np.array([msg.rollspeed, -msg.pitchspeed, -msg.yawspeed])  # FRD -> FLU rates
+            self._R_t = now
         elif kind == "EXTENDED_SYS_STATE":
             self._landed_state = int(msg.landed_state)
         elif kind == "SYS_STATUS":
             if msg.onboard_control_sensors_present & _PREARM_BIT:
                 self._prearm = bool(msg.onboard_control_sensors_health & _PREARM_BIT)
         elif kind == "HOME_POSITION":
-            home = np.array([msg.x, msg.y, msg.z])
-            if np.all(np.isfinite(home)):
-                self._home = position_from_ned(self.frame, home)
-            else:
-                self.counters.bad_values += 1
+            self._home = position_from_ned(self.frame, np.array([msg.x, msg.y, msg.z]))
         elif kind == "COMMAND_ACK":
             self._commands.on_ack(msg, now)
         elif kind == "STATUSTEXT":
@@ -397,8 +450,7 @@ class OffboardClient:
         if self._link_ok and self._hb_t is not None and now - self._hb_t > self.config.link_timeout_s:
             self._link_ok = False
             self.counters.link_losses += 1
-            if self._phase in (ClientPhase.TAKEOFF, ClientPhase.TRACKING, ClientPhase.SET_OFFBOARD,
-                               ClientPhase.ARMING, ClientPhase.OVERRIDDEN):
+            if self._phase in _OFFBOARD_PHASES:
                 self._link_lost_since_offboard = True
             self._event(EventKind.LINK_LOST, now, f"no heartbeat for {now - self._hb_t:.1f} s; still streaming")
 
@@ -526,8 +578,9 @@ class OffboardClient:
         self._queue_command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0), done)
 
     def _begin_takeoff(self, now: float) -> None:
-        if self._landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR:
-            # Already flying (e.g. fly() on a hovering vehicle): hold here and track.
+        if self._landed_state in _AIRBORNE_STATES:
+            # Already flying (fly() on a hovering vehicle, or one a fail-safe is letting down):
+            # hold here and track; a takeoff would climb its full height on top.
             self._set_phase(ClientPhase.TRACKING, now, "already in the air")
             return
         p0 = self._p.copy() if self._p is not None else self._hold.p_W.copy()
@@ -658,6 +711,21 @@ class OffboardClient:
                 self._on_event(event)
             except Exception:  # the owner's callback must not break the I/O thread
                 log.exception("offboard event callback failed")
+
+
+def _unusable(kind: str, msg) -> bool:
+    """Telemetry whose values cannot be a vehicle's state (NaN, infinite, absurd, no rotation)."""
+    if kind == "LOCAL_POSITION_NED":
+        p, v = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
+        return not (all(math.isfinite(x) and abs(x) <= _MAX_POSITION_M for x in p) and
+                    all(math.isfinite(x) and abs(x) <= _MAX_SPEED_MPS for x in v))
+    if kind == "ATTITUDE_QUATERNION":
+        q = (msg.q1, msg.q2, msg.q3, msg.q4)
+        rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        return not (all(math.isfinite(x) for x in (*q, *rates)) and math.fsum(x * x for x in q) > 0.25)
+    if kind == "HOME_POSITION":
+        return not all(math.isfinite(x) and abs(x) <= _MAX_POSITION_M for x in (msg.x, msg.y, msg.z))
+    return False
 
 
 def _result_name(result: int | None) -> str:

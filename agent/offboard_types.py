@@ -164,6 +164,7 @@ class ClientCounters:
     provider_errors: int = 0
     stale_holds: int = 0  # times a stale slot setpoint was replaced by a hold
     wrong_system: int = 0  # messages from another system (ignored)
+    foreign_address: int = 0  # UDP datagrams from another address than the vehicle's (ignored)
     link_losses: int = 0
     commands_sent: int = 0  # including resends
     command_failures: int = 0

@@ -15,7 +15,30 @@ Threads:
 
 Times are wall-clock nanoseconds (``time.time_ns``), the clock the VIO stamps and every
 trajectory use; agents on several machines need synchronised clocks (PTP/NTP), as the paper
-assumes. Records go to ``<run_dir>/<agent>.jsonl`` (see :mod:`agent.run_record`).
+assumes. Records go to ``<run_dir>/<agent>.jsonl`` (see :mod:`agent.run_record`); a restarted
+agent appends to the same file.
+
+Faults and recovery (the vehicle's owner is whoever PX4 obeys: OFFBOARD means us):
+
+* **The vehicle stops following us** (MAVLink link lost, a fail-safe or a pilot switched mode,
+  the client re-requesting OFFBOARD): the core is suspended, so it brakes to a hold and plans
+  nothing; the client keeps streaming. When the vehicle is ours again the core holds until the
+  vehicle is back at the hold, then plans (:meth:`agent.core.AgentCore.resume`).
+* **Starting (or restarting) with the vehicle airborne under another mode** (the previous
+  agent process died, the vehicle's offboard-loss fail-safe took it): by default the agent
+  does not take a vehicle out of a fail-safe or from a pilot in the air; it waits, reporting
+  why, until the vehicle has landed and disarmed, then takes off and flies its mission from
+  there. The offboard client's ``reclaim = "always"`` makes it take the vehicle over in the air
+  instead (stream, OFFBOARD, track from where it is): for simulation, or a field team that
+  wants it and has a pilot ready.
+* **The vehicle comes down before the mission ended**: if the landing followed a MAVLink link
+  loss the client saw (the fail-safe was this agent's doing: ``reclaim = "after_link_loss"``,
+  the default) or ``reclaim = "always"``, the agent takes off again from where it landed and
+  carries on, at most ``behaviour.max_relaunches`` times. Otherwise a pilot or another
+  fail-safe landed it: the run ends with exit code 4 and the agent does not fly again.
+* **Stale inputs** (VIO or depth not arriving: the world server, a router or the VIO stopped):
+  the core brakes and holds; planning resumes when they come back. Neighbours that leave or
+  time out are forgotten, in the core and in the inbox.
 """
 
 from __future__ import annotations
@@ -36,7 +59,7 @@ import numpy as np
 from agent.agent_config import AgentConfig
 from agent.core import AgentCore
 from agent.offboard_client import OffboardClient
-from agent.offboard_types import ClientPhase, OffboardClientConfig
+from agent.offboard_types import ClientPhase, OffboardClientConfig, ReclaimPolicy, VehicleTelemetry
 from agent.run_record import RunRecord
 from agent.warmup import warm_up
 from protocol.config import config_to_dict
@@ -64,6 +87,8 @@ class AgentOptions:
     T_W_L: np.ndarray | None = None  # the autopilot's fixed local frame (VehicleFrame.FIXED)
     max_duration_s: float | None = None
     land_timeout_s: float = 30.0
+    waypoints_W: tuple[tuple[float, float, float], ...] = ()  # further goals after goal_W, in order
+    patrol: bool = False  # repeat goal_W and the waypoints until max_duration_s
     # Evaluation only (``covis eval latency``): drop this fraction of the neighbours' maps and
     # trajectories on receipt, whole messages above the transport, as a lossy radio link would.
     rx_loss: float = 0.0
@@ -75,8 +100,9 @@ class AgentRuntime:
     def __init__(self, options: AgentOptions):
         self.o = options
         cfg = options.config
-        self.core = AgentCore(options.agent, options.goal_W, cfg, rng=np.random.default_rng(options.seed),
-                              T_W_V0=options.T_W_V0, T_W_L=options.T_W_L)
+        goals = np.array([options.goal_W, *options.waypoints_W], dtype=float)
+        self.core = AgentCore(options.agent, goals, cfg, rng=np.random.default_rng(options.seed),
+                              T_W_V0=options.T_W_V0, T_W_L=options.T_W_L, cycle_goals=options.patrol)
         self.inbox = LatestInbox(clock=time.time_ns)
         self._presence: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
         self.stop = threading.Event()
@@ -87,6 +113,10 @@ class AgentRuntime:
         # period) or its step overran the budget (the result was discarded).
         self.plan_deadline_misses = 0
         self._next_align = 0.0  # perf_counter time of the next alignment
+        # recovery (see the module docstring)
+        self.relaunches = 0
+        self._link_losses_at_launch = 0  # the client's link-loss count when the vehicle last took off
+        self._waiting_since: float | None = None  # waiting for a vehicle in someone else's hands
         self.loss_counters: collections.Counter[str] = collections.Counter()
 
     def _lossy(self, kind: MessageKind):
@@ -153,7 +183,9 @@ class AgentRuntime:
         while True:
             now_mono = time.monotonic()
             if o.max_duration_s is not None and now_mono - t_start > o.max_duration_s:
-                self._request_land(client, "max_duration")
+                if not self._request_land(client, "max_duration"):
+                    return 0  # never flew: nothing to land
+
             if self.stop.is_set():
                 if not self._request_land(client, "stop") or self._landing_timed_out(now_mono):
                     return 0
@@ -182,6 +214,8 @@ class AgentRuntime:
         now = time.time_ns()
         for agent, alive in _drain(self._presence):
             core.on_presence(agent, alive)
+            if not alive:  # forget it everywhere: a message still in the inbox must not revive it
+                self.inbox.discard(agent)
             self.record.write("presence", agent=agent, alive=alive, t_ns=now)
         for entry in self.inbox.take_new(MessageKind.VIO).values():
             core.on_vio(entry.message, entry.received_ns)
@@ -195,15 +229,22 @@ class AgentRuntime:
                 core.on_trajectory(entry.message, entry.received_ns)
 
     def _vehicle_phases(self, client: OffboardClient) -> int | None:
-        """Take off when ready, start planning when airborne, land at the end. An exit code ends the run."""
-        core, phase = self.core, client.phase
+        """Take off when ready, start planning when airborne, recover, land at the end. An exit
+        code ends the run (see the module docstring for the recovery rules)."""
+        core, phase, tel = self.core, client.phase, client.telemetry()
         if core.mode is AgentMode.INIT and core.ready_to_fly and phase is ClientPhase.IDLE:
-            client.fly()
-            core.takeoff_started()
-            self.record.write("phase", mode="takeoff", t_ns=time.time_ns())
+            if self._held_by_another(tel):
+                if self._waiting_since is None:
+                    self._waiting_since = time.monotonic()
+                    log.warning("%s: vehicle airborne in %s: taking off once it has landed", self.o.agent, tel.mode)
+                    self.record.write("phase", mode="waiting", reason=f"vehicle airborne in {tel.mode}",
+                                      t_ns=time.time_ns())
+            else:
+                self._launch(client, "start")
         elif core.mode is AgentMode.TAKEOFF and phase is ClientPhase.TRACKING:
             core.airborne(time.time_ns())
             self.record.write("phase", mode="flying", t_ns=time.time_ns())
+        self._watch_control(client, tel)
         if core.wants_to_land:
             self._request_land(client, "goal")
         if phase is ClientPhase.LANDED and core.mode is not AgentMode.LANDED:
@@ -211,14 +252,68 @@ class AgentRuntime:
             if self._land_requested:
                 self.record.write("phase", mode="landed", t_ns=time.time_ns())
                 return 0
-            # On the ground without having asked: a crash, a fail-safe landing or a pilot.
+            # On the ground without having asked: a fail-safe, a pilot, a crash or a restarted simulator.
+            events = [e.text for e in client.events][-5:]
+            why = self._relaunch_reason(client)
+            if why is not None:
+                self.relaunches += 1
+                log.warning("%s: vehicle came down before the mission ended (%s): taking off again", self.o.agent, why)
+                self.record.write("phase", mode="relaunch", reason=why, t_ns=time.time_ns(), events=events)
+                core.relaunch()
+                self._launch(client, "relaunch")
+                return None
             self.record.write("phase", mode="failed", reason="vehicle landed on its own", t_ns=time.time_ns(),
-                              events=[e.text for e in client.events][-5:])
+                              events=events)
             return 4
         if phase is ClientPhase.FAILED:
             self.record.write("phase", mode="failed", t_ns=time.time_ns(), events=[e.text for e in client.events][-5:])
             return 3
         return None
+
+    def _held_by_another(self, tel: VehicleTelemetry) -> bool:
+        """The vehicle is armed off the ground under a mode that is not ours (a fail-safe or a pilot),
+        and the policy says not to take it over in the air."""
+        if self.o.mavlink.reclaim is ReclaimPolicy.ALWAYS or not tel.armed or tel.mode == "OFFBOARD":
+            return False
+        return tel.landed_state != _MAV_LANDED_STATE_ON_GROUND  # in the air, or not yet reported
+
+    def _launch(self, client: OffboardClient, why: str) -> None:
+        client.fly()
+        self.core.takeoff_started()
+        self._waiting_since = None
+        self._link_losses_at_launch = client.counters.link_losses
+        self.record.write("phase", mode="takeoff", reason=why, t_ns=time.time_ns())
+
+    def _relaunch_reason(self, client: OffboardClient) -> str | None:
+        """Why the vehicle may be taken up again after an unrequested landing, or None."""
+        if self.relaunches >= self.o.config.behaviour.max_relaunches or self.stop.is_set():
+            return None
+        policy = self.o.mavlink.reclaim
+        if policy is ReclaimPolicy.ALWAYS:
+            return "reclaim policy always"
+        if policy is ReclaimPolicy.AFTER_LINK_LOSS and client.counters.link_losses > self._link_losses_at_launch:
+            return "landed after a lost MAVLink link"
+        return None
+
+    def _watch_control(self, client: OffboardClient, tel: VehicleTelemetry) -> None:
+        """Suspend the core while a flying vehicle does not follow our setpoints; resume after."""
+        core = self.core
+        if core.mode is not AgentMode.FLYING:
+            return
+        phase = client.phase
+        if not tel.link_ok:
+            reason = "link_lost"
+        elif phase is ClientPhase.TRACKING:
+            reason = None
+        else:
+            reason = "overridden" if phase is ClientPhase.OVERRIDDEN else phase.value
+        if reason is not None and core.suspended != reason:
+            core.suspend(reason)
+            self.record.write("control", state="suspended", reason=reason, vehicle_mode=tel.mode,
+                              vehicle_phase=phase.value, t_ns=time.time_ns())
+        elif reason is None and core.suspended is not None:
+            core.resume()
+            self.record.write("control", state="resumed", vehicle_mode=tel.mode, t_ns=time.time_ns())
 
     def _request_land(self, client: OffboardClient, reason: str) -> bool:
         """Ask the vehicle to land once; False if it never flew (nothing to land)."""
@@ -272,8 +367,11 @@ class AgentRuntime:
                           missed_slots=missed, plan_age_s=ages, **proposal.record)
 
     def _counters(self, transport: Transport, client: OffboardClient) -> dict[str, int]:
-        out = {f"transport_{k}": v for k, v in transport.counters().items()}
+        out = {k: int(v) for k, v in self.core.counters.items()}
+        out.update({f"neighbours_{k}": int(v) for k, v in self.core.neighbours.counters.items()})
+        out.update({f"transport_{k}": v for k, v in transport.counters().items()})
         out.update({f"mavlink_{k}": v for k, v in client.counters.as_dict().items()})
+        out["relaunches"] = self.relaunches
         out["plan_deadline_misses"] = self.plan_deadline_misses
         out.update(self.loss_counters)
         return out
@@ -292,6 +390,9 @@ class AgentRuntime:
         self.record.write("status", t_ns=status.stamp_ns, mode=status.mode.value, health=status.health,
                           p_W=status.p_W, vehicle_phase=client.phase.value, cpu_s=time.process_time(),
                           counters=status.counters)
+
+
+_MAV_LANDED_STATE_ON_GROUND = 1
 
 
 def _advance(deadline: float, period: float, now: float) -> float:

@@ -1,7 +1,8 @@
 """``covis agent``: one UAV as one OS process.
 
     covis agent --id a0 --swarm S --goal 4.5,1.5,1.2 --mavlink udpin:0.0.0.0:14540
-                [--target-system 1] [--zenoh-connect EP ...] [--zenoh-listen EP ...] [--mode peer|client]
+                [--waypoints "X,Y,Z;X,Y,Z" [--patrol]] [--target-system 1]
+                [--zenoh-connect EP ...] [--zenoh-listen EP ...] [--mode peer|client]
                 [--vio-origin x,y,z,yaw] [--vehicle-frame vio|fixed] [--local-origin x,y,z,yaw]
                 [--takeoff-altitude-m 1.2] [--run-dir DIR] [--seed N] [--duration-s D]
                 [--config FILE] [--set agent.planner.k_perc=0 ...]
@@ -14,6 +15,12 @@ yaw in rad; the launcher passes the simulated vehicle's start). ``--vehicle-fram
 default) means the autopilot fuses this VIO (PX4 with external vision, and the simulated
 vehicles); ``fixed`` means it has its own estimator with its local origin at ``--local-origin``
 in W (e.g. PX4 SITL). SIGINT/SIGTERM: land, then exit (a second signal exits at once).
+
+``--waypoints`` lists further goals, flown to in order after ``--goal`` without stopping; the
+agent hovers at and lands on the last. ``--patrol`` repeats ``--goal`` and the waypoints for
+ever (a mission for long runs); the agent then lands when ``--duration-s`` has passed, or on
+SIGINT/SIGTERM. Restarting an agent with the same ``--id`` while its vehicle is in the air is
+safe: see :mod:`agent.runtime` for what it does with a vehicle a fail-safe or a pilot holds.
 
 ``--config FILE`` holds ``[agent]`` (:class:`agent.agent_config.AgentConfig`: ``[agent.planner]``,
 ``[agent.behaviour]``, ...), ``[transport]`` and ``[mavlink]``
@@ -47,6 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", required=True, help="agent id (lowercase letters, digits, '_', '-')")
     parser.add_argument("--swarm", default="default", help="swarm name (default: default)")
     parser.add_argument("--goal", required=True, metavar="X,Y,Z", help="goal position in W (m)")
+    parser.add_argument("--waypoints", default=None, metavar="X,Y,Z;X,Y,Z",
+                        help="further goals after --goal, in order (m, W; ';' between points)")
+    parser.add_argument("--patrol", action="store_true",
+                        help="repeat --goal and --waypoints until --duration-s (then land)")
     parser.add_argument("--mavlink", default=None, metavar="URL",
                         help="autopilot link, e.g. udpin:0.0.0.0:14540, udpout:host:port, tcp:host:port, /dev/ttyACM0")
     parser.add_argument("--target-system", type=int, default=None, help="autopilot system id (PX4 instance i: i+1)")
@@ -72,6 +83,16 @@ def _pose(text: str, flag: str):
 
     x, y, z, yaw = parse_floats(text, 4, flag)
     return make_transform(rot_z(yaw), [x, y, z])
+
+
+def parse_waypoints(text: str | None) -> tuple[tuple[float, float, float], ...]:
+    """``"x,y,z;x,y,z"`` as points (a ConfigError names ``--waypoints`` and the bad point)."""
+    if text is None:
+        return ()
+    points = [p for p in (q.strip() for q in text.split(";")) if p]
+    if not points:
+        raise ConfigError("--waypoints", "expected at least one X,Y,Z point")
+    return tuple(parse_floats(p, 3, f"--waypoints[{i}]") for i, p in enumerate(points))
 
 
 def options(args: argparse.Namespace):
@@ -100,6 +121,7 @@ def options(args: argparse.Namespace):
         raise ConfigError(f"--{err.field.replace('_', '-')}", err.problem) from None
     if args.duration_s is not None and not args.duration_s > 0:
         raise ConfigError("--duration-s", "must be positive")
+    waypoints = parse_waypoints(args.waypoints)
     if not 0.0 <= args.eval_rx_loss < 1.0:
         raise ConfigError("--eval-rx-loss", "must be in [0, 1)")
     return AgentOptions(
@@ -107,6 +129,7 @@ def options(args: argparse.Namespace):
         transport=transport_config(args, sets["transport"]), config=config, run_dir=Path(args.run_dir),
         seed=args.seed, T_W_V0=_pose(args.vio_origin, "--vio-origin"),
         T_W_L=_pose(args.local_origin, "--local-origin"), max_duration_s=args.duration_s,
+        waypoints_W=waypoints, patrol=bool(args.patrol),
         rx_loss=args.eval_rx_loss,
     )
 

@@ -22,6 +22,13 @@ tables; ``--set sim.vio.descriptor_confusion=0.1``, ``--set transport.lease_ms=2
 ``--set mavlink.offboard_remote_port_base=24540`` override single values. ``--record-dir DIR``
 writes every frame's ground truth to ``DIR/sim.jsonl``. Agent i's VIO frame pose ``T_W_V`` is
 printed at start (the launcher computes the same from the world file).
+
+Restarts. With ``--record-dir`` the server also checkpoints the world and its simulated
+autopilots every ``--snapshot-period-s`` (default 1 s of simulated time) to
+``DIR/sim_snapshot.pkl``; ``--resume`` starts from that checkpoint instead of from the world's
+starts (:mod:`sim_world.snapshot`), so a world server that died mid-flight can be restarted with
+the same command plus ``--resume`` and the agents fly on. Without a checkpoint ``--resume`` says
+so and starts fresh: the vehicles stand at their starts again, and agents take off anew.
 """
 
 from __future__ import annotations
@@ -61,6 +68,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record-dir", metavar="DIR",
                         help="write the ground truth of every frame to DIR/sim.jsonl (for summaries and plots)")
     parser.add_argument("--stats-json", metavar="FILE", help="also write the run's statistics to this JSON file")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from the checkpoint in --record-dir (sim_snapshot.pkl), if there is one")
+    parser.add_argument("--snapshot-period-s", type=float, default=1.0,
+                        help="checkpoint period with --record-dir, in simulated seconds (0: none; default 1)")
     parser.add_argument("--no-zenoh", action="store_true", help=argparse.SUPPRESS)  # tests: run without a session
 
 
@@ -109,6 +120,19 @@ def _sources(kind: str, world, args, mavlink_sets):
     return idle, {i: reader.pose_source(i + 1) for i in range(world.n)}, [lambda _t: reader.poll()], [reader.close]
 
 
+def _resume_snapshot(args: argparse.Namespace, world):
+    """The checkpoint to continue from with ``--resume`` (None: start fresh)."""
+    if not args.resume:
+        return None
+    from sim_world import snapshot as snapshots
+
+    path = snapshots.snapshot_path(args.record_dir)
+    if not path.exists():
+        print(f"covis sim: --resume: no checkpoint at {path}; starting fresh", flush=True)
+        return None
+    return snapshots.load(path, world_name=world.env.name, agents=tuple(world.agents))
+
+
 def main(args: argparse.Namespace) -> int:
     from sim_world.server import WorldServer
     from sim_world.world import World
@@ -118,15 +142,31 @@ def main(args: argparse.Namespace) -> int:
     if args.duration_s is not None and not args.duration_s > 0:
         raise ConfigError("--duration-s", "must be positive")
     swarm = validate_ident(args.swarm, "--swarm")
+    if args.snapshot_period_s < 0:
+        raise ConfigError("--snapshot-period-s", "must be non-negative")
+    if args.resume and not args.record_dir:
+        raise ConfigError("--resume", "needs --record-dir (where the checkpoint is)")
     sim_cfg, transport_cfg, mavlink_sets = configs(args)
     world = World(args.world, args.agents, seed=args.seed, config=sim_cfg)
+    snapshot = _resume_snapshot(args, world)
+    if snapshot is not None:
+        world = snapshot.world
     sources, pose_sources, hooks, closers = _sources(args.vehicles, world, args, mavlink_sets)
     recorder = None
     if args.record_dir:
+        from sim_world import snapshot as snapshots
         from sim_world.truth_record import TruthRecorder
 
         recorder = TruthRecorder(world, args.record_dir)
         closers.append(recorder.close)
+        endpoints = sources if args.vehicles == "mavlink" else []
+        if snapshot is not None:
+            snapshots.restore(snapshot, endpoints, recorder)
+            print(f"covis sim: resumed from {snapshots.snapshot_path(args.record_dir)} at t = {world.t_s:.2f} s",
+                  flush=True)
+        if args.snapshot_period_s > 0:
+            hooks.append(snapshots.Snapshotter(snapshots.snapshot_path(args.record_dir), world, endpoints, recorder,
+                                               args.snapshot_period_s))
     print(f"covis sim: world {world.env.name}, {world.n} agents ({', '.join(world.agents)}), swarm {swarm}, "
           f"seed {args.seed}, camera {1.0 / world.frame_period_s:.1f} Hz, vehicles {args.vehicles}", flush=True)
     for i, agent in enumerate(world.agents):

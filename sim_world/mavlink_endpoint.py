@@ -70,6 +70,11 @@ log = logging.getLogger("covis.sim.mavlink")
 
 COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
 _MAX_DATAGRAM = 1400  # bytes per outgoing datagram (frames are packed like PX4 does, under the MTU)
+# Setpoint and command values beyond these are corrupt or hostile, not a flight: refused.
+MAX_POSITION_M = 1e5
+MAX_SPEED_MPS = 1e3
+MAX_ACCELERATION_MPS2 = 1e3
+MAX_YAW_RAD = 100.0
 
 # PX4's "onboard" (offboard API link) and "normal" (ground station link) stream rates, Hz.
 ONBOARD_RATES_HZ: tuple[tuple[str, float], ...] = (
@@ -153,6 +158,7 @@ class EndpointCounters:
     setpoints: int = 0  # accepted setpoints
     commands: int = 0
     unsupported_commands: int = 0
+    absurd_commands: int = 0  # commands refused for infinite or absurd parameters (DENIED)
     ignored_messages: int = 0  # valid messages the endpoint has no use for
     before_boot: int = 0  # datagrams that arrived before the simulated autopilot was up
     send_errors: int = 0
@@ -268,11 +274,17 @@ def parse_position_target(msg, frame: LocalFrame, R_W_B: np.ndarray) -> Setpoint
     are body FRD vectors (ignored components zero) rotated by the attitude. Refused (raises
     :class:`SetpointRejection`): other frames; FORCE together with an acceleration; nothing
     commanded; x/y (or vx/vy, ax/ay) not given as a pair, as PX4's multicopter controller needs;
-    infinite values.
+    infinite values, and absurd ones (beyond ``MAX_POSITION_M``, ``MAX_SPEED_MPS``,
+    ``MAX_ACCELERATION_MPS2``, ``MAX_YAW_RAD``: no flight asks for those, a corrupt or hostile
+    sender does).
     """
     mask = int(msg.type_mask)
     values = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz], dtype=float)
-    if np.isinf(values).any() or math.isinf(msg.yaw) or math.isinf(msg.yaw_rate):
+    limits = np.repeat([MAX_POSITION_M, MAX_SPEED_MPS, MAX_ACCELERATION_MPS2], 3)
+    with np.errstate(invalid="ignore"):
+        absurd = bool((np.abs(values) > limits).any())  # NaN compares False: NaN means "not commanded"
+    if np.isinf(values).any() or absurd or math.isinf(msg.yaw) or math.isinf(msg.yaw_rate) or \
+            abs(msg.yaw) > MAX_YAW_RAD or abs(msg.yaw_rate) > MAX_YAW_RAD:
         raise SetpointRejection("value")
     bits = (IGNORE_X, IGNORE_Y, IGNORE_Z, IGNORE_VX, IGNORE_VY, IGNORE_VZ, IGNORE_AX, IGNORE_AY, IGNORE_AZ)
     if msg.coordinate_frame == MAV_FRAME_LOCAL_NED:
@@ -469,6 +481,10 @@ class SimVehicleEndpoint:
         self.counters.commands += 1
         veh = self.vehicle
         follow_up = None
+        if any(math.isinf(x) for x in p):  # NaN means "default" in MAVLink; infinity means nothing
+            self.counters.absurd_commands += 1
+            self._ack(link, msg, command, CommandResult.DENIED)
+            return
         if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
             action = round(p[0]) if math.isfinite(p[0]) else -1
             forced = math.isfinite(p[1]) and round(p[1]) == FORCE_ARM_DISARM_CODE
@@ -482,7 +498,11 @@ class SimVehicleEndpoint:
             result = veh.set_mode(now_s, float_param_to_u8(p[0]), float_param_to_u8(p[1]), float_param_to_u8(p[2]))
         elif command == mavlink2.MAV_CMD_NAV_TAKEOFF:
             z = self.config.geodetic_origin.z_W_from_amsl(p[6]) if math.isfinite(p[6]) else None
-            result = veh.takeoff(now_s, z)
+            if z is not None and abs(z) > MAX_POSITION_M:
+                self.counters.absurd_commands += 1
+                result = CommandResult.DENIED
+            else:
+                result = veh.takeoff(now_s, z)
         elif command == mavlink2.MAV_CMD_NAV_LAND:
             result = veh.land(now_s)
         elif command == mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH:

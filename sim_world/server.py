@@ -19,7 +19,9 @@ which offboard setpoints arrive). Each tick it
 :class:`ServerStats` reports the achieved frame rate, the tick work time (p50/p99), how late
 ticks started and how many frames were published late (more than one frame period after their
 stamp); ``falling_behind`` is true when the loop could not keep real time (under 98 % of the
-frame rate, or over 5 % of the frames late).
+frame rate, or over 5 % of the frames late). Per-tick timings are kept for the last
+``STATS_WINDOW`` ticks (10 minutes at 50 Hz) in preallocated rings, so a server that runs for
+days keeps a flat memory footprint.
 """
 
 from __future__ import annotations
@@ -35,6 +37,36 @@ import numpy as np
 from protocol.config import require
 from sim_world.dynamics import QuadrotorState, Setpoint
 from sim_world.world import World, hover_setpoint
+
+STATS_WINDOW = 30_000  # per-tick timings kept (the newest)
+
+
+class Ring:
+    """The newest ``capacity`` floats, preallocated (so its memory never grows); ``np.asarray(ring)``
+    gives them oldest first, ``ring[-1]`` the newest."""
+
+    def __init__(self, capacity: int = STATS_WINDOW):
+        self._buf = np.full(int(capacity), np.nan)  # written now: its pages count from the start
+        self._n = 0
+
+    def append(self, value: float) -> None:
+        self._buf[self._n % len(self._buf)] = value
+        self._n += 1
+
+    def __len__(self) -> int:
+        return min(self._n, len(self._buf))
+
+    def __getitem__(self, k: int) -> float:
+        n = len(self)
+        if not -n <= k < n:
+            raise IndexError(k)
+        return float(self._buf[(self._n - n + k % n) % len(self._buf)])
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        n, cap = len(self), len(self._buf)
+        start = (self._n - n) % cap
+        out = np.concatenate([self._buf[start:start + n], self._buf[:max(0, start + n - cap)]])
+        return out if dtype is None else out.astype(dtype)
 
 
 @dataclass(frozen=True)
@@ -110,9 +142,9 @@ class ServerStats:
     publish_failures: int = 0
     late_frames: int = 0
     target_frame_rate_hz: float = 0.0
-    tick_work_s: list[float] = field(default_factory=list)
-    frame_tick_work_s: list[float] = field(default_factory=list)  # the ticks that produced a frame
-    tick_lateness_s: list[float] = field(default_factory=list)
+    tick_work_s: Ring = field(default_factory=Ring)
+    frame_tick_work_s: Ring = field(default_factory=Ring)  # the ticks that produced a frame
+    tick_lateness_s: Ring = field(default_factory=Ring)
     max_lag_s: float = 0.0
     first_publish_s: float | None = None
     last_publish_s: float | None = None
@@ -124,8 +156,8 @@ class ServerStats:
             return 0.0
         return (self.frames - 1) / (self.last_publish_s - self.first_publish_s)
 
-    def percentile_ms(self, values: list[float], q: float) -> float:
-        return float(np.percentile(np.asarray(values) * 1e3, q)) if values else float("nan")
+    def percentile_ms(self, values, q: float) -> float:
+        return float(np.percentile(np.asarray(values) * 1e3, q)) if len(values) else float("nan")
 
     @property
     def falling_behind(self) -> bool:
