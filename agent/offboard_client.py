@@ -346,15 +346,15 @@ class OffboardClient:
         return True
 
     def _count_foreign(self, msgs: list) -> None:
-        """Frames from a stranger's address: counted by what is wrong with them, never applied."""
+        """A datagram from a stranger's address: counted, and its frames by what else is wrong with
+        them; never applied."""
         c = self.counters
+        c.foreign_address += 1
         for msg in msgs:
             if msg.get_srcSystem() != self.config.target_system:
                 c.wrong_system += 1
             elif _unusable(msg.get_type(), msg):
                 c.bad_values += 1
-            else:
-                c.foreign_address += 1
 
     def _send(self, msg) -> None:
         try:
@@ -722,7 +722,7 @@ def _unusable(kind: str, msg) -> bool:
     if kind == "ATTITUDE_QUATERNION":
         q = (msg.q1, msg.q2, msg.q3, msg.q4)
         rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        return not (all(math.isfinite(x) for x in (*q, *rates)) and math.fsum(x * x for x in q) > 0.25)
+        return not (all(math.isfinite(x) for x in (*q, *rates)) and 0.25 < math.fsum(x * x for x in q) < 4.0)
     if kind == "HOME_POSITION":
         return not all(math.isfinite(x) and abs(x) <= _MAX_POSITION_M for x in (msg.x, msg.y, msg.z))
     return False

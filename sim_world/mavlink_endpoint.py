@@ -10,7 +10,12 @@ then reply to the address they last heard from; both start in MAVLink 1 and swit
 MAVLink 2 once they receive a MAVLink 2 frame (PX4's MAV_PROTO_VER = 0). Commands, setpoints,
 parameter and message-interval requests are served on either link; commands and setpoints
 addressed to another system or component are ignored and counted, as are malformed datagrams,
-refused type masks and unsupported frames. Nothing received can raise out of :meth:`poll`.
+refused type masks and unsupported frames, and infinite or absurd values. Nothing received
+can raise out of :meth:`poll`. A link follows a new address only when a datagram from there
+carries a request it accepts (a command for it with sane parameters, a valid setpoint, a
+parameter request or mode change for it): garbage, frames for other systems and refused
+requests do not redirect its telemetry away from its client, and what is answered to such a
+sender (e.g. a DENIED ACK) goes to that sender only.
 
 The endpoint does not own the vehicle's dynamics: the host (the world server, or
 :class:`sim_world.px4_runner.SimPx4Runner` for tests and benchmarks) calls, once per control step,
@@ -159,6 +164,7 @@ class EndpointCounters:
     commands: int = 0
     unsupported_commands: int = 0
     absurd_commands: int = 0  # commands refused for infinite or absurd parameters (DENIED)
+    bad_params: int = 0  # PARAM_SET refused (wrong type, non-finite or out-of-range value)
     ignored_messages: int = 0  # valid messages the endpoint has no use for
     before_boot: int = 0  # datagrams that arrived before the simulated autopilot was up
     send_errors: int = 0
@@ -218,8 +224,10 @@ class _Link:
         self._out.append(data)
         self._out_len += len(data)
 
-    def flush(self, counters: EndpointCounters) -> None:
-        if not self._out or self.remote is None:
+    def flush(self, counters: EndpointCounters, to: tuple[str, int] | None = None) -> None:
+        """Send what is queued, packed into datagrams, to the peer (or to ``to``)."""
+        remote = to or self.remote
+        if not self._out or remote is None:
             self._out.clear()
             self._out_len = 0
             return
@@ -227,18 +235,18 @@ class _Link:
         size = 0
         for data in self._out:
             if size + len(data) > _MAX_DATAGRAM and chunk:
-                self._send(b"".join(chunk), counters)
+                self._send(b"".join(chunk), counters, remote)
                 chunk, size = [], 0
             chunk.append(data)
             size += len(data)
         if chunk:
-            self._send(b"".join(chunk), counters)
+            self._send(b"".join(chunk), counters, remote)
         self._out.clear()
         self._out_len = 0
 
-    def _send(self, datagram: bytes, counters: EndpointCounters) -> None:
+    def _send(self, datagram: bytes, counters: EndpointCounters, remote: tuple[str, int]) -> None:
         try:
-            self.sock.sendto(datagram, self.remote)
+            self.sock.sendto(datagram, remote)
         except OSError:  # ICMP port unreachable from an earlier send, full buffers, ...
             counters.send_errors += 1
 
@@ -391,7 +399,10 @@ class SimVehicleEndpoint:
                 if not self.vehicle.booted(now_s):
                     self.counters.before_boot += 1
                     continue
-                link.remote = addr  # PX4 answers whoever it last heard from on this link
+                stranger = addr != link.remote
+                if stranger:
+                    link.flush(self.counters)  # what is queued belongs to the current peer
+                accepted = False
                 for msg in link.codec.decode_datagram(data):
                     if msg._msgbuf[0] == 0xFD:
                         link.v2 = True
@@ -400,10 +411,14 @@ class SimVehicleEndpoint:
                         self.counters.ignored_messages += 1
                         continue
                     try:
-                        handler(link, msg, now_s)
+                        accepted |= bool(handler(link, msg, now_s))
                     except Exception:  # a message a handler chokes on is dropped, never fatal to the host
                         self.counters.handler_errors += 1
                         log.exception("vehicle %d: handling %s failed", self.system_id, msg.get_type())
+                if stranger and accepted:
+                    link.remote = addr  # PX4 answers whoever it last heard from on this link
+                elif stranger:
+                    link.flush(self.counters, to=addr)  # answers to a refused sender go to it alone
             link.flush(self.counters)
         return n
 
@@ -465,26 +480,28 @@ class SimVehicleEndpoint:
         link.queue(link.codec.mav.command_ack_encode(command, int(result), 0, 0, msg.get_srcSystem(),
                                                      msg.get_srcComponent()))
 
-    def _on_command_long(self, link: _Link, msg, now_s: float) -> None:
+    # Handlers return True when they accepted a request meant for this vehicle (see the module doc).
+
+    def _on_command_long(self, link: _Link, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
-            return
+            return False
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
-        self._command(link, msg, msg.command, params, now_s)
+        return self._command(link, msg, msg.command, params, now_s)
 
-    def _on_command_int(self, link: _Link, msg, now_s: float) -> None:
+    def _on_command_int(self, link: _Link, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
-            return
+            return False
         params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
-        self._command(link, msg, msg.command, params, now_s)
+        return self._command(link, msg, msg.command, params, now_s)
 
-    def _command(self, link: _Link, msg, command: int, p: tuple[float, ...], now_s: float) -> None:
+    def _command(self, link: _Link, msg, command: int, p: tuple[float, ...], now_s: float) -> bool:
         self.counters.commands += 1
         veh = self.vehicle
         follow_up = None
         if any(math.isinf(x) for x in p):  # NaN means "default" in MAVLink; infinity means nothing
             self.counters.absurd_commands += 1
             self._ack(link, msg, command, CommandResult.DENIED)
-            return
+            return False
         if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
             action = round(p[0]) if math.isfinite(p[0]) else -1
             forced = math.isfinite(p[1]) and round(p[1]) == FORCE_ARM_DISARM_CODE
@@ -500,7 +517,8 @@ class SimVehicleEndpoint:
             z = self.config.geodetic_origin.z_W_from_amsl(p[6]) if math.isfinite(p[6]) else None
             if z is not None and abs(z) > MAX_POSITION_M:
                 self.counters.absurd_commands += 1
-                result = CommandResult.DENIED
+                self._ack(link, msg, command, CommandResult.DENIED)
+                return False
             else:
                 result = veh.takeoff(now_s, z)
         elif command == mavlink2.MAV_CMD_NAV_LAND:
@@ -517,10 +535,12 @@ class SimVehicleEndpoint:
             result, follow_up = self._requested_message(link, _AUTOPILOT_VERSION_ID, now_s)
         else:
             self.counters.unsupported_commands += 1
-            result = CommandResult.UNSUPPORTED
+            self._ack(link, msg, command, CommandResult.UNSUPPORTED)
+            return False
         self._ack(link, msg, command, result)
         if follow_up is not None:
             link.queue(follow_up)
+        return result is not CommandResult.UNSUPPORTED  # e.g. arm/disarm with a param1 of neither 0 nor 1
 
     def _set_interval(self, link: _Link, msg_id: float, interval_us: float, now_s: float) -> CommandResult:
         if not (math.isfinite(msg_id) and math.isfinite(interval_us)) or int(msg_id) not in _STREAM_IDS:
@@ -555,9 +575,9 @@ class SimVehicleEndpoint:
             return CommandResult.ACCEPTED, msg
         return CommandResult.DENIED, None
 
-    def _on_position_target(self, link: _Link, msg, now_s: float) -> None:
+    def _on_position_target(self, link: _Link, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
-            return
+            return False
         R = self._state.R_W_B if self._state is not None else np.eye(3)
         try:
             sp = parse_position_target(msg, self.frame, R)
@@ -566,47 +586,54 @@ class SimVehicleEndpoint:
                 self.counters.unsupported_frame += 1
             else:
                 self.counters.bad_type_mask += 1
-            return
+            return False
         self.counters.setpoints += 1
         self.vehicle.offboard_setpoint(now_s, sp)
+        return True
 
-    def _on_set_mode(self, link: _Link, msg, now_s: float) -> None:
+    def _on_set_mode(self, link: _Link, msg, now_s: float) -> bool:
         if msg.target_system != self.system_id:
             self.counters.wrong_target += 1
-            return
+            return False
         main, sub = unpack_custom_mode(msg.custom_mode)
         result = self.vehicle.set_mode(now_s, int(msg.base_mode) & 0xFF, main, sub)
         self._ack(link, msg, mavlink2.MAV_CMD_DO_SET_MODE, result)
+        return True
 
     def _param_value(self, link: _Link, i: int) -> None:
         name, value, ptype = self.params.wire_value(i)
         link.queue(link.codec.mav.param_value_encode(name.encode(), value, ptype, len(self.params), i))
 
-    def _on_param_request_list(self, link: _Link, msg, now_s: float) -> None:
+    def _on_param_request_list(self, link: _Link, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
-            return
+            return False
         for i in range(len(self.params)):
             self._param_value(link, i)
+        return True
 
-    def _on_param_request_read(self, link: _Link, msg, now_s: float) -> None:
+    def _on_param_request_read(self, link: _Link, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
-            return
+            return False
         i = msg.param_index if msg.param_index >= 0 else self.params.index_of(_param_name(msg.param_id))
         if i is None or not 0 <= i < len(self.params):
             self.counters.ignored_messages += 1
-            return
+            return False
         self._param_value(link, i)
+        return True
 
-    def _on_param_set(self, link: _Link, msg, now_s: float) -> None:
+    def _on_param_set(self, link: _Link, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
-            return
+            return False
         name = _param_name(msg.param_id)
         i = self.params.index_of(name)
         if i is None:
             self.counters.ignored_messages += 1
-            return
-        self.params.set_from_wire(name, msg.param_value, msg.param_type)
+            return False
+        accepted = self.params.set_from_wire(name, msg.param_value, msg.param_type)
+        if not accepted:
+            self.counters.bad_params += 1
         self._param_value(link, i)  # the value now in force, accepted or not
+        return accepted
 
     def _on_timesync(self, link: _Link, msg, now_s: float) -> None:
         if msg.tc1 == 0:  # a request: answer with our boot-relative time in ns
