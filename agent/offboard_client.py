@@ -25,7 +25,8 @@ reported and the client keeps streaming and listening; FAILED means a command wa
 for good (the reason is in the events).
 
 Bad input. Datagrams that do not parse, frames from other systems, telemetry with non-finite
-or absurd values (beyond ``_MAX_POSITION_M`` / ``_MAX_SPEED_MPS``) are ignored and counted
+or absurd values (beyond ``_MAX_POSITION_M`` / ``_MAX_SPEED_MPS`` / ``_MAX_RATE_RADPS``, or a
+quaternion far from unit length) are ignored and counted
 (:class:`ClientCounters`, :class:`~agent.mavlink_wire.WireCounters`). On UDP the client listens
 only to its vehicle's address once it knows it (the source of the target's heartbeat, or the
 ``udpout`` destination): datagrams from anywhere else are dropped and counted as
@@ -88,6 +89,7 @@ _AIRBORNE_STATES = (mavlink2.MAV_LANDED_STATE_IN_AIR, mavlink2.MAV_LANDED_STATE_
                     mavlink2.MAV_LANDED_STATE_LANDING)
 _MAX_POSITION_M = 1e5  # telemetry beyond 100 km of the local origin is corrupt, not a position
 _MAX_SPEED_MPS = 1e3
+_MAX_RATE_RADPS = 100.0  # body rates beyond this (16 turns a second) are corrupt
 _OFFBOARD_PHASES = (ClientPhase.TAKEOFF, ClientPhase.TRACKING, ClientPhase.SET_OFFBOARD, ClientPhase.ARMING,
                     ClientPhase.OVERRIDDEN)
 _PEER_SILENCE_S = 0.5  # PX4 streams telemetry at >= 30 Hz: half a second of silence means it is gone
@@ -302,24 +304,31 @@ class OffboardClient:
         except OSError:
             self.counters.link_errors += 1
             return
-        codec = self._codec
         for data, addr in chunks:
-            msgs = codec.decode_datagram(data) if transport.udp else codec.feed_stream(data)
-            if msgs:
-                now = self._clock()
-                if not self._from_vehicle(transport, addr, msgs, now):
-                    self._count_foreign(msgs)
-                    continue
-                with self._changed:
-                    for msg in msgs:
-                        try:
-                            if self._handle(msg, now) and transport.listening:
-                                transport.peer = addr  # the vehicle's address: answer it only
-                                self._peer_heard_t = now
-                        except Exception:  # a message the handlers choke on is dropped, never fatal
-                            self.counters.internal_errors += 1
-                            log.exception("offboard client: handling %s failed", msg.get_type())
-                    self._changed.notify_all()
+            self.handle_datagram(data, addr)
+
+    def handle_datagram(self, data: bytes, addr: tuple[str, int] | None) -> None:
+        """Decode and apply one datagram (or stream chunk) that arrived from ``addr``: the I/O
+        thread's work for each read. Fuzzers may call it from one other thread on a started
+        client that receives nothing else (the codec is not thread-safe)."""
+        transport = self._transport
+        msgs = self._codec.decode_datagram(data) if transport.udp else self._codec.feed_stream(data)
+        if not msgs:
+            return
+        now = self._clock()
+        if not self._from_vehicle(transport, addr, msgs, now):
+            self._count_foreign(msgs)
+            return
+        with self._changed:
+            for msg in msgs:
+                try:
+                    if self._handle(msg, now) and transport.listening:
+                        transport.peer = addr  # the vehicle's address: answer it only
+                        self._peer_heard_t = now
+                except Exception:  # a message the handlers choke on is dropped, never fatal
+                    self.counters.internal_errors += 1
+                    log.exception("offboard client: handling %s failed", msg.get_type())
+            self._changed.notify_all()
 
     def _from_vehicle(self, transport: MavlinkTransport, addr, msgs: list, now: float) -> bool:
         """Whether a datagram's frames come from the vehicle's address (see the module doc)."""
@@ -722,7 +731,9 @@ def _unusable(kind: str, msg) -> bool:
     if kind == "ATTITUDE_QUATERNION":
         q = (msg.q1, msg.q2, msg.q3, msg.q4)
         rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        return not (all(math.isfinite(x) for x in (*q, *rates)) and 0.25 < math.fsum(x * x for x in q) < 4.0)
+        return not (all(math.isfinite(x) for x in q) and all(math.isfinite(w) and abs(w) <= _MAX_RATE_RADPS
+                                                                for w in rates)
+                    and 0.25 < math.fsum(x * x for x in q) < 4.0)
     if kind == "HOME_POSITION":
         return not all(math.isfinite(x) and abs(x) <= _MAX_POSITION_M for x in (msg.x, msg.y, msg.z))
     return False

@@ -3,8 +3,7 @@
     covis bench fuzz [--inputs 1000000] [--config-inputs 20000] [--target decoder|config|all]
                      [--seed 1] [--differential-every 10] [--quick] [--json]
 
-Targets (``TARGETS``; the MAVLink endpoints are fuzzed by ``covis bench mavlink``'s owner and
-can register here as another target):
+Targets (``TARGETS``):
 
 * ``decoder``: ``--inputs`` byte strings from :func:`protocol.fuzzing.fuzz_inputs` (random
   bytes, byte- and msgpack-level mutations of valid encodings of every kind, crafted hostile
@@ -19,6 +18,10 @@ can register here as another target):
   :func:`protocol.config.loads_config`: only a config or a ConfigError may come out, and a
   loaded config must survive ``config_to_dict`` / ``config_from_dict``. Baseline: the same
   texts through ``tomllib.loads`` alone.
+* ``mavlink``: ``--mavlink-inputs`` datagrams per end of the offboard link (the simulated
+  vehicle and the agent's client) from :class:`agent.mavlink_fuzz.MavlinkFuzzer`, with a few
+  genuine ones mixed in; see :mod:`launch_scripts.fuzz_mavlink` for what counts as a crash.
+  Baseline: the same datagrams through the MAVLink framing alone.
 
 The report gives inputs per second, outcomes per error class, the crashes (must be 0) and
 the first crashing inputs (seed and index, so they can be reproduced).
@@ -47,6 +50,7 @@ from protocol.fuzzing import fuzz_inputs, seed_corpus
 
 DEFAULT_INPUTS = 1_000_000
 DEFAULT_CONFIG_INPUTS = 20_000
+DEFAULT_MAVLINK_INPUTS = 100_000
 MAX_SAMPLES = 5  # crashing inputs kept for the report
 
 # The real config classes users write: (module, class).
@@ -84,6 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"decoder inputs (default {DEFAULT_INPUTS:,})")
     parser.add_argument("--config-inputs", type=int, default=DEFAULT_CONFIG_INPUTS,
                         help=f"TOML documents per config class (default {DEFAULT_CONFIG_INPUTS:,})")
+    parser.add_argument("--mavlink-inputs", type=int, default=DEFAULT_MAVLINK_INPUTS,
+                        help=f"datagrams per MAVLink end (default {DEFAULT_MAVLINK_INPUTS:,})")
     parser.add_argument("--target", choices=(*TARGETS, "all"), default="all", help="what to fuzz (default all)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the input generators (default 1)")
     parser.add_argument("--differential-every", type=int, default=10, metavar="K",
@@ -207,14 +213,23 @@ def _load_outcome(cls: type, text: str) -> tuple[str, Any]:
 TARGETS: dict[str, Callable[[argparse.Namespace], FuzzResult]] = {
     "decoder": lambda a: fuzz_decoder(a.inputs, a.seed, a.differential_every),
     "config": lambda a: fuzz_configs(a.config_inputs, a.seed),
-    # "mavlink": random and mutated datagrams to the agent and vehicle endpoints (its owner adds it)
+    "mavlink": lambda a: _fuzz_mavlink(a),
 }
+
+
+def _fuzz_mavlink(args: argparse.Namespace) -> FuzzResult:
+    from launch_scripts.fuzz_mavlink import fuzz_mavlink
+
+    result = FuzzResult("mavlink")
+    fuzz_mavlink(min(args.mavlink_inputs, 2000) if args.quick else args.mavlink_inputs, args.seed, result)
+    return result
 
 
 def run(args: argparse.Namespace) -> BenchReport:
     if args.quick:
         args.inputs, args.config_inputs = min(args.inputs, 3000), min(args.config_inputs, 200)
-    for flag, value in (("--inputs", args.inputs), ("--config-inputs", args.config_inputs)):
+    for flag, value in (("--inputs", args.inputs), ("--config-inputs", args.config_inputs),
+                        ("--mavlink-inputs", args.mavlink_inputs)):
         if value < 1:
             raise ConfigError(flag, f"must be at least 1, got {value}")
     if args.differential_every < 0:
@@ -243,8 +258,8 @@ def run(args: argparse.Namespace) -> BenchReport:
     report.tables += [summary, outcomes]
     report.figures["crashes"] = sum(report.figures[t]["crashes"] for t in targets)
     report.figures["seed"] = args.seed
-    report.notes.append("baselines: msgpack.unpackb (decoder) and tomllib.loads (config) over the same inputs; "
-                        "generation time is not counted")
+    report.notes.append("baselines: msgpack.unpackb (decoder), tomllib.loads (config) and MAVLink framing alone "
+                        "(mavlink) over the same inputs; generation time is not counted")
     if "decoder" in targets:
         report.notes.append(f"decoder: every {args.differential_every or 'no'}-th input also decoded by the reference "
                             "path (full_validation=True); a different outcome is a crash")

@@ -396,31 +396,37 @@ class SimVehicleEndpoint:
         for link in self.links:
             for data, addr in link.receive(max_datagrams):
                 n += 1
-                if not self.vehicle.booted(now_s):
-                    self.counters.before_boot += 1
-                    continue
-                stranger = addr != link.remote
-                if stranger:
-                    link.flush(self.counters)  # what is queued belongs to the current peer
-                accepted = False
-                for msg in link.codec.decode_datagram(data):
-                    if msg._msgbuf[0] == 0xFD:
-                        link.v2 = True
-                    handler = self._handlers.get(msg.get_type())
-                    if handler is None:
-                        self.counters.ignored_messages += 1
-                        continue
-                    try:
-                        accepted |= bool(handler(link, msg, now_s))
-                    except Exception:  # a message a handler chokes on is dropped, never fatal to the host
-                        self.counters.handler_errors += 1
-                        log.exception("vehicle %d: handling %s failed", self.system_id, msg.get_type())
-                if stranger and accepted:
-                    link.remote = addr  # PX4 answers whoever it last heard from on this link
-                elif stranger:
-                    link.flush(self.counters, to=addr)  # answers to a refused sender go to it alone
+                self.handle_datagram(link, data, addr, now_s)
             link.flush(self.counters)
         return n
+
+    def handle_datagram(self, link: _Link, data: bytes, addr: tuple[str, int], now_s: float) -> bool:
+        """Handle one datagram that arrived on ``link`` from ``addr`` (poll's work for each one; also
+        for fuzzers that feed datagrams without sockets). True if a request in it was accepted."""
+        if not self.vehicle.booted(now_s):
+            self.counters.before_boot += 1
+            return False
+        stranger = addr != link.remote
+        if stranger:
+            link.flush(self.counters)  # what is queued belongs to the current peer
+        accepted = False
+        for msg in link.codec.decode_datagram(data):
+            if msg._msgbuf[0] == 0xFD:
+                link.v2 = True
+            handler = self._handlers.get(msg.get_type())
+            if handler is None:
+                self.counters.ignored_messages += 1
+                continue
+            try:
+                accepted |= bool(handler(link, msg, now_s))
+            except Exception:  # a message a handler chokes on is dropped, never fatal to the host
+                self.counters.handler_errors += 1
+                log.exception("vehicle %d: handling %s failed", self.system_id, msg.get_type())
+        if stranger and accepted:
+            link.remote = addr  # PX4 answers whoever it last heard from on this link
+        elif stranger:
+            link.flush(self.counters, to=addr)  # answers to a refused sender go to it alone
+        return accepted
 
     def update(self, now_s: float, state: QuadrotorState, on_ground: bool) -> VehicleCommand:
         """Update the vehicle with its true state, stream due telemetry, return the dynamics command."""
