@@ -163,6 +163,7 @@ def run(args: argparse.Namespace) -> BenchReport:
     folder = open_run_folder("alignment", args)
     outcomes = run_tasks(hover_run, tasks, workers=workers_of(args), progress=Progress("eval alignment", len(tasks)))
     runs = [o.value for o in outcomes if o.ok]
+    folder.save_raw(runs)
     failures = [{"task": dataclasses.asdict(t), "error": o.error} for t, o in zip(tasks, outcomes, strict=True)
                 if not o.ok]
     report = summarize(runs, args)

@@ -119,11 +119,21 @@ def command_line(name: str, args: argparse.Namespace, argv: Sequence[str] | None
 
 
 def provenance(command: str) -> dict[str, Any]:
-    """The command, commit (and whether tracked files differ from it), host and start time."""
+    """The command, commit (and whether tracked files differ from it), host and start time.
+
+    Outside a git checkout (an exported tree, ``git archive HEAD``, which is how the committed
+    tables are produced while others work in the checkout) the commit comes from a ``COMMIT``
+    file at the tree's root, written by whoever exported it.
+    """
     status = _git("status", "--porcelain", "--untracked-files=no")
+    commit = (_git("rev-parse", "HEAD") or "").strip() or None
+    source = "git checkout"
+    if commit is None and (REPO / "COMMIT").exists():
+        commit, status, source = (REPO / "COMMIT").read_text().strip(), "", "exported tree (git archive)"
     return {
         "command": command,
-        "commit": (_git("rev-parse", "HEAD") or "").strip() or None,
+        "commit": commit,
+        "source": source,
         "dirty": None if status is None else bool(status),
         "dirty_files": [] if not status else [line[3:] for line in status.splitlines()],
         "python": platform.python_version(),
@@ -142,6 +152,13 @@ class RunFolder:
     t0: float = field(default_factory=time.perf_counter)
     cpu0: float = field(default_factory=time.process_time)
     figures: list[Path] = field(default_factory=list)
+
+    def save_raw(self, runs: list[dict[str, Any]]) -> Path:
+        """The runs' records as soon as they exist (``runs-raw.json``), before any summary or figure
+        is made from them, so a long evaluation is never lost to a later failure."""
+        p = self.path / "runs-raw.json"
+        p.write_text(json.dumps(_jsonable(_plain(runs)), allow_nan=False))
+        return p
 
     def figure_path(self, stem: str) -> Path:
         p = self.path / f"{stem}.png"
@@ -174,7 +191,7 @@ class RunFolder:
         lines = [f"# covis eval {self.name}", "",
                  f"- command: `{pv['command']}`",
                  f"- seed: {seed}",
-                 f"- commit: `{pv['commit']}` ({dirty[pv['dirty']]})",
+                 f"- commit: `{pv['commit']}` ({dirty[pv['dirty']]}; {pv.get('source', 'git checkout')})",
                  f"- machine: {pv['machine']}, Python {pv['python']}",
                  f"- started {pv['started']}, took {timing['wall_s'] / 60:.1f} min", ""]
         for t in report.tables:

@@ -66,16 +66,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--k-perc", type=float, default=None,
                         help="perception weight of the perception-aware method (default: the planner's)")
     parser.add_argument("--candidates", type=int, default=100, help="candidates per planning step (default 100)")
+    parser.add_argument("--progress-floor", type=float, default=None,
+                        help="progress floor of the perception-aware method (default: the planner's)")
 
 
-def agent_config(method: str, k_perc: float | None, candidates: int) -> AgentConfig:
-    """The paper's planner setting (stated explicitly so a change of defaults cannot alter the protocol)."""
+def agent_config(method: str, k_perc: float | None, candidates: int,
+                 progress_floor: float | None = None) -> AgentConfig:
+    """The paper's planner setting (stated explicitly so a change of defaults cannot alter the protocol).
+
+    ``progress_floor`` (perception-aware only; None: the planner's default) is for ablations.
+    """
     base = AgentConfig()
     p = base.planner
     sampling = dataclasses.replace(p.sampling, n_traj=candidates, duration_min_s=1.0, duration_max_s=3.0)
     perception = dataclasses.replace(p.perception, n_poses=10)
     weight = 0.0 if method == "agnostic" else (PlannerConfig().k_perc if k_perc is None else k_perc)
-    planner = dataclasses.replace(p, k_perc=weight, sampling=sampling, perception=perception)
+    floor = p.progress_floor if progress_floor is None or method == "agnostic" else progress_floor
+    planner = dataclasses.replace(p, k_perc=weight, sampling=sampling, perception=perception, progress_floor=floor)
     loops = dataclasses.replace(base.loops, plan_period_s=0.1, comm_rate_hz=10.0)
     return dataclasses.replace(base, planner=planner, loops=loops)
 
@@ -96,13 +103,17 @@ def make_tasks(args: argparse.Namespace) -> tuple[list[FlightTask], dict[str, An
     if args.k_perc is not None and not args.k_perc > 0:
         raise ConfigError("--k-perc", "must be positive (0 is the agnostic baseline)")
     limits = {w: (25.0 if args.quick else time_limit_s(w)) for w in worlds}
-    configs = {m: agent_config(m, args.k_perc, args.candidates) for m in METHODS}
+    if args.progress_floor is not None and not 0.0 <= args.progress_floor < 1.0:
+        raise ConfigError("--progress-floor", "must be in [0, 1)")
+    configs = {m: agent_config(m, args.k_perc, args.candidates, args.progress_floor) for m in METHODS}
     tasks = [FlightTask(w, args.seed + k, m, configs[m], time_limit_s=limits[w], keep_trace=k == 0)
              for w in worlds for k in range(n) for m in METHODS]
     # Longest flights first, so that the pool's last tasks are short ones.
     tasks.sort(key=lambda t: -limits[t.world])
     info = {"worlds": list(worlds), "runs_per_setting": n, "time_limit_s": limits,
-            "k_perc_aware": configs["aware"].planner.k_perc, "candidates": args.candidates, "n_poses": 10,
+            "k_perc_aware": configs["aware"].planner.k_perc,
+            "progress_floor_aware": configs["aware"].planner.progress_floor,
+            "candidates": args.candidates, "n_poses": 10,
             "duration_range_s": [1.0, 3.0], "plan_period_s": 0.1, "agent_config": config_to_dict(configs["aware"])}
     return tasks, info
 
@@ -118,6 +129,7 @@ def run(args: argparse.Namespace) -> BenchReport:
             runs.append(o.value)
         else:
             failures.append({"world": task.world, "seed": task.seed, "label": task.label, "error": o.error})
+    folder.save_raw(runs)
     report = summarize(runs, info["worlds"], info)
     if failures:
         report.notes.append(f"{len(failures)} runs failed to execute and are excluded (see results.json 'failures')")

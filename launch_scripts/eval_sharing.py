@@ -78,6 +78,7 @@ def run(args: argparse.Namespace) -> BenchReport:
     folder = open_run_folder("sharing", args)
     outcomes = run_tasks(fly, tasks, workers=workers_of(args), progress=Progress("eval sharing", len(tasks)))
     runs = [o.value for o in outcomes if o.ok]
+    folder.save_raw(runs)
     failures = [{"seed": t.seed, "label": t.label, "error": o.error} for t, o in zip(tasks, outcomes, strict=True)
                 if not o.ok]
     report = summarize(runs, info)

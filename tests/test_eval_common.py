@@ -153,3 +153,14 @@ def test_run_folder_writes_results_with_provenance_and_publishes(tmp_path):
     assert "![plot](plot.png)" in md and "- a note" in md
     published = (tmp_path / "pub" / "demo.md").read_text()
     assert "![plot](demo/plot.png)" in published and (tmp_path / "pub" / "demo" / "plot.png").exists()
+
+
+def test_provenance_of_an_exported_tree_reads_its_commit_file(tmp_path, monkeypatch):
+    import launch_scripts.eval_common as ec
+
+    monkeypatch.setattr(ec, "_git", lambda *a: None)  # not a checkout
+    monkeypatch.setattr(ec, "REPO", tmp_path)
+    assert ec.provenance("covis eval x")["commit"] is None
+    (tmp_path / "COMMIT").write_text("a" * 40 + "\n")
+    pv = ec.provenance("covis eval x")
+    assert pv["commit"] == "a" * 40 and pv["dirty"] is False and "exported" in pv["source"]
