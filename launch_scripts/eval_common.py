@@ -243,9 +243,12 @@ class Progress:
         self._last = -math.inf
         self.failed = 0
 
-    def advance(self, n: int = 1, *, failed: bool = False) -> None:
+    def advance(self, n: int = 1, *, failed: bool = False, why: str = "") -> None:
         self.done += n
         self.failed += int(failed)
+        if failed and why:  # said at once: a long evaluation should not hide a failure until its end
+            last = [line for line in why.strip().splitlines() if line.strip()][-1:]
+            self.stream.write(f"{self.label}: a run failed: {last[0] if last else why}\n")
         self._draw(final=self.done >= self.total)
 
     def _draw(self, final: bool) -> None:
@@ -387,7 +390,7 @@ def run_tasks(fn: Callable[[Any], Any], tasks: Sequence[Any], *, workers: int = 
             except Exception:
                 out[k] = TaskOutcome(False, error=traceback.format_exc(limit=8))
             if progress is not None:
-                progress.advance(failed=not out[k].ok)
+                progress.advance(failed=not out[k].ok, why=out[k].error)
         return out  # type: ignore[return-value]
     saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
     os.environ.update(_SINGLE_THREAD_ENV)  # spawned children inherit it before importing numpy
@@ -420,7 +423,7 @@ def run_tasks(fn: Callable[[Any], Any], tasks: Sequence[Any], *, workers: int = 
                         False, error=value, attempts=attempts[k])
                     w.task = None
                     if progress is not None:
-                        progress.advance(failed=not ok)
+                        progress.advance(failed=not ok, why="" if ok else value)
                 else:
                     w.proc.join(timeout=5.0)
                     if w.proc.is_alive():  # its pipe broke but it lingers: replace it
@@ -433,7 +436,7 @@ def run_tasks(fn: Callable[[Any], Any], tasks: Sequence[Any], *, workers: int = 
                         why = f"the worker died {attempts[k]} times (last exit code {code})"
                         out[k] = TaskOutcome(False, error=why, attempts=attempts[k])
                         if progress is not None:
-                            progress.advance(failed=True)
+                            progress.advance(failed=True, why=why)
                     pool[i] = _Worker(ctx, fn)
     finally:
         for w in pool:
