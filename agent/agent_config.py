@@ -82,6 +82,11 @@ class BehaviourConfig:
     the no-sharing baseline). ``max_shared_features``: cap of the published map (the nearest
     features are kept). ``takeoff_altitude_m``: climb to this height above the start.
     ``recovery_turn_rad``: when nothing is feasible at rest, turn in place by this much (0: never).
+    ``goal_approach_radius_m``: within this distance of the goal, a best candidate that makes
+    no progress (the goal out of view, so no stop at it passes the depth check) is not flown:
+    the agent brakes and turns to face the goal, then plans again (0: never; see
+    :meth:`agent.core.AgentCore.propose_plan`). ``facing_tolerance_rad``: facing the goal to within
+    this, the agent plans normally whatever the candidates' progress.
     ``max_clock_skew_s``: neighbours' messages stamped further ahead of this agent's clock are
     dropped (clocks are synchronised; a future stamp would shadow the sender's genuine messages).
     ``resume_settle_timeout_s``: after the vehicle is back under control, hold at most this long
@@ -103,6 +108,8 @@ class BehaviourConfig:
     takeoff_altitude_m: float = 1.5
     hover_plan_duration_s: float = 1.0
     recovery_turn_rad: float = 0.785
+    goal_approach_radius_m: float = 2.0
+    facing_tolerance_rad: float = 0.3
     max_clock_skew_s: float = 0.5
     resume_settle_timeout_s: float = 10.0
     max_relaunches: int = 3
@@ -112,7 +119,7 @@ class BehaviourConfig:
                      "depth_timeout_s", "takeoff_altitude_m", "hover_plan_duration_s", "max_clock_skew_s"):
             require(getattr(self, name) > 0.0, name, "must be positive")
         for name in ("hover_before_land_s", "switch_margin", "min_remaining_s", "recovery_turn_rad",
-                     "resume_settle_timeout_s"):
+                     "resume_settle_timeout_s", "goal_approach_radius_m", "facing_tolerance_rad"):
             require(getattr(self, name) >= 0.0, name, "must be non-negative")
         require(self.max_shared_features >= 1, "max_shared_features", "must be at least 1")
         require(self.max_relaunches >= 0, "max_relaunches", "must be non-negative")

@@ -234,14 +234,21 @@ def _clamped_positions(traj: MinJerkTrajectory, owner: np.ndarray, t: np.ndarray
     return p
 
 
-def neighbour_distance_bound(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, start_rel_s: float,
-                             spacing_m: float, speed_bound=None, nb_speed_bound: float | None = None) -> np.ndarray:
-    """A lower bound on each candidate's minimum distance to one neighbour (m), ``(n,)``.
+def neighbour_separation(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, start_rel_s: float,
+                         spacing_m: float, speed_bound=None, nb_speed_bound: float | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sampled separation of each candidate from one neighbour: ``(bound, min_sampled, start)``,
+    each ``(n,)`` in metres.
 
+    ``bound``: a lower bound on the true minimum distance over the window (module docstring).
+    Between two samples the relative position moves by at most ``step``, so the distance there
+    is at least ``(d_i + d_{i+1} - step) / 2``; the bound is the least of these over the
+    intervals (never below the least sample less half a step). ``min_sampled``: the least
+    sampled distance; ``start``: the distance now (the first sample, exact).
     ``nb_traj`` holds one trajectory that starts ``start_rel_s`` from now (negative: it started
-    earlier). See the module docstring for the time window and the bound. Each candidate gets
-    its own sample count, so its bound does not depend on the rest of the batch.
-    ``speed_bound (n,)`` and ``nb_speed_bound``: optional upper bounds on the speeds.
+    earlier). Each candidate gets its own sample count, so its figures do not depend on the
+    rest of the batch. ``speed_bound (n,)`` and ``nb_speed_bound``: optional upper bounds on the
+    speeds.
     """
     if nb_traj.n != 1:
         raise InputError("neighbour.trajectory", "expected a single trajectory")
@@ -255,9 +262,20 @@ def neighbour_distance_bound(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory
     t = (np.arange(owner.size) - first[owner]) / (counts[owner] - 1) * horizon[owner]  # time from now
     p = _clamped_positions(traj, owner, t)
     q = _clamped_positions(nb_traj, np.zeros_like(owner), t - start_rel_s)
-    d = np.minimum.reduceat(np.linalg.norm(p - q, axis=1), first)
+    d = np.linalg.norm(p - q, axis=1)
     step = v_rel * horizon / (counts - 1)
-    return d - 0.5 * step
+    pair = 0.5 * (d[:-1] + d[1:] - step[owner[:-1]])
+    pair[owner[:-1] != owner[1:]] = np.inf  # no interval between two candidates' samples
+    # Every candidate has at least two samples, so each segment of ``pair`` holds an interval.
+    bound = np.minimum.reduceat(pair, first) if pair.size else np.full(traj.n, np.inf)
+    return bound, np.minimum.reduceat(d, first), d[first]
+
+
+def neighbour_distance_bound(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, start_rel_s: float,
+                             spacing_m: float, speed_bound=None, nb_speed_bound: float | None = None) -> np.ndarray:
+    """A lower bound on each candidate's minimum distance to one neighbour (m), ``(n,)``
+    (see :func:`neighbour_separation`)."""
+    return neighbour_separation(traj, nb_traj, start_rel_s, spacing_m, speed_bound, nb_speed_bound)[0]
 
 
 def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spacing_m: float,
@@ -268,6 +286,13 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
     speed_bound)`` tuples. Most candidates are far from a neighbour: a coarse bound (step up to
     1 m) proves them clear; the rest get the fine bound. Either is a lower bound on the true
     distance, so a pass is sound.
+
+    Escape. Two vehicles that are already closer than ``d_safe_m`` plus half a sample step
+    (brought there by estimation error or a neighbour's late change of plan) could never pass
+    the bound, not even by moving apart, and would hold face to face for ever. Such a candidate
+    also passes when it does not approach the neighbour: no sample nearer than the distance now,
+    and the bound no more than half a step below it (the most the path can dip between two
+    samples). Approaching is never allowed, so the rule cannot bring two vehicles closer.
     """
     ok = np.ones(traj.n, dtype=bool)
     speeds = _speed_bound(traj, speed_bound)
@@ -278,6 +303,8 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
         todo = np.flatnonzero(neighbour_distance_bound(traj, nb_traj, start_rel_s, coarse, speeds, nb_speed) < d_safe_m)
         todo = todo[ok[todo]]
         if todo.size:
-            ok[todo] = neighbour_distance_bound(traj.take(todo), nb_traj, start_rel_s, spacing_m, speeds[todo],
-                                                nb_speed) >= d_safe_m
+            bound, nearest, now = neighbour_separation(traj.take(todo), nb_traj, start_rel_s, spacing_m, speeds[todo],
+                                                       nb_speed)
+            receding = nearest >= now  # then the bound is at least ``now`` less half a step
+            ok[todo] = (bound >= d_safe_m) | receding
     return ok

@@ -190,7 +190,8 @@ class AgentCore:
         return T_V_B
 
     def on_feature_map(self, msg: FeatureMap, now_ns: int) -> bool:
-        return self.neighbours.ingest_map(msg, now_ns)
+        vio = self._own.vio  # maps are stamped on the sensors' clock: judge their age on ours
+        return self.neighbours.ingest_map(msg, now_ns, None if vio is None else vio.stamp_ns)
 
     def on_trajectory(self, msg: TrajectoryPlan, now_ns: int) -> bool:
         return self.neighbours.ingest_plan(msg, now_ns)
@@ -442,6 +443,8 @@ class AgentCore:
             record.update(r_goal=float(result.scores.r_goal[result.index]),
                           r_perc=float(result.scores.r_perc[result.index]), total=best,
                           visible=result.visible_counts, covisible=result.covisible_counts)
+            if record["r_goal"] <= 0.0 and self._should_face_goal(p_est, T_W_B):
+                return self._face_goal(now_ns, record, result)
             if current is not None and best <= current[1] + b.switch_margin:
                 record.update(decision=Decision.KEEP.value, current_total=current[1])
                 return PlanProposal(now_ns, Decision.KEEP, None, record, result)
@@ -521,6 +524,46 @@ class AgentCore:
                         self._next_seq("plan"), b.hover_plan_duration_s)
         record["decision"] = Decision.TURN.value
         self.counters["recovery_turns"] += 1
+        return PlanProposal(now_ns, Decision.TURN, new, record, result)
+
+    def _should_face_goal(self, p_est: np.ndarray, T_W_B: np.ndarray) -> bool:
+        """Near the goal and not facing it. Candidates end in the camera's view, and a stop at a
+        goal out of view fails the depth check, so an agent that passes its goal (or arrives
+        beside it) would otherwise circle it with candidates that recede from it."""
+        b = self.config.behaviour
+        offset = self.goal_W - p_est
+        if not b.goal_approach_radius_m or float(np.linalg.norm(offset)) > b.goal_approach_radius_m:
+            return False
+        if float(np.hypot(offset[0], offset[1])) <= b.goal_tolerance_m:
+            return False  # straight above or below: facing it means nothing
+        to_goal = float(np.arctan2(offset[1], offset[0]))
+        return abs(float(wrap_angle(to_goal - yaw_of(T_W_B[:3, :3])))) > b.facing_tolerance_rad
+
+    def _face_goal(self, now_ns: int, record: dict, result: PlanResult) -> PlanProposal:
+        """Brake to rest, then turn in place towards the goal (see :meth:`_should_face_goal`)."""
+        record.update(reason="facing_goal")
+        active = self.active
+        if active is not None and active.kind is PlanKind.BRAKE and now_ns < active.end_ns:
+            record["decision"] = Decision.KEEP.value
+            return PlanProposal(now_ns, Decision.KEEP, None, record, result)
+        if active is None:
+            est = self.estimate(now_ns)
+            p, v, a, yaw = est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
+        else:
+            p, v, a, yaw = active.reference(now_ns)
+        if active is None or active.kind is PlanKind.PLANNED or float(np.linalg.norm(v)) > 0.05:
+            new = ActivePlan(brake_trajectory(p, v, a, self.config.planner.limits), now_ns, YawPolicy.HOLD, yaw,
+                             self._next_seq("plan"), PlanKind.BRAKE)
+            record["decision"] = Decision.BRAKE.value
+            self.counters["approach_brakes"] += 1
+            return PlanProposal(now_ns, Decision.BRAKE, new, record, result)
+        to_goal = float(np.arctan2(self.goal_W[1] - p[1], self.goal_W[0] - p[0]))
+        if abs(float(wrap_angle(to_goal - yaw))) <= 1e-3:  # already commanded: the vehicle is turning
+            record["decision"] = Decision.KEEP.value
+            return PlanProposal(now_ns, Decision.KEEP, None, record, result)
+        new = hold_plan(p, to_goal, now_ns, self._next_seq("plan"), self.config.behaviour.hover_plan_duration_s)
+        record["decision"] = Decision.TURN.value
+        self.counters["approach_turns"] += 1
         return PlanProposal(now_ns, Decision.TURN, new, record, result)
 
     def _hover_proposal(self, now_ns: int, record: dict) -> PlanProposal:

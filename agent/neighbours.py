@@ -7,12 +7,14 @@ changes nothing. Ordering is by stamp first so that a neighbour that restarted (
 starts again at 0, its clock does not go back) is accepted at once.
 
 Age. Clocks are synchronised across the swarm (see :mod:`agent.runtime`), so a message's own
-stamp tells how old it is. A map stamped more than ``timeout_s`` ago, or a trajectory that
-ended more than ``timeout_s`` ago, is stale: dropped, counted, and it does not count as hearing
-from the sender (a replay of captured traffic cannot keep a dead neighbour alive, nor bring
-back one that left). A message stamped more than ``max_clock_skew_s`` in the future is dropped
-too: accepted, it would make every genuine message of that sender look out of order until the
-clock caught up.
+stamp tells how old it is. A map stamped more than ``timeout_s`` before the receiver's sensor
+clock (its own latest VIO stamp, or ``now`` if that is earlier: a simulator that cannot keep
+real time stamps every agent's frames late alike), or a trajectory that ended more than
+``timeout_s`` ago, is stale: dropped, counted, and it does not count as hearing from the sender
+(a replay of captured traffic cannot keep a dead neighbour alive, nor bring back one that
+left). A message stamped more than ``max_clock_skew_s`` in the future is dropped too: accepted,
+it would make every genuine message of that sender look out of order until the clock caught
+up.
 
 Liveness. A neighbour is live while its liveliness token exists (when presence is known) and
 it was heard from within ``timeout_s`` (local arrival time): a process that hangs keeps its
@@ -78,11 +80,15 @@ class NeighbourTable:
         self.counters[f"{kind}_accepted"] += 1
         return True
 
-    def ingest_map(self, msg: FeatureMap, now_ns: int) -> bool:
-        """Store a neighbour's map; False if it was dropped (own, future, stale, duplicate, out of order)."""
+    def ingest_map(self, msg: FeatureMap, now_ns: int, sensor_clock_ns: int | None = None) -> bool:
+        """Store a neighbour's map; False if it was dropped (own, future, stale, duplicate, out of order).
+
+        ``sensor_clock_ns``: the receiver's own latest sensor stamp, against which the map's age is
+        judged when it is earlier than ``now_ns`` (see the module docstring)."""
         old = self._table[msg.agent].map_key if msg.agent in self._table else (-1, -1)
         key = (msg.stamp_ns, msg.seq)
-        if not self._admit(msg.agent, old, key, "map", now_ns, msg.stamp_ns):
+        lag_ns = 0 if sensor_clock_ns is None else max(0, now_ns - sensor_clock_ns)
+        if not self._admit(msg.agent, old, key, "map", now_ns, msg.stamp_ns + lag_ns):
             return False
         st = self._table[msg.agent]
         st.feature_map, st.map_key = msg, key

@@ -441,7 +441,8 @@ class OffboardClient:
     def _request_rates(self) -> None:
         for name, rate in self.config.telemetry_rates_hz:
             msg_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")
-            self._queue_command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate), lambda r: None)
+            interval_us = 1e6 / rate if rate > 0 else -1.0  # -1: stop sending it
+            self._queue_command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us), lambda r: None)
 
     # --- the tick (I/O thread) ------------------------------------------------------------------
 

@@ -87,7 +87,10 @@ class OffboardClientConfig:
     slot setpoint that was not refreshed is replaced by a hold at its position.
     Flight: ``takeoff_altitude_m`` above the start point, climbing at ``takeoff_speed_mps``,
     done within ``takeoff_tolerance_m``. ``telemetry_rates_hz``: SET_MESSAGE_INTERVAL requests
-    sent on connection (empty: keep the vehicle's rates).
+    sent on connection (empty: keep the vehicle's rates); a rate of 0 turns a stream off. By
+    default the streams the client reads are set and the ones PX4's onboard link sends but the
+    client never reads (ATTITUDE at 100 Hz, GLOBAL_POSITION_INT, GPS_RAW_INT) are turned off:
+    less to decode on the companion computer, less to carry on a radio or serial link.
     """
 
     url: str = "udpin:0.0.0.0:14540"
@@ -112,7 +115,9 @@ class OffboardClientConfig:
     takeoff_speed_mps: float = 1.0
     takeoff_tolerance_m: float = 0.15
     reclaim: ReclaimPolicy = ReclaimPolicy.AFTER_LINK_LOSS
-    telemetry_rates_hz: tuple[tuple[str, float], ...] = (("LOCAL_POSITION_NED", 30.0), ("ATTITUDE_QUATERNION", 50.0))
+    telemetry_rates_hz: tuple[tuple[str, float], ...] = (
+        ("LOCAL_POSITION_NED", 30.0), ("ATTITUDE_QUATERNION", 50.0),
+        ("ATTITUDE", 0.0), ("GLOBAL_POSITION_INT", 0.0), ("GPS_RAW_INT", 0.0))
 
     def __post_init__(self):
         require(bool(self.url), "url", "must not be empty")
@@ -130,7 +135,7 @@ class OffboardClientConfig:
         require(len(self.local_origin_W) == 3, "local_origin_W", "must have 3 values")
         for msg, rate in self.telemetry_rates_hz:
             require(hasattr(mavlink2, f"MAVLINK_MSG_ID_{msg}"), "telemetry_rates_hz", f"unknown message {msg!r}")
-            require(rate > 0, "telemetry_rates_hz", f"rate of {msg} must be positive")
+            require(rate >= 0, "telemetry_rates_hz", f"rate of {msg} must be non-negative (0: off)")
 
 
 @dataclass(frozen=True)

@@ -8,9 +8,10 @@ Threads:
 * The offboard client's I/O thread streams setpoints at 50 Hz. It samples the core's current
   trajectory through a provider callback at each send; the core swaps its plan as one object,
   so the provider always sees a consistent plan.
-* The main thread runs the agent's loops, each on its own clock: ingest (whenever the inbox
-  has news), communication (10 Hz), planning (every 0.1 s), status (1 Hz) and the vehicle
-  phases (take off when VIO and depth arrive, land at the goal, end when landed). A planning
+* The main thread runs the agent's loops, each on its own clock: communication (10 Hz),
+  planning (every 0.1 s), status (1 Hz), and before each of them ingest (the newest of each
+  kind from the inbox) and the vehicle phases (take off when VIO and depth arrive, land at the
+  goal, end when landed; at least at 20 Hz). A planning
   step that overruns its budget is discarded and logged; the previous trajectory continues.
 
 Times are wall-clock nanoseconds (``time.time_ns``), the clock the VIO stamps and every
@@ -117,6 +118,7 @@ class AgentRuntime:
         self.relaunches = 0
         self._link_losses_at_launch = 0  # the client's link-loss count when the vehicle last took off
         self._waiting_since: float | None = None  # waiting for a vehicle in someone else's hands
+        self._armed_on_ground_since: float | None = None  # ... that is armed on the ground
         self.loss_counters: collections.Counter[str] = collections.Counter()
 
     def _lossy(self, kind: MessageKind):
@@ -207,7 +209,11 @@ class AgentRuntime:
                 self._status(transport, client)
             wait = min(next_comm, next_plan, next_status) - time.monotonic()
             if wait > 0:
-                self.inbox.wait(timeout_s=min(wait, 0.05))
+                # Sleep to the next deadline (at most 50 ms: vehicle phases are checked at 20 Hz or
+                # more). Arrivals wait in the inbox until then: every loop reads the newest of each
+                # kind before using it, and waking for each of a swarm's ~20 messages per agent and
+                # second would only cost CPU.
+                time.sleep(min(wait, 0.05))
 
     def _ingest(self) -> None:
         core = self.core
@@ -236,8 +242,10 @@ class AgentRuntime:
             if self._held_by_another(tel):
                 if self._waiting_since is None:
                     self._waiting_since = time.monotonic()
-                    log.warning("%s: vehicle airborne in %s: taking off once it has landed", self.o.agent, tel.mode)
-                    self.record.write("phase", mode="waiting", reason=f"vehicle airborne in {tel.mode}",
+                    where = "on the ground" if tel.landed_state == _MAV_LANDED_STATE_ON_GROUND else "airborne"
+                    log.warning("%s: vehicle armed %s in %s: taking off once it has landed and disarmed",
+                                self.o.agent, where, tel.mode)
+                    self.record.write("phase", mode="waiting", reason=f"vehicle armed {where} in {tel.mode}",
                                       t_ns=time.time_ns())
             else:
                 self._launch(client, "start")
@@ -271,11 +279,24 @@ class AgentRuntime:
         return None
 
     def _held_by_another(self, tel: VehicleTelemetry) -> bool:
-        """The vehicle is armed off the ground under a mode that is not ours (a fail-safe or a pilot),
-        and the policy says not to take it over in the air."""
+        """The vehicle is armed under a mode that is not ours (a fail-safe or a pilot), and the
+        policy says not to take it over.
+
+        In the air, or not yet reported, we wait for it to come down. Armed on the ground after a
+        fail-safe landing, we wait for its auto-disarm (PX4's COM_DISARM_LAND, 2 s by default):
+        arming it again at once would start our take-off on a landing timer that is already
+        running, and the autopilot would disarm it mid-spool-up. A vehicle that stays armed on
+        the ground for ``_GROUND_ARMED_WAIT_S`` (auto-disarm off) is taken over anyway."""
         if self.o.mavlink.reclaim is ReclaimPolicy.ALWAYS or not tel.armed or tel.mode == "OFFBOARD":
+            self._armed_on_ground_since = None
             return False
-        return tel.landed_state != _MAV_LANDED_STATE_ON_GROUND  # in the air, or not yet reported
+        if tel.landed_state != _MAV_LANDED_STATE_ON_GROUND:
+            self._armed_on_ground_since = None
+            return True
+        now = time.monotonic()
+        if self._armed_on_ground_since is None:
+            self._armed_on_ground_since = now
+        return now - self._armed_on_ground_since < _GROUND_ARMED_WAIT_S
 
     def _launch(self, client: OffboardClient, why: str) -> None:
         client.fly()
@@ -376,7 +397,19 @@ class AgentRuntime:
         out.update(self.loss_counters)
         return out
 
+    def _forget_silent_senders(self) -> None:
+        """Drop inbox slots of senders that are neither neighbours nor heard from lately. Each slot
+        holds a whole message (a map is up to ~200 kB); ids that come and go (restarts, rogues)
+        must not pile them up."""
+        known = set(self.core.neighbours.ids()) | {self.o.agent}
+        cutoff = time.time_ns() - int(self.o.config.behaviour.neighbour_timeout_s * 1e9)
+        for kind in (MessageKind.FEATURES, MessageKind.TRAJECTORY):
+            for agent, entry in self.inbox.snapshot(kind).items():
+                if agent not in known and entry.received_ns < cutoff:
+                    self.inbox.discard(agent)
+
     def _status(self, transport: Transport, client: OffboardClient) -> None:
+        self._forget_silent_senders()
         tel = client.telemetry()
         health = HealthFlags.NONE
         if tel.link_ok:
@@ -393,6 +426,7 @@ class AgentRuntime:
 
 
 _MAV_LANDED_STATE_ON_GROUND = 1
+_GROUND_ARMED_WAIT_S = 5.0  # > PX4's default COM_DISARM_LAND (2 s), with margin for its hysteresis
 
 
 def _advance(deadline: float, period: float, now: float) -> float:

@@ -13,9 +13,11 @@ addressed to another system or component are ignored and counted, as are malform
 refused type masks and unsupported frames, and infinite or absurd values. Nothing received
 can raise out of :meth:`poll`. A link follows a new address only when a datagram from there
 carries a request it accepts (a command for it with sane parameters, a valid setpoint, a
-parameter request or mode change for it): garbage, frames for other systems and refused
-requests do not redirect its telemetry away from its client, and what is answered to such a
-sender (e.g. a DENIED ACK) goes to that sender only.
+parameter request or mode change for it), or a heartbeat while its current peer has been
+silent for ``_PEER_SILENCE_S`` (a client that connects with ``udpout`` only announces itself
+until it hears the vehicle): garbage, frames for other systems, refused requests and
+heartbeats of strangers beside a live client do not redirect its telemetry away from that
+client, and what is answered to such a sender (e.g. a DENIED ACK) goes to that sender only.
 
 The endpoint does not own the vehicle's dynamics: the host (the world server, or
 :class:`sim_world.px4_runner.SimPx4Runner` for tests and benchmarks) calls, once per control step,
@@ -75,6 +77,7 @@ log = logging.getLogger("covis.sim.mavlink")
 
 COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
 _MAX_DATAGRAM = 1400  # bytes per outgoing datagram (frames are packed like PX4 does, under the MTU)
+_PEER_SILENCE_S = 3.0  # a peer not heard for this long may be replaced by a heartbeat from elsewhere
 # Setpoint and command values beyond these are corrupt or hostile, not a flight: refused.
 MAX_POSITION_M = 1e5
 MAX_SPEED_MPS = 1e3
@@ -185,6 +188,7 @@ class _Link:
         self.sock.bind(local)
         self.codec = MavlinkCodec(system_id, COMPONENT_ID)
         self.remote = remote
+        self.heard_s: float | None = None  # when a valid frame last came from ``remote``
         self.v2 = False  # MAV_PROTO_VER 0: MAVLink 1 until the peer speaks MAVLink 2
         self._default_rates = {getattr(mavlink2, f"MAVLINK_MSG_ID_{n}"): r for n, r in rates}
         self.intervals: dict[int, float] = {}
@@ -409,10 +413,13 @@ class SimVehicleEndpoint:
         stranger = addr != link.remote
         if stranger:
             link.flush(self.counters)  # what is queued belongs to the current peer
-        accepted = False
+        accepted = heartbeat = False
         for msg in link.codec.decode_datagram(data):
             if msg._msgbuf[0] == 0xFD:
                 link.v2 = True
+            if not stranger:
+                link.heard_s = now_s
+            heartbeat |= msg.get_type() == "HEARTBEAT"
             handler = self._handlers.get(msg.get_type())
             if handler is None:
                 self.counters.ignored_messages += 1
@@ -422,8 +429,13 @@ class SimVehicleEndpoint:
             except Exception:  # a message a handler chokes on is dropped, never fatal to the host
                 self.counters.handler_errors += 1
                 log.exception("vehicle %d: handling %s failed", self.system_id, msg.get_type())
-        if stranger and accepted:
-            link.remote = addr  # PX4 answers whoever it last heard from on this link
+        # PX4 answers whoever it last heard from on this link: a sender of an accepted request,
+        # or of a heartbeat while the current peer is silent (a client that only announces
+        # itself, as a ``udpout`` one does before it has heard the vehicle, must be found).
+        silent = link.heard_s is None or now_s - link.heard_s > _PEER_SILENCE_S
+        if stranger and (accepted or (heartbeat and silent)):
+            link.remote = addr
+            link.heard_s = now_s
         elif stranger:
             link.flush(self.counters, to=addr)  # answers to a refused sender go to it alone
         return accepted

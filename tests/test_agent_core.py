@@ -180,6 +180,57 @@ def test_brakes_to_rest_when_nothing_is_free():
     assert core.status(2 * S).health & 128  # NO_FEASIBLE_PLAN
 
 
+def test_a_neighbour_blocking_every_candidate_at_the_end_of_the_plan_makes_it_turn_not_hold():
+    """Every candidate heads into a neighbour hovering ahead: once the plan is over (its tail is
+    no longer defended), brake, then turn to look elsewhere rather than hold for ever."""
+    scene = WallScene()
+    core = flying_core(scene, goal=(30.0, 0.0, 1.5))
+    assert step(core, scene, 2 * S, 1).decision is Decision.NEW
+    end_ns = core.active.end_ns
+    p_end, _, _, yaw = core.active.reference(end_ns)
+    ahead = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    z = np.zeros(3)
+    t = end_ns + S // 10
+    blocker = TrajectoryPlan(agent="a1", seq=0, t_start_ns=t - S, duration_s=30.0, p0=p_end + 0.75 * ahead, v0=z,
+                             a0=z, alpha=z, beta=z, gamma=z, yaw_policy="hold", yaw_rad=float(yaw) + np.pi)
+    assert core.on_trajectory(blocker, t)
+    decisions = []
+    for k in range(40):
+        tk = t + k * S // 10
+        prop = step(core, scene, tk, 2 + k)
+        decisions.append(prop.decision)
+        if prop.decision is Decision.TURN:
+            break
+    assert decisions[0] is Decision.BRAKE, decisions  # the plan is over: not kept
+    assert Decision.TURN in decisions, decisions
+
+
+def _fly_to_goal_behind(config, steps=60):
+    scene = WallScene()
+    core = flying_core(scene, goal=(-1.2, 0.4, 1.5), config=config)  # behind: the camera faces +x
+    decisions = []
+    for k in range(steps):
+        prop = step(core, scene, 2 * S + k * S // 10, 1 + k)
+        decisions.append(prop.decision)
+        if core.mode is AgentMode.HOVER:
+            break
+    return core, decisions
+
+
+def test_an_agent_beside_or_past_its_goal_turns_to_face_it_and_arrives():
+    """The goal out of view: no stop at it passes the depth check and every frustum candidate
+    recedes. The agent brakes, turns to face the goal, and then stops at it."""
+    core, decisions = _fly_to_goal_behind(AgentConfig())
+    assert core.mode is AgentMode.HOVER, decisions
+    assert Decision.TURN in decisions and core.counters["approach_turns"] >= 1
+    turn = decisions.index(Decision.TURN)
+    assert Decision.NEW in decisions[turn:]  # the stop at the goal, planned once in view
+    # Without the rule it does not arrive in the same time (it wanders off with the view).
+    off = AgentConfig(behaviour=BehaviourConfig(goal_approach_radius_m=0.0))
+    core_off, decisions_off = _fly_to_goal_behind(off)
+    assert core_off.mode is not AgentMode.HOVER, decisions_off
+
+
 def test_goal_reached_then_hover_then_land():
     scene = WallScene()
     cfg = AgentConfig(behaviour=BehaviourConfig(hover_before_land_s=1.0))

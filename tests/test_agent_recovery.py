@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import pickle
+import time
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from agent.offboard_types import ClientCounters, ClientPhase, OffboardClientConf
 from agent.runtime import AgentOptions, AgentRuntime
 from launch_scripts import cmd_agent
 from protocol.errors import ConfigError
-from protocol.messages import AgentMode, FeatureMap, TrajectoryPlan
+from protocol.messages import AgentMode, FeatureMap, MessageKind, TrajectoryPlan
 from sim_world import snapshot as snapshots
 from sim_world.server import Ring
 from sim_world.world import SimConfig, World
@@ -57,6 +58,16 @@ def test_stale_and_future_messages_are_dropped_without_keeping_a_neighbour_alive
     later = now + 2 * S
     assert not nt.ingest_map(_map("a1", 8, now + S // 4), later)
     assert nt.prune(later) == ["a1"]
+
+
+def test_map_age_is_judged_on_the_receivers_sensor_clock_when_that_lags():
+    """A simulator that cannot keep real time stamps every agent's frames late alike."""
+    nt = NeighbourTable("a0", timeout_s=1.0)
+    now, lag = 100 * S, 3 * S
+    assert nt.ingest_map(_map("a1", 0, now - lag - S // 2), now, sensor_clock_ns=now - lag)
+    assert not nt.ingest_map(_map("a1", 1, now - lag - 2 * S), now, sensor_clock_ns=now - lag)
+    assert not nt.ingest_map(_map("a1", 2, now - 2 * S), now, sensor_clock_ns=now + S)  # no lag: wall clock
+    assert nt.counters["map_stale"] == 2
 
 
 # --- core: waypoints, suspension, relaunch ---------------------------------------------------
@@ -186,6 +197,8 @@ def test_a_restarted_agent_waits_for_a_vehicle_in_a_fail_safe_then_takes_off():
     assert rt._vehicle_phases(client) is None
     assert client.flown == 0 and rt.core.mode is AgentMode.INIT
     assert [ln["mode"] for ln in rt.record.lines] == ["waiting"]
+    client.tel.update(armed=True, mode="AUTO_LAND", landed_state=1)  # down, its auto-disarm timer running
+    assert rt._vehicle_phases(client) is None and client.flown == 0
     client.tel.update(armed=False, mode="AUTO_LOITER", landed_state=1)  # landed and disarmed
     rt._vehicle_phases(client)
     assert client.flown == 1 and rt.core.mode is AgentMode.TAKEOFF
@@ -199,6 +212,19 @@ def test_a_restarted_agent_waits_for_a_vehicle_in_a_fail_safe_then_takes_off():
     client3.tel.update(armed=True, mode="OFFBOARD", landed_state=2)
     rt3._vehicle_phases(client3)
     assert client3.flown == 1
+
+
+def test_a_vehicle_left_armed_on_the_ground_is_taken_over_after_a_bounded_wait(monkeypatch):
+    """Auto-disarm off (COM_DISARM_LAND < 0): the agent must not wait for ever."""
+    from agent import runtime as runtime_module
+
+    rt, client = _runtime(), FakeClient()
+    client.tel.update(armed=True, mode="AUTO_LAND", landed_state=1)
+    rt._vehicle_phases(client)
+    assert client.flown == 0 and "on the ground" in rt.record.lines[-1]["reason"]
+    monkeypatch.setattr(runtime_module, "_GROUND_ARMED_WAIT_S", 0.0)
+    rt._vehicle_phases(client)
+    assert client.flown == 1 and rt.core.mode is AgentMode.TAKEOFF
 
 
 def _flying(rt, client):
@@ -251,6 +277,20 @@ def test_a_landing_after_a_lost_link_is_relaunched_a_pilots_landing_ends_the_run
         codes.append(rt3._vehicle_phases(client3))
         client3.phase = ClientPhase.IDLE
     assert codes == [None] * rt3.o.config.behaviour.max_relaunches + [4]
+
+
+def test_silent_senders_leave_the_inbox():
+    rt = _runtime()
+    old, fresh = time.time_ns() - 5 * S, time.time_ns()
+    rt.inbox._clock = lambda: old
+    rt.inbox.put(_map("rogue-1", 0, old))
+    rt.inbox.put(_plan("a1", 0, old))
+    rt.inbox._clock = lambda: fresh
+    rt.inbox.put(_map("a2", 0, fresh))
+    rt.core.neighbours.ingest_plan(_plan("a1", 1, fresh), fresh)  # a1 is a neighbour: kept
+    rt._forget_silent_senders()
+    assert set(rt.inbox.snapshot(MessageKind.FEATURES)) == {"a2"}
+    assert set(rt.inbox.snapshot(MessageKind.TRAJECTORY)) == {"a1"}
 
 
 def test_waypoint_flags():

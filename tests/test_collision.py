@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from agent.camera import CameraConfig
 from agent.collision import (
     DepthView,
     inter_agent_clear,
     neighbour_distance_bound,
+    neighbour_separation,
     path_samples,
     peak_speed,
     static_free,
@@ -97,6 +99,35 @@ def test_inter_agent_distances():
                                                      1.0, vf=[[0, 0, 0]], af=[[0, 0, 0]])
     assert inter_agent_clear(traj, [(crossing_early, 5.0)], 0.6, 0.1)[0]  # we are long gone
     assert not inter_agent_clear(traj, [(crossing_early, 0.5)], 0.6, 0.1)[0]
+
+
+def test_interval_bound_is_tight_for_a_receding_path_and_sound():
+    """The interval bound (d_i + d_i+1 - step) / 2 never exceeds the true minimum (dense check)
+    and, for a path straight away from a hovering neighbour, equals the distance now."""
+    nb = MinJerkTrajectory([-0.55, 0.0, 1.5], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [5.0])
+    away = _line_to([[4.0, 0.0, 1.5]], T=2.0)  # from P0, straight away from the neighbour
+    bound, nearest, now = neighbour_separation(away, nb, -0.5, 0.1)
+    assert now[0] == pytest.approx(0.55) and nearest[0] == pytest.approx(0.55)
+    assert 0.55 - 0.05 <= bound[0] <= 0.55 + 1e-12
+    tt = np.linspace(0.0, 5.0, 50001)
+    dense = np.linalg.norm(away.position_clamped(tt[None]) - nb.position_clamped((tt + 0.5)[None]), axis=-1).min()
+    assert bound[0] <= dense + 1e-12
+
+
+def test_vehicles_already_too_close_may_move_apart_but_never_closer():
+    """Inside d_safe (estimation error brought them there) every candidate fails the bound; the
+    escape rule lets through the ones that do not approach, and only those."""
+    p_nb = P0 + np.array([0.0, 0.55, 0.0])  # 0.55 m to the left, d_safe 0.6
+    nb = MinJerkTrajectory(p_nb, [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [5.0])
+    right = P0 + np.array([0.0, -3.0, 0.0])
+    ahead = P0 + np.array([3.0, 0.0, 0.0])  # tangential: the distance grows as sqrt(d^2 + x^2)
+    left = P0 + np.array([2.0, 1.0, 0.0])  # towards the neighbour's side
+    trajs = MinJerkTrajectory.from_boundary(P0, [0, 0, 0], [0, 0, 0], np.array([right, ahead, left]), [2.0, 2.0, 2.0],
+                                            vf=np.zeros((3, 3)), af=np.zeros((3, 3)))
+    assert (neighbour_distance_bound(trajs, nb, -0.5, 0.1) < 0.6).all()
+    np.testing.assert_array_equal(inter_agent_clear(trajs, [(nb, -0.5)], 0.6, 0.1), [True, True, False])
+    # Far enough apart the rule changes nothing: d_safe is the requirement.
+    np.testing.assert_array_equal(inter_agent_clear(trajs, [(nb, -0.5)], 0.3, 0.1), [True, True, True])
 
 
 def test_bounds_do_not_depend_on_the_batch(rng):

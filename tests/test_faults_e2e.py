@@ -173,16 +173,18 @@ def _check_link_drop(run_dir: Path, t: dict, relay: UdpRelay) -> None:
 def _check_replays(run_dir: Path, replayer: Replayer) -> None:
     """a0 and a2 dropped and counted every kind of replay of a1's messages.
 
-    The inbox keeps the latest message per sender and kind, so of a burst of replays only the
-    last one reaches the neighbour table; each kind still shows up in its counters. (a1's plans
-    are republished unchanged while kept, so its replayed plans are out of order or stale.)
+    The inbox keeps the latest message per sender and kind and the agent reads it at its loops'
+    deadlines, so of a burst of replays only the last one before each read reaches the
+    neighbour table: which of the three reasons (duplicate, out of order, stale) a replay is
+    dropped for depends on what it displaced, so the test counts them together. (a1's plans are
+    republished unchanged while kept, so its replayed plans are also duplicates.)
     """
     assert min(replayer.sent.values()) >= 10, replayer.sent
     for name in ("a0", "a2"):
         c = {k.removeprefix("neighbours_"): v for k, v in _end_counters(run_dir, name).items()}
-        for key in ("map_duplicate", "map_out_of_order", "map_stale"):
-            assert c.get(key, 0) >= 5, (name, key, c)
-        assert c.get("plan_out_of_order", 0) + c.get("plan_stale", 0) >= 5, (name, c)
+        for kind in ("map", "plan"):
+            dropped = sum(c.get(f"{kind}_{why}", 0) for why in ("duplicate", "out_of_order", "stale"))
+            assert dropped >= 5, (name, kind, c)
 
 
 def _check_rogue(run_dir: Path, rogue: Rogue) -> None:

@@ -348,3 +348,26 @@ def test_default_sitl_port_numbers_when_free():
         for c in clients:
             c.close()
         reader.close()
+
+
+def test_a_client_that_only_announces_itself_is_found_and_a_stranger_then_cannot_take_the_link():
+    """A ``udpout`` client sends heartbeats to the vehicle's port before it has heard anything;
+    the vehicle streams to a port where nobody listens. As PX4 does, it answers the first sender
+    heard on a silent link; once that peer is alive, another's heartbeat does not redirect it."""
+    nobody = free_udp_port()
+    client, stranger = RawPeer(), RawPeer(system_id=254)
+    runner = make_runner([nobody])
+    client.dest = stranger.dest = (LOCAL, runner.endpoints[0].offboard_port)
+    with runner:
+        time.sleep(0.5)
+        client.send(client.mav.heartbeat_encode(18, 8, 0, 0, 4))  # ONBOARD_CONTROLLER, AUTOPILOT_INVALID
+        assert client.wait_for("HEARTBEAT", 3.0) is not None
+        assert client.wait_for("LOCAL_POSITION_NED", 3.0) is not None
+        client.send(client.mav.heartbeat_encode(18, 8, 0, 0, 4))
+        stranger.send(stranger.mav.heartbeat_encode(6, 8, 0, 0, 4))
+        stranger.collect(1.2)
+        client.send(client.mav.heartbeat_encode(18, 8, 0, 0, 4))
+        assert not any(m.get_type() == "LOCAL_POSITION_NED" for m in stranger.backlog)
+        assert runner.endpoints[0].links[0].remote == (LOCAL, client.port)
+    client.close()
+    stranger.close()

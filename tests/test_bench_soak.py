@@ -1,0 +1,65 @@
+"""``covis bench soak --quick``: the soak bench's structure on a short flight, and its helpers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+import pytest
+
+from launch_scripts import bench_soak
+from launch_scripts.bench_report import emit
+from sim_world.worlds import build_environment, load_world
+
+
+def test_memory_figures_fit_the_slope_and_judge_flatness():
+    t = np.arange(0.0, 601.0, 30.0)
+    growing = bench_soak.memory_figures(list(zip(t, 300.0 + 0.05 * t, strict=True)))  # 3 MB a minute
+    assert growing["slope_mb_per_h"] == pytest.approx(180.0) and growing["growth_mb"] == pytest.approx(30.0)
+    assert not growing["flat"] and growing["start_mb"] == 300.0 and growing["max_mb"] == pytest.approx(330.0)
+    noisy = bench_soak.memory_figures([(x, 300.0 + (2.0 if k % 2 else -2.0)) for k, x in enumerate(t)])
+    assert noisy["flat"] and abs(noisy["slope_mb_per_h"]) < 2.0
+    assert not bench_soak.memory_figures([])["flat"]
+
+
+def test_proc_sample_reads_this_process():
+    rss_mb, cpu_s = bench_soak.proc_sample(os.getpid())
+    assert 10.0 < rss_mb < 10_000.0 and cpu_s > 0.0
+    assert bench_soak.proc_sample(2**22 + 12345) is None  # no such process
+
+
+def test_soak_world_has_one_lane_per_agent(tmp_path):
+    path = tmp_path / "soak.toml"
+    path.write_text(bench_soak.soak_world(8))
+    env = build_environment(load_world(path))
+    starts, goals = env.starts(8), env.goals(8)
+    np.testing.assert_allclose(goals[:, 0] - starts[:, 0], bench_soak.LANE_LENGTH_M)
+    np.testing.assert_allclose(np.diff(starts[:, 1]), bench_soak.LANE_SPACING_M)
+    assert len(env.landmarks.positions_W) > 1000
+
+
+@pytest.mark.slow
+@pytest.mark.network
+def test_quick_soak_reports_memory_messages_deadlines_and_flight(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    bench_soak.add_arguments(parser)
+    report = bench_soak.run(parser.parse_args(["--quick", "--out", str(tmp_path)]))
+    emit(report, as_json=True)
+    f = json.loads(capsys.readouterr().out)
+    assert f["bench"] == "soak" and f["agents"] == 2 and f["measured_s"] >= 12.0
+    assert set(f["processes"]) == {"sim", "a0", "a1"}
+    for name, p in f["processes"].items():
+        assert p["samples"] >= 4 and 50.0 < p["start_mb"] < 2000.0 and p["cpu_pct"] > 0.0, name
+        assert {"end_mb", "growth_mb", "slope_mb_per_h", "flat"} <= set(p)
+    assert f["total_decode_errors"] == 0
+    for name, a in f["per_agent"].items():
+        assert a["exit_code"] == 0 and a["flight_s"] >= 12.0, (name, a)
+        assert a["plan_steps"] > 50 and a["rate_hz"] > 5.0 and 0.0 <= a["missed_deadlines_pct"] <= 100.0
+        assert a["received_by_kind"]["features"] > 50 and a["received_by_kind"]["trajectory"] > 50
+        assert a["messages_sent"] > 0 and a["cpu_pct"] > 0.0
+    emit(report, as_json=False)
+    text = capsys.readouterr().out
+    for title in ("resident memory", "messages per agent", "planning and CPU", "flight per agent"):
+        assert title in text
