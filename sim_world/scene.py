@@ -15,6 +15,7 @@ left out of :meth:`Scene.signed_distance` collision checks and make up
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -153,6 +154,17 @@ class Scene:
             out.append(0.5 * (lo + hi) + signs * 0.5 * (hi - lo))
         return np.array(out, dtype=float).reshape(-1, 8, 3)
 
+    @functools.cached_property
+    def _bounding_spheres(self) -> tuple[np.ndarray, np.ndarray]:
+        """Centre ``(B + C, 3)`` and radius ``(B + C,)`` of a sphere around each box and cylinder."""
+        centres = [self.box_c[i] for i in range(self.n_boxes)]
+        radii = [float(np.linalg.norm(self.box_h[i])) for i in range(self.n_boxes)]
+        for i in range(self.n_cylinders):
+            zc = 0.5 * (self.cyl_z[i, 0] + self.cyl_z[i, 1])
+            centres.append(np.array([self.cyl_xy[i, 0], self.cyl_xy[i, 1], zc]))
+            radii.append(float(np.hypot(self.cyl_r[i], 0.5 * (self.cyl_z[i, 1] - self.cyl_z[i, 0]))))
+        return np.array(centres, dtype=float).reshape(-1, 3), np.array(radii, dtype=float)
+
     def _cast_one(self, p: int, o3, d3, inv3, limit) -> np.ndarray:
         if p < self.n_boxes:
             return ray_box(o3, d3, inv3, self.box_c[p], self.box_R[p], self.box_h[p],
@@ -165,17 +177,28 @@ class Scene:
 
     # --- distances and ground -------------------------------------------------------------
 
-    def signed_distance(self, points: np.ndarray, *, include_ground: bool = False) -> np.ndarray:
+    def signed_distance(self, points: np.ndarray, *, include_ground: bool = False,
+                        cutoff_m: float | None = None) -> np.ndarray:
         """Distance (m) from ``(n, 3)`` points to the nearest solid, negative inside one.
 
         Ground primitives (and an enclosure's floor face) are skipped unless ``include_ground``.
         The height field contributes its vertical gap scaled by ``1 / sqrt(1 + L^2)``, a lower
-        bound of the true distance.
+        bound of the true distance. With ``cutoff_m`` only distances below it are exact: a box
+        or cylinder whose bounding sphere is farther than that from every point is skipped, and
+        where nothing is nearer the result is some value ``>= cutoff_m`` (the collision check
+        of every control step asks only "closer than the vehicle radius?").
         """
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
         best = np.full(pts.shape[0], np.inf)
+        near = None
+        if cutoff_m is not None and pts.shape[0]:
+            centres, radii = self._bounding_spheres
+            gap = np.linalg.norm(pts[:, None, :] - centres[None], axis=2) - radii[None]
+            near = (gap < cutoff_m).any(axis=0)
         for i, box in enumerate(self.boxes):
             if box.ground and not include_ground and not box.inverted:
+                continue
+            if near is not None and not box.inverted and not near[i]:
                 continue
             q = (pts - self.box_c[i]) @ self.box_R[i]
             h = self.box_h[i]
@@ -191,6 +214,8 @@ class Scene:
                 best = np.minimum(best, outside + np.minimum(a.max(axis=1), 0.0))
         for i, cyl in enumerate(self.cylinders):
             if cyl.ground and not include_ground:
+                continue
+            if near is not None and not near[self.n_boxes + i]:
                 continue
             radial = np.hypot(pts[:, 0] - self.cyl_xy[i, 0], pts[:, 1] - self.cyl_xy[i, 1]) - self.cyl_r[i]
             zc = 0.5 * (self.cyl_z[i, 0] + self.cyl_z[i, 1])

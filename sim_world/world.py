@@ -314,7 +314,7 @@ class World:
 
     def _check_collisions(self) -> None:
         T, _ = self._true_poses()
-        d = self.env.scene.signed_distance(T[:, :3, 3])
+        d = self.env.scene.signed_distance(T[:, :3, 3], cutoff_m=self.config.vehicle_radius_m + 0.1)
         hit = (d < self.config.vehicle_radius_m) & ~self.collided
         if hit.any():
             self.collided |= hit

@@ -183,3 +183,19 @@ def test_relevant_for_cameras_keeps_what_is_in_the_cone_and_range():
                Box("far", (50.0, 0.0, 0.0), (1.0, 1.0, 1.0)), Box("side", (0.0, 5.0, 0.0), (1.0, 1.0, 1.0))])
     rel = s.relevant_for_cameras(np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]]), math.radians(50), 10.0)
     np.testing.assert_array_equal(rel[0], [True, False, False, False])
+
+
+def test_signed_distance_with_a_cutoff_is_exact_below_it(rng):
+    """The broad phase skips only primitives that cannot be nearer than the cutoff."""
+    from sim_world.worlds import build_environment, load_world
+
+    scene = build_environment(load_world("outdoor")).scene
+    lo, hi = np.array([-10.0, -10.0, 0.0]), np.array([10.0, 10.0, 3.0])
+    pts = lo + rng.random((4000, 3)) * (hi - lo)
+    exact = scene.signed_distance(pts)
+    for cutoff in (0.35, 1.0):
+        fast = scene.signed_distance(pts, cutoff_m=cutoff)
+        below = exact < cutoff
+        assert below.sum() > 50
+        np.testing.assert_array_equal(fast[below], exact[below])
+        assert (fast[~below] >= cutoff).all()
