@@ -86,8 +86,12 @@ _MAX_GRID_KEYS = 1 << 21  # larger (sparse, huge) grids are sorted by argsort in
 def build_grid(points_W: np.ndarray, cell_m: float):
     """Sort points into cubic cells of ``cell_m``; per non-empty cell the centre and radius of
     the bounding box of its points. Returns ``(points_sorted, centre (C, 3), radius (C,), start, count)``.
+    Points with a non-finite coordinate are left out.
     """
     pts = np.ascontiguousarray(points_W, dtype=float)
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():  # never seen, and a NaN cell index would write outside the compiled sort's arrays
+        pts = np.ascontiguousarray(pts[finite])
     if pts.shape[0] == 0:
         return pts, np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     lo, hi = _bounds(pts) if HAVE_NUMBA else (pts.min(axis=0), pts.max(axis=0))

@@ -23,6 +23,7 @@ a task that killed two workers as failed instead of hanging or losing the other 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import math
 import multiprocessing as mp
@@ -344,6 +345,7 @@ class TaskOutcome:
 
 def _worker_main(conn, fn) -> None:
     os.environ.update(_SINGLE_THREAD_ENV)
+    faulthandler.enable()  # a crash in compiled code prints the Python stack on stderr
     while True:
         try:
             item = conn.recv()
@@ -356,6 +358,12 @@ def _worker_main(conn, fn) -> None:
             conn.send((k, True, fn(task)))
         except Exception:  # a failing run is reported, not fatal for the evaluation
             conn.send((k, False, traceback.format_exc(limit=8)))
+
+
+def _describe(task: Any) -> str:
+    """A short name of a task for error messages: its world/seed/label fields where it has them."""
+    fields = [f"{name}={getattr(task, name)!r}" for name in ("world", "seed", "label") if hasattr(task, name)]
+    return ", ".join(fields) if fields else repr(task)[:200]
 
 
 class _Worker:
@@ -433,7 +441,8 @@ def run_tasks(fn: Callable[[Any], Any], tasks: Sequence[Any], *, workers: int = 
                     if attempts[k] < max_attempts:
                         queue.append(k)
                     else:
-                        why = f"the worker died {attempts[k]} times (last exit code {code})"
+                        why = (f"the worker died {attempts[k]} times (last exit code {code}) "
+                               f"on task {k}: {_describe(tasks[k])}")
                         out[k] = TaskOutcome(False, error=why, attempts=attempts[k])
                         if progress is not None:
                             progress.advance(failed=True, why=why)

@@ -107,7 +107,7 @@ def test_run_tasks_survives_a_dying_worker_and_retries_once():
     assert out[2].attempts == 2 and "exit code 7" in out[2].error
     assert [o.value for o in out if o.ok] == [0, -1, -3, -4]
     assert progress.done == 5 and progress.failed == 1
-    assert "a run failed: the worker died 2 times (last exit code 7)" in progress.stream.getvalue()
+    assert "a run failed: the worker died 2 times (last exit code 7) on task 2: 2" in progress.stream.getvalue()
 
 
 def test_progress_prints_counts_and_the_last_line():

@@ -261,3 +261,17 @@ def test_log_det_by_cholesky_equals_lu(rng):
     ok = sign > 0
     np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-12, atol=1e-12)
     assert got[3] == pytest.approx(6 * np.log(1e-2)) and np.isneginf(got[7]) and ok[8]
+
+
+def test_non_finite_points_are_left_out_of_the_grid(rng):
+    """A NaN in the map must not reach the compiled counting sort (its cell index is undefined)."""
+    from agent.feature_grid import build_grid
+
+    pts = np.c_[rng.uniform(-5, 5, 200), rng.uniform(-5, 5, 200), rng.uniform(0, 3, 200)]
+    bad = pts.copy()
+    bad[[3, 50, 120], 1] = np.nan
+    bad[7, 0] = np.inf
+    sorted_pts, _, _, _, count = build_grid(bad, 1.0)
+    assert count.sum() == 196 and np.isfinite(sorted_pts).all()
+    keep = np.isfinite(bad).all(axis=1)
+    np.testing.assert_array_equal(np.sort(sorted_pts, axis=0), np.sort(pts[keep], axis=0))
