@@ -238,6 +238,8 @@ def _gated_candidates(wa, pa, wb, pb, radius, row_d, row_j, row_2, col_d, col_i,
                     zr = math.sqrt(left)
                     za = max(np.int64(np.floor((az - zr - lo[2]) / cell)), z0)
                     zb = min(np.int64(np.floor((az + zr - lo[2]) / cell)), z1)
+                    if za > zb:  # the reach left lies wholly above or below the grid: za may exceed nz - 1
+                        continue
                 base = (x * ny + y) * nz
                 if dense:
                     s, e = start[base + za], start[base + zb + 1]

@@ -101,6 +101,33 @@ def test_grid_finds_exactly_the_pairs_within_the_gate_at_any_scale(rng):
     assert cand == int(np.count_nonzero(gate_mask(pa, pb, 1.0)))
 
 
+def test_queries_above_the_grid_within_reach_visit_only_its_cells(rng):
+    """Queries beside and above the other map's last column, out to the reach: the grid walk's
+    borders (an off-centre column's z range of cells can start past the grid; a flight in the
+    outdoor world crashed in the compiled kernel there, eval planning seeds 47 and 93, aware).
+    The kernel's Python twin (bounds-checked by Python) and the compiled kernel must both
+    count exactly the pairs in the gate."""
+    from agent.spatial_matching import _FAR, _NO_INDEX, _gated_candidates
+
+    kernel = getattr(_gated_candidates, "py_func", _gated_candidates)
+    radius = 2.0
+    # A slab 0.95 cells thick (cell = radius / 2 = 1 m): past its top a query's reach spans two more cells.
+    pb = np.c_[rng.uniform(0, 10, 60), rng.uniform(0, 10, 60), rng.uniform(0, 0.95, 60)]
+    pb[0, 2], pb[1, 2] = 0.0, 0.95
+    pb[2, :2] = 9.99
+    hi_x = float(pb[:, 0].max())  # queries beside the last column, as far out as the reach goes
+    # Above the top corner, up to the reach: the off-centre columns' z cells start past the grid.
+    pa = np.c_[rng.uniform(hi_x + 1.8, hi_x + 1.99, 40), rng.uniform(9.2, 9.9, 40), rng.uniform(2.8, 2.95, 40)]
+    wa, wb = random_descriptors(40, rng).view(np.uint64), random_descriptors(60, rng).view(np.uint64)
+    rows = [np.full(40, v, np.int64) for v in (_FAR, _NO_INDEX, _FAR)]
+    cols = [np.full(60, v, np.int64) for v in (_FAR, _NO_INDEX, _FAR)]
+    cand = kernel(wa, pa, wb, pb, radius, *rows, *cols)
+    assert cand == int(np.count_nonzero(gate_mask(pa, pb, radius)))
+    cfg = MatchingConfig(max_hamming=256, ratio=1.0)
+    for backend in Backend:  # and the compiled kernel agrees
+        assert match_gated(wa.view(np.uint8), pa, wb.view(np.uint8), pb, radius, cfg, backend)[1] == cand
+
+
 def test_probe_kernel_equals_numpy(rng):
     gate = SpatialGateConfig(radius_m=1.5, probe_features=16)
     for _ in range(60):
