@@ -444,7 +444,7 @@ class AgentCore:
                           r_perc=float(result.scores.r_perc[result.index]), total=best,
                           visible=result.visible_counts, covisible=result.covisible_counts)
             if record["r_goal"] <= 0.0 and self._should_face_goal(p_est, T_W_B):
-                return self._face_goal(now_ns, record, result)
+                return self._face_goal(now_ns, est, record, result)
             if current is not None and best <= current[1] + b.switch_margin:
                 record.update(decision=Decision.KEEP.value, current_total=current[1])
                 return PlanProposal(now_ns, Decision.KEEP, None, record, result)
@@ -495,21 +495,10 @@ class AgentCore:
         self._set_health(HealthFlags.NO_FEASIBLE_PLAN, True)
         self.counters[f"no_plan_{reason}"] += 1
         record.update(reason=reason)
-        active = self.active
-        if active is not None and active.kind is PlanKind.BRAKE and now_ns < active.end_ns:
-            record["decision"] = Decision.KEEP.value  # still braking
-            return PlanProposal(now_ns, Decision.KEEP, None, record, result)
         est = self.estimate(now_ns)
-        if active is not None:
-            p, v, a, yaw = active.reference(now_ns)
-        else:
-            p, v, a, yaw = est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
-        if active is None or active.kind is PlanKind.PLANNED or float(np.linalg.norm(v)) > 0.05:
-            new = ActivePlan(brake_trajectory(p, v, a, self.config.planner.limits), now_ns, YawPolicy.HOLD, yaw,
-                             self._next_seq("plan"), PlanKind.BRAKE)
-            record["decision"] = Decision.BRAKE.value
-            self.counters["brakes"] += 1
-            return PlanProposal(now_ns, Decision.BRAKE, new, record, result)
+        stopping, (p, yaw) = self._come_to_rest(now_ns, est, record, result, "brakes")
+        if stopping is not None:
+            return stopping
         if reason == "vio_stale" or self._suspended is not None or b.recovery_turn_rad == 0.0:
             record["decision"] = Decision.KEEP.value  # hold where we are
             return PlanProposal(now_ns, Decision.KEEP, None, record, result)
@@ -539,24 +528,32 @@ class AgentCore:
         to_goal = float(np.arctan2(offset[1], offset[0]))
         return abs(float(wrap_angle(to_goal - yaw_of(T_W_B[:3, :3])))) > b.facing_tolerance_rad
 
-    def _face_goal(self, now_ns: int, record: dict, result: PlanResult) -> PlanProposal:
-        """Brake to rest, then turn in place towards the goal (see :meth:`_should_face_goal`)."""
-        record.update(reason="facing_goal")
+    def _come_to_rest(self, now_ns: int, est, record: dict, result: PlanResult | None, counter: str):
+        """The first part of every recovery: keep braking, or start a brake if moving (or still on a
+        planned trajectory). Returns ``(proposal or None once at rest, (p_W, yaw_rad))`` of the
+        current reference (of the estimate ``est`` without a plan); ``counter`` counts new brakes."""
         active = self.active
-        if active is not None and active.kind is PlanKind.BRAKE and now_ns < active.end_ns:
-            record["decision"] = Decision.KEEP.value
-            return PlanProposal(now_ns, Decision.KEEP, None, record, result)
-        if active is None:
-            est = self.estimate(now_ns)
-            p, v, a, yaw = est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
-        else:
+        if active is not None:
             p, v, a, yaw = active.reference(now_ns)
+        else:
+            p, v, a, yaw = est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
+        if active is not None and active.kind is PlanKind.BRAKE and now_ns < active.end_ns:
+            record["decision"] = Decision.KEEP.value  # still braking
+            return PlanProposal(now_ns, Decision.KEEP, None, record, result), (p, yaw)
         if active is None or active.kind is PlanKind.PLANNED or float(np.linalg.norm(v)) > 0.05:
             new = ActivePlan(brake_trajectory(p, v, a, self.config.planner.limits), now_ns, YawPolicy.HOLD, yaw,
                              self._next_seq("plan"), PlanKind.BRAKE)
             record["decision"] = Decision.BRAKE.value
-            self.counters["approach_brakes"] += 1
-            return PlanProposal(now_ns, Decision.BRAKE, new, record, result)
+            self.counters[counter] += 1
+            return PlanProposal(now_ns, Decision.BRAKE, new, record, result), (p, yaw)
+        return None, (p, yaw)
+
+    def _face_goal(self, now_ns: int, est, record: dict, result: PlanResult) -> PlanProposal:
+        """Brake to rest, then turn in place towards the goal (see :meth:`_should_face_goal`)."""
+        record.update(reason="facing_goal")
+        stopping, (p, yaw) = self._come_to_rest(now_ns, est, record, result, "approach_brakes")
+        if stopping is not None:
+            return stopping
         to_goal = float(np.arctan2(self.goal_W[1] - p[1], self.goal_W[0] - p[0]))
         if abs(float(wrap_angle(to_goal - yaw))) <= 1e-3:  # already commanded: the vehicle is turning
             record["decision"] = Decision.KEEP.value
