@@ -179,8 +179,10 @@ class DelayProxy:
                 if wait > 0:
                     await asyncio.sleep(wait)
                 writer.write(data)
-                await writer.drain()
+                # Counted when handed to the socket: the peer may have read the bytes before drain()
+                # returns, and whoever reads the counters then must see them.
                 self.counters[f"bytes_{direction}"] += len(data)
+                await writer.drain()
 
         sender = asyncio.ensure_future(release())
         last_due = 0.0
