@@ -6,7 +6,8 @@ when they are encoded exactly as :func:`protocol.codec.encode` writes them (fiel
 order, the shortest msgpack forms), which is what every covis publisher sends. One kernel
 call (:func:`protocol.wire_kernels.scan_envelope`) parses the fields, checks every value as
 the message validators do, and copies each array to an 8-byte aligned offset of one fresh
-buffer; Python then only slices the id and enum strings and wraps the arrays.
+buffer; Python then only slices the id and enum strings and wraps the arrays, in one builder
+function generated per message class.
 
 Why: a received 1,000-feature map decoded by msgpack and the Python validators runs some
 hundred Python operations and a dozen numpy calls, each slow after the idle gap between two
@@ -56,6 +57,7 @@ class _FastLayout(NamedTuple):
     blob: np.ndarray  # packed keys and array heads, uint8, read-only
     start: int  # header length: the scan starts here
     has_floats: bool
+    build: Callable[..., Message | None]  # (data, out, results, floats) -> message (see _builder)
 
 
 def _array_check(spec: Spec) -> int:
@@ -120,8 +122,11 @@ def _fast_layouts() -> dict[bytes, _FastLayout]:
         blob_arr = np.frombuffer(bytes(blob), dtype=np.uint8)
         fields = tuple(f for _, f in rows)
         out[head] = _FastLayout(cls, fields, table, blob_arr, len(head),
-                                any(f.code == _k.KIND_FLOAT for f in fields))
+                                any(f.code == _k.KIND_FLOAT for f in fields), _builder(cls, fields))
     return out
+
+
+_U8, _I8 = np.dtype(np.uint8), np.dtype(np.int64)
 
 
 def decode_canonical(data: bytes, max_features: int, max_pixels: int, max_str_len: int) -> Message | None:
@@ -130,6 +135,9 @@ def decode_canonical(data: bytes, max_features: int, max_pixels: int, max_str_le
     ``data`` must be ``bytes`` no larger than the decoder's ``max_bytes`` (the caller checks);
     the limits are those of :class:`protocol.codec.DecodeLimits`.
     """
+    # Every statement here runs once per received message, typically after an idle gap with
+    # cold caches, where each Python or numpy call costs several times its hot-loop time: hence
+    # as few calls as possible (one kernel call, two allocations, one generated builder).
     layouts = _fast_layouts()
     if len(data) < 10 or max_str_len < _MIN_STR_LEN or not layouts:
         return None
@@ -138,41 +146,51 @@ def decode_canonical(data: bytes, max_features: int, max_pixels: int, max_str_le
     if layout is None:
         return None
     count = len(layout.fields)
-    res = np.empty((count, _k.RESULT_COLUMNS), dtype=np.int64)
-    out = np.empty(len(data) + 8 * count, dtype=np.uint8)  # bins (<= data) plus alignment padding
-    buf = np.frombuffer(data, dtype=np.uint8)
-    if _k.scan_envelope(buf, layout.start, layout.table, layout.blob, res, out, max_features, max_pixels):
+    res = np.empty(count * _k.RESULT_COLUMNS, _I8)
+    out = np.empty(len(data) + 8 * count, _U8)  # bins (<= data) plus alignment padding
+    if _k.scan_envelope(np.frombuffer(data, _U8), layout.start, layout.table, layout.blob, res, out,
+                        max_features, max_pixels):
         return None
-    out.flags.writeable = False  # the arrays are views of it: read-only, and cannot be made writable
-    rows = res.tolist()
-    floats = res.view(np.float64)[:, 0].tolist() if layout.has_floats else None
-    values: dict[str, Any] = {}
-    for i, (f, row) in enumerate(zip(layout.fields, rows, strict=True)):
-        code = f.code
-        if code == _k.KIND_ARRAY:
-            values[f.name] = None if row[0] < 0 else np.ndarray(tuple(row[1:1 + f.ndim]), f.dtype, out, row[0])
-        elif code == _k.KIND_UINT:
-            values[f.name] = row[0]
-        elif code == _k.KIND_FLOAT:
-            values[f.name] = floats[i]
-        elif code == _k.KIND_IDENT:
-            values[f.name] = data[row[0]:row[0] + row[1]].decode("ascii")
+    out.setflags(write=False)  # the arrays are views of it: read-only, and cannot be made writable
+    return layout.build(data, out, res.tolist(), res.view(np.float64).tolist() if layout.has_floats else None)
+
+
+def _builder(cls: type[Message], fields: tuple[_FastField, ...]) -> Callable[..., Message | None]:
+    """A straight-line function that builds a ``cls`` from the scanner's results.
+
+    Generated once per message class (like :mod:`dataclasses` generates ``__init__``): a loop over
+    the fields with a branch per field kind ran several times as many Python operations per
+    message. It reads result row ``i`` at ``r[i * RESULT_COLUMNS:]`` (see scan_envelope), slices
+    the id and enum strings out of ``data``, wraps the arrays as views of ``out`` and adopts the
+    values as the new message's attribute dict (every value is already checked). An enum string
+    that is no member's value returns None (the general path then raises the precise error).
+    """
+    width = _k.RESULT_COLUMNS
+    env: dict[str, Any] = {"_new": object.__new__, "_set": object.__setattr__, "_nd": np.ndarray, "_cls": cls}
+    lines, items = [], []
+    for i, f in enumerate(fields):
+        b = i * width
+        if f.code == _k.KIND_ARRAY:
+            spec = cls.specs()[f.name]
+            env[f"_dt{i}"] = f.dtype
+            dims = [str(d) if isinstance(d, int) else f"r[{b + 1 + a}]" for a, d in enumerate(spec.shape)]
+            view = f"_nd(({', '.join(dims)},), _dt{i}, out, r[{b}])"
+            items.append(f"None if r[{b}] < 0 else {view}" if spec.optional else view)
+        elif f.code == _k.KIND_UINT:
+            items.append(f"r[{b}]")
+        elif f.code == _k.KIND_FLOAT:
+            items.append(f"fl[{b}]")
+        elif f.code == _k.KIND_IDENT:
+            items.append(f"data[r[{b}]:r[{b + 1}]].decode('ascii')")
         else:
-            member = f.members.get(data[row[0]:row[0] + row[1]])
-            if member is None:
-                return None
-            values[f.name] = member
-    return _build(layout.cls)(values)
-
-
-@functools.cache
-def _build(cls: type[Message]) -> Callable[[dict[str, Any]], Message]:
-    """A constructor that adopts ``values`` as the attributes of a new ``cls`` (all checked)."""
-    new, setattr_ = object.__new__, object.__setattr__
-
-    def build(values: dict[str, Any]) -> Message:
-        msg = new(cls)
-        setattr_(msg, "__dict__", values)
-        return msg
-
-    return build
+            env[f"_members{i}"] = f.members
+            lines.append(f"    v{i} = _members{i}.get(data[r[{b}]:r[{b + 1}]])")
+            lines.append(f"    if v{i} is None:")
+            lines.append("        return None")
+            items.append(f"v{i}")
+    body = ", ".join(f"{f.name!r}: {item}" for f, item in zip(fields, items, strict=True))
+    name = f"_build_{cls.__name__}"
+    source = "\n".join([f"def {name}(data, out, r, fl):", *lines, "    msg = _new(_cls)",
+                        f"    _set(msg, '__dict__', {{{body}}})", "    return msg"])
+    exec(compile(source, f"<wire_fast {name}>", "exec"), env)  # the source is built above from the specs only
+    return env[name]

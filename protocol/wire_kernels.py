@@ -172,8 +172,9 @@ def covariance_kernel(c, n):  # pragma: no cover - compiled
 #    positive]
 # ``key``: the packed field name; ``head``: the packed "[dtype, " of an array (0x93 + dtype str).
 # Dimensions >= 0 are fixed sizes, -1 - s a shared symbol s (0 m, 1 h, 2 w, 3 n).
-# Result row per field: ident/enum (offset, length) of the string in the payload; uint (value);
-# float (IEEE bits); array (offset in ``out`` or -1 for nil, then the dimensions).
+# Results: RESULT_COLUMNS int64 per field, flat (``res[f * RESULT_COLUMNS + k]``, one ``tolist``
+# for Python): ident/enum (start, end) of the string in the payload; uint (value); float (IEEE
+# bits); array (offset in ``out`` or -1 for nil, then the dimensions).
 
 KIND_IDENT, KIND_UINT, KIND_FLOAT, KIND_ENUM, KIND_ARRAY = 1, 2, 3, 4, 5
 CHECK_NONE, CHECK_FINITE8, CHECK_FINITE4, CHECK_RIGID, CHECK_COVARIANCE = 0, 1, 2, 3, 4
@@ -231,7 +232,7 @@ def _equal(buf, p, blob, q, length):  # pragma: no cover - compiled
 
 
 @_jit(types.int64(U8, types.int64, types.Array(types.int64, 2, "C", readonly=True), U8,
-                  types.Array(types.int64, 2, "C"), types.Array(types.uint8, 1, "C"), types.int64, types.int64))
+                  types.Array(types.int64, 1, "C"), types.Array(types.uint8, 1, "C"), types.int64, types.int64))
 def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels):  # pragma: no cover - compiled
     """Parse the fields of a canonical envelope from ``start`` (just after its header) to the end.
 
@@ -248,6 +249,7 @@ def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels): 
     for f in range(table.shape[0]):
         row = table[f]
         kind = row[0]
+        r = f * RESULT_COLUMNS  # this field's results
         if not _equal(buf, p, blob, row[1], row[2]):  # the field name, in table order
             return FALLBACK
         p += row[2]
@@ -264,14 +266,14 @@ def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels): 
                     c = buf[s + i]
                     if not ((0x61 <= c <= 0x7A) or (0x30 <= c <= 0x39) or c == 0x5F or c == 0x2D):
                         return FALLBACK
-            res[f, 0] = s
-            res[f, 1] = length
+            res[r] = s
+            res[r + 1] = s + length
             p = s + length
         elif kind == KIND_UINT:
             v, p = _uint(buf, p)
             if v < 0:
                 return FALLBACK
-            res[f, 0] = v
+            res[r] = v
         elif kind == KIND_FLOAT:
             if buf[p] != 0xCB or p + 9 > n:
                 return FALLBACK
@@ -283,13 +285,13 @@ def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels): 
                 return FALLBACK
             if row[13] == 1 and bits <= 0:  # a finite double is > 0 iff its bits are > 0 as int64
                 return FALLBACK
-            res[f, 0] = bits
+            res[r] = bits
             p += 9
         elif kind == KIND_ARRAY:
             if buf[p] == 0xC0:
                 if row[12] == 0:
                     return FALLBACK
-                res[f, 0] = -1
+                res[r] = -1
                 p += 1
                 continue
             if not _equal(buf, p, blob, row[3], row[4]):  # 0x93 and the dtype string
@@ -314,7 +316,7 @@ def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels): 
                         dims[sym] = d
                     elif dims[sym] != d:
                         return FALLBACK
-                res[f, 1 + a] = d
+                res[r + 1 + a] = d
                 count *= d
                 if count > n:
                     return FALLBACK
@@ -355,9 +357,9 @@ def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels): 
                 if not rigid_ok(out[o:o + length].view(np.float64)):
                     return FALLBACK
             elif check == CHECK_COVARIANCE:
-                if length and not covariance_ok(out[o:o + length].view(np.float64), res[f, ndim]):
+                if length and not covariance_ok(out[o:o + length].view(np.float64), res[r + ndim]):
                     return FALLBACK
-            res[f, 0] = o
+            res[r] = o
         else:
             return FALLBACK
     if p != n:  # trailing bytes
