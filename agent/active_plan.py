@@ -13,6 +13,8 @@ rotated by ``R_L_W``, yaw turned by the heading of ``R_L_W``.
 from __future__ import annotations
 
 import enum
+import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +24,8 @@ from agent.geometry import wrap_angle, yaw_of
 from agent.mavlink_frames import TrackingSetpoint
 from agent.primitives import MinJerkTrajectory
 from protocol.messages import TrajectoryPlan, YawPolicy
+
+_POWERS = np.arange(6.0)  # t^0 .. t^5
 
 
 class PlanKind(enum.Enum):
@@ -51,13 +55,36 @@ class ActivePlan:
     def elapsed_s(self, now_ns: int) -> float:
         return (now_ns - self.t_start_ns) * 1e-9
 
+    @functools.cached_property
+    def _state_table(self) -> np.ndarray:
+        """``(6, 9)``: row ``k`` multiplies ``t^k``; columns p, v, a (the 50 Hz setpoint's one product)."""
+        table = np.zeros((6, 9))
+        for order in range(3):
+            table[: 6 - order, 3 * order: 3 * order + 3] = self.trajectory.power_coefficients(order)[0]
+        return table
+
     def reference(self, now_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """``(p_W, v_W, a_W, yaw_rad)`` at ``now_ns``, held at rest after the end."""
+        """``(p_W, v_W, a_W, yaw_rad)`` at ``now_ns``, held at rest after the end.
+
+        The semantics of :meth:`MinJerkTrajectory.sample_clamped` and :func:`yaw_along`, for one
+        time: the setpoint stream calls this 50 times a second, so it costs one small product
+        (and the yaw policy's general path only while the vehicle is slow).
+        """
         t = self.elapsed_s(now_ns)
-        p, v, a = self.trajectory.sample_clamped(t)
-        psi, _ = yaw_along(self.trajectory, np.array([min(max(t, 0.0), self.duration_s)]), self.yaw_policy,
-                           self.yaw_rad, self.min_yaw_speed_mps)
-        return p[0], v[0], a[0], float(psi[0, 0])
+        T = self.duration_s
+        tc = min(max(t, 0.0), T)
+        state = (tc ** _POWERS) @ self._state_table
+        p, v, a = state[0:3], state[3:6], state[6:9]
+        if self.yaw_policy is YawPolicy.HOLD:
+            psi = float(self.yaw_rad)
+        elif v[0] * v[0] + v[1] * v[1] >= self.min_yaw_speed_mps ** 2:
+            psi = math.atan2(v[1], v[0])
+        else:
+            psi = float(yaw_along(self.trajectory, np.array([tc]), self.yaw_policy, self.yaw_rad,
+                                  self.min_yaw_speed_mps)[0][0, 0])
+        if t > T:
+            v, a = np.zeros(3), np.zeros(3)
+        return p, v, a, psi
 
     def remaining(self, now_ns: int, min_remaining_s: float) -> MinJerkTrajectory | None:
         """The part still ahead (re-timed to start now), or None if less than ``min_remaining_s`` is left."""

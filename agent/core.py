@@ -57,14 +57,12 @@ from agent.alignment import align
 from agent.alignment_types import AgentMapInput, AlignmentResult, AlignmentStatus
 from agent.brake import brake_trajectory
 from agent.collision import DepthView
-from agent.feasibility import InputFeasibility
 from agent.geometry import invert_transform, transform_points, wrap_angle, yaw_of
 from agent.mavlink_frames import TrackingSetpoint
 from agent.neighbours import NeighbourTable
 from agent.obstacle_memory import ObstacleMemory
 from agent.persistent_correction import PersistentCorrection
-from agent.planner import Neighbour, PlannerInputs, PlanResult, check_trajectories, plan, score_trajectories
-from agent.primitives import MinJerkTrajectory
+from agent.planner import Incumbent, Neighbour, PlannerInputs, PlanResult, plan
 from protocol.messages import (
     AgentMode,
     AgentStatus,
@@ -434,10 +432,10 @@ class AgentCore:
                                points_W=self._map_W, depth=self._depth_view() if depth_ok else None,
                                neighbours=self._neighbour_inputs(now_ns),
                                obstacle_points_W=self.obstacles.points_W(now_ns, self.correction.T_W_V))
-        result = plan(inputs, self.config.planner, self.rng)
+        result = plan(inputs, self.config.planner, self.rng, self._incumbent(now_ns))
         record.update(status=result.status.value, n_map=int(inputs.points_W.shape[0]),
                       n_neighbours=len(inputs.neighbours), counters=result.counters)
-        current = self._current_tail(now_ns, inputs)
+        current = None if result.incumbent_total is None else (None, result.incumbent_total)
         if result.ok:
             best = float(result.scores.total[result.index])
             record.update(r_goal=float(result.scores.r_goal[result.index]),
@@ -472,20 +470,14 @@ class AgentCore:
                   "reason": "settling", "tracking_error_m": err}
         return PlanProposal(now_ns, Decision.KEEP, None, record)
 
-    def _current_tail(self, now_ns: int, inputs: PlannerInputs) -> tuple[MinJerkTrajectory, float] | None:
-        """The current trajectory's remaining part and its objective, if it still passes every check."""
+    def _incumbent(self, now_ns: int) -> Incumbent | None:
+        """The current planned trajectory's remaining part, for the planner to score and check."""
         if self.active is None or self.active.kind is not PlanKind.PLANNED:
             return None
         tail = self.active.remaining(now_ns, self.config.behaviour.min_remaining_s)
         if tail is None:
             return None
-        checks = check_trajectories(tail, inputs, self.config.planner)
-        passes = checks["dynamic"][0] == int(InputFeasibility.FEASIBLE) and all(
-            bool(checks[k][0]) for k in ("position", "static", "inter_agent"))
-        if not passes:
-            return None
-        scores = score_trajectories(tail, inputs, self.config.planner, self.active.yaw_policy, self.active.yaw_rad)
-        return tail, float(scores.total[0])
+        return Incumbent(tail, self.active.yaw_policy, self.active.yaw_rad)
 
     def _brake_or_hold(self, now_ns: int, record: dict, *, reason: str, result: PlanResult | None = None):
         """No valid trajectory. Moving: brake to rest along the current motion. At rest: turn in

@@ -83,10 +83,24 @@ class ObstacleMemory:
         if not len(p_C):
             return
         p_V = transform_points(np.asarray(T_V_B, dtype=float) @ msg.T_B_C, p_C)
-        keys = np.concatenate([self._keys, voxel_keys(p_V, cfg.voxel_m)])
-        stamps = np.concatenate([self._stamps, np.full(len(p_V), msg.stamp_ns, dtype=np.int64)])
-        points = np.concatenate([self._points_V, p_V])
-        keep = newest_per_key(keys, stamps)
+        new_keys = voxel_keys(p_V, cfg.voxel_m)
+        if not len(self._stamps) or msg.stamp_ns >= self._stamps.max():
+            # The usual case, images in time order: the new image's cubes replace the remembered
+            # ones and keep its last point per cube. Same result as the general merge below
+            # (ties go to the later entry), without sorting the whole memory again per image.
+            last_first = new_keys[::-1]
+            uniq, at = np.unique(last_first, return_index=True)
+            fresh = len(new_keys) - 1 - at
+            old = ~np.isin(self._keys, uniq)
+            keys = np.concatenate([self._keys[old], uniq])
+            stamps = np.concatenate([self._stamps[old], np.full(len(uniq), msg.stamp_ns, dtype=np.int64)])
+            points = np.concatenate([self._points_V[old], p_V[fresh]])
+            keep = np.arange(len(keys))
+        else:
+            keys = np.concatenate([self._keys, new_keys])
+            stamps = np.concatenate([self._stamps, np.full(len(p_V), msg.stamp_ns, dtype=np.int64)])
+            points = np.concatenate([self._points_V, p_V])
+            keep = newest_per_key(keys, stamps)
         if len(keep) > cfg.max_points:
             keep = keep[np.argsort(stamps[keep], kind="stable")[-cfg.max_points:]]
         self._keys, self._stamps, self._points_V = keys[keep], stamps[keep], points[keep]

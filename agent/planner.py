@@ -127,6 +127,21 @@ class PlannerInputs:
         object.__setattr__(self, "neighbours", tuple(self.neighbours))
 
 
+@dataclass(frozen=True, eq=False)
+class Incumbent:
+    """The rest of the trajectory being flown (re-timed: 0 = now) and its yaw: the runtime keeps
+    it unless a candidate beats it by a margin, so the planner scores and checks it with the
+    candidates (one batch instead of a second pass with its own fixed costs)."""
+
+    trajectory: MinJerkTrajectory  # n == 1, in W
+    yaw_policy: YawPolicy
+    yaw_rad: float
+
+    def __post_init__(self) -> None:
+        if self.trajectory.n != 1:
+            raise InputError("incumbent.trajectory", "expected a single trajectory")
+
+
 class PlanStatus(enum.Enum):
     """Outcome of a planning step."""
 
@@ -201,6 +216,7 @@ class PlanResult:
     yaw_rad: float
     counters: dict[str, int] = field(default_factory=dict)
     checks: CheckStrategy = CheckStrategy.LAZY
+    incumbent_total: float | None = None  # the incumbent's objective if it passed every check, else None
 
     @property
     def evaluated(self) -> np.ndarray:
@@ -366,45 +382,88 @@ def check_trajectories(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: 
             "static": checks.static == passed, "inter_agent": checks.inter_agent == passed}
 
 
-def _first_passing(checks: _Checks, order: np.ndarray, first_chunk: int) -> tuple[int, int, int]:
-    """Algorithm 1, lazily: ``(index or -1, candidates evaluated, rounds)``."""
+def _first_passing(checks: _Checks, order: np.ndarray, first_chunk: int,
+                   extra: np.ndarray | None = None) -> tuple[int, int, int, np.ndarray]:
+    """Algorithm 1, lazily: ``(index or -1, candidates evaluated, rounds, extra passed)``.
+
+    ``extra``: indices outside ``order`` (the incumbent) checked along with the first chunk, so
+    that every check runs once on them and the chunk together; their verdicts come back as a bool
+    array and never take part in the choice.
+    """
+    pending = np.zeros(0, dtype=np.intp) if extra is None else np.asarray(extra, dtype=np.intp)
+    extra_ok = np.zeros(pending.size, dtype=bool)
     start, size, rounds = 0, first_chunk, 0
     while start < order.size:
         idx = order[start:start + size]
         rounds += 1
-        passed = checks.cascade(idx)
+        passed = checks.cascade(np.concatenate([idx, pending]) if pending.size else idx)
+        if pending.size:
+            passed, extra_ok, pending = passed[:idx.size], passed[idx.size:], pending[:0]
         if passed.any():
-            return int(idx[np.argmax(passed)]), start + idx.size, rounds
+            return int(idx[np.argmax(passed)]), start + idx.size, rounds, extra_ok
         start += idx.size
         size *= 2
-    return -1, order.size, rounds
+    if pending.size:
+        extra_ok = checks.cascade(pending)
+    return -1, order.size, rounds, extra_ok
 
 
-def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator) -> PlanResult:
-    """One planning step (Algorithm 1); see the module docstring."""
+def _head(scores: TrajectoryScores, n: int, progress_floor: float) -> TrajectoryScores:
+    """The scores of the first ``n`` trajectories, with the progress floor taken over them alone."""
+    return TrajectoryScores(scores.r_goal[:n], scores.r_perc[:n], scores.total[:n], scores.pose_times_s[:n],
+                            scores.visible[:n], scores.covisible[:n], scores.perception_weight,
+                            progress_eligible(scores.r_goal[:n], progress_floor))
+
+
+def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
+         incumbent: Incumbent | None = None) -> PlanResult:
+    """One planning step (Algorithm 1); see the module docstring.
+
+    ``incumbent``: the rest of the current trajectory; the result's ``incumbent_total`` is its
+    objective if it passes every check (else None). It never affects the choice among the
+    candidates, which depend on ``rng`` alone (and the inputs).
+    """
     cands = sample_candidates(inputs.p0_W, inputs.v0_W, inputs.a0_W, inputs.T_W_B, config.camera, config.sampling, rng,
                               limits=config.limits, up_W=-GRAVITY_W / np.linalg.norm(GRAVITY_W))
     stops = goal_candidates(inputs.p0_W, inputs.v0_W, inputs.a0_W, inputs.goal_W, config.sampling, config.limits)
     if stops is not None:
         cands = MinJerkTrajectory.concatenate([cands, stops])
-    scores = score_trajectories(cands, inputs, config)
     n = cands.n
+    # The incumbent joins the batch when it shares the candidates' yaw policy (its own held yaw
+    # goes in per trajectory); otherwise it is scored and checked on its own.
+    batched = incumbent is not None and incumbent.yaw_policy is config.yaw_policy
+    if batched:
+        pool = MinJerkTrajectory.concatenate([cands, incumbent.trajectory])
+        yaw = np.append(np.full(n, float(inputs.yaw0_rad)), float(incumbent.yaw_rad))
+        pooled = score_trajectories(pool, inputs, config, yaw_rad=yaw)
+        scores = _head(pooled, n, config.progress_floor)
+        extra = np.array([n], dtype=np.intp)
+    else:
+        pool, scores, extra = cands, score_trajectories(cands, inputs, config), None
     order = scores.ranking()
-    checks = _Checks(cands, inputs, config)
+    checks = _Checks(pool, inputs, config)
     if config.checks is CheckStrategy.ALL:
         passed = checks.everything()
         ranked = order[passed[order]]
         index, n_evaluated, rounds = (int(ranked[0]) if ranked.size else -1), n, 1
+        extra_ok = passed[n:]
     else:
-        index, n_evaluated, rounds = _first_passing(checks, order, config.first_check_chunk)
+        index, n_evaluated, rounds, extra_ok = _first_passing(checks, order, config.first_check_chunk, extra)
+    incumbent_total = None
+    if batched:
+        incumbent_total = float(pooled.total[n]) if bool(extra_ok[0]) else None
+    elif incumbent is not None:
+        incumbent_total = _score_if_clear(incumbent, inputs, config)
     if index >= 0:
         status = PlanStatus.OK
     else:
         status = PlanStatus.NO_DEPTH_IMAGE if inputs.depth is None else PlanStatus.NO_FEASIBLE_CANDIDATE
-    evaluated = checks.dynamic != NOT_EVALUATED_DYNAMIC
-    feasible = checks.dynamic == int(InputFeasibility.FEASIBLE)
-    pos_ok = feasible & (checks.position == int(CheckOutcome.PASS))
-    static_ok = pos_ok & (checks.static == int(CheckOutcome.PASS))
+    dynamic, position, static, inter = (a[:n] for a in (checks.dynamic, checks.position, checks.static,
+                                                        checks.inter_agent))
+    evaluated = dynamic != NOT_EVALUATED_DYNAMIC
+    feasible = dynamic == int(InputFeasibility.FEASIBLE)
+    pos_ok = feasible & (position == int(CheckOutcome.PASS))
+    static_ok = pos_ok & (static == int(CheckOutcome.PASS))
     counters = {
         "candidates": n,
         "evaluated": int(n_evaluated),
@@ -412,8 +471,18 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator)
         "input_feasible": int(np.sum(feasible)),
         "position_feasible": int(np.sum(pos_ok)),
         "static_free": int(np.sum(static_ok)),
-        "agents_clear": int(np.sum(static_ok & (checks.inter_agent == int(CheckOutcome.PASS)))),
-        "speed_limited": int(np.sum(evaluated & (checks.dynamic == int(InputFeasibility.INFEASIBLE_SPEED)))),
+        "agents_clear": int(np.sum(static_ok & (inter == int(CheckOutcome.PASS)))),
+        "speed_limited": int(np.sum(evaluated & (dynamic == int(InputFeasibility.INFEASIBLE_SPEED)))),
     }
-    return PlanResult(status, cands, scores, order, checks.dynamic, checks.position, checks.static, checks.inter_agent,
-                      index, config.yaw_policy, float(inputs.yaw0_rad), counters, config.checks)
+    return PlanResult(status, cands, scores, order, dynamic, position, static, inter,
+                      index, config.yaw_policy, float(inputs.yaw0_rad), counters, config.checks, incumbent_total)
+
+
+def _score_if_clear(incumbent: Incumbent, inputs: PlannerInputs, config: PlannerConfig) -> float | None:
+    """The incumbent's objective if it passes every check, else None (scored on its own)."""
+    verdict = check_trajectories(incumbent.trajectory, inputs, config)
+    if verdict["dynamic"][0] != int(InputFeasibility.FEASIBLE) or not all(
+            bool(verdict[k][0]) for k in ("position", "static", "inter_agent")):
+        return None
+    scores = score_trajectories(incumbent.trajectory, inputs, config, incumbent.yaw_policy, incumbent.yaw_rad)
+    return float(scores.total[0])

@@ -32,6 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="2 agents for 8 s (a test of the bench itself)")
     parser.add_argument("--out", default=None, help="keep the run folders here (default: a temporary folder)")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override passed to the agents or the world, as for covis launch")
 
 
 def _agent_figures(path: Path, t_from_ns: int | None, t_to_ns: int | None) -> dict:
@@ -66,7 +68,7 @@ def run(args: argparse.Namespace) -> BenchReport:
     for n in sizes:
         run_dir = base / f"swarm-{n}"
         ns = argparse.Namespace(world=args.world, agents=n, swarm=None, duration_s=duration + 60.0, seed=args.seed,
-                                px4=False, run_dir=str(run_dir), config=None, set=[], quiet=True)
+                                px4=False, run_dir=str(run_dir), config=None, set=list(args.set), quiet=True)
         plan = cmd_launch.make_plan(ns)
         window: dict = {}
 

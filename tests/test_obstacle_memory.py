@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.camera import CameraConfig
+from agent.collision import surface_points_C
 from agent.geometry import make_transform, rot_z
 from agent.obstacle_memory import ObstacleMemory, ObstacleMemoryConfig, newest_per_key, voxel_keys
 from protocol.messages import DepthImage
@@ -55,3 +56,28 @@ def test_disabled_memory_stays_empty():
     mem = ObstacleMemory(ObstacleMemoryConfig(horizon_s=0.0))
     mem.add(_wall_image(2.0, S), np.eye(4))
     assert len(mem) == 0 and mem.points_W(S, np.eye(4)).shape == (0, 3)
+
+
+
+def _as_set(mem: ObstacleMemory) -> set:
+    return {(int(k), int(s), tuple(np.round(p, 12)))
+            for k, s, p in zip(mem._keys, mem._stamps, mem._points_V, strict=True)}
+
+
+def test_in_order_merge_equals_the_general_newest_per_voxel_merge():
+    """Images in time order take a shortcut; it must keep exactly what the general merge keeps."""
+    rng = np.random.default_rng(4)
+    mem = ObstacleMemory(ObstacleMemoryConfig(horizon_s=10.0, near_range_m=6.0, voxel_m=0.1))
+    for k, stamp in enumerate([1, 2, 2, 3, 5, 4, 6]):  # a repeated stamp (ties: the later image) and a late one
+        T_V_C = make_transform(rot_z(0.2 * k), rng.normal(0.0, 0.1, 3)) @ CAM.T_B_C
+        img = _wall_image(float(rng.uniform(1.5, 3.0)), stamp * S)
+        p_C = surface_points_C(img.depth_m, img.fx_px, img.fy_px, img.cx_px, img.cy_px, img.max_range_m)
+        p_V = p_C @ T_V_C[:3, :3].T + T_V_C[:3, 3]
+        keys = np.concatenate([mem._keys, voxel_keys(p_V, 0.1)])
+        stamps = np.concatenate([mem._stamps, np.full(len(p_V), stamp * S, np.int64)])
+        points = np.concatenate([mem._points_V, p_V])
+        keep = newest_per_key(keys, stamps)
+        expected = {(int(a), int(b), tuple(np.round(c, 12))) for a, b, c in zip(keys[keep], stamps[keep], points[keep],
+                                                                               strict=True)}
+        mem.add(img, T_V_C @ np.linalg.inv(CAM.T_B_C))
+        assert _as_set(mem) == expected

@@ -15,6 +15,7 @@ from agent.information import camera_point
 from agent.planner import (
     NOT_EVALUATED_DYNAMIC,
     CheckOutcome,
+    Incumbent,
     Neighbour,
     PlannerInputs,
     PlanStatus,
@@ -117,6 +118,40 @@ def test_result_equals_algorithm_1_over_the_same_candidates(wall):
         again = plan(inputs, config, np.random.default_rng(seed))  # same seed, same result
         assert again.index == result.index and np.array_equal(again.scores.total, result.scores.total)
     assert failed_before_choice == {"dynamic", "position", "static", "inter_agent"}
+
+
+@pytest.mark.parametrize("strategy", [CheckStrategy.LAZY, CheckStrategy.ALL])
+def test_incumbent_is_scored_and_checked_as_on_its_own_and_changes_nothing_else(wall, strategy):
+    """The rest of the current trajectory rides along in the candidates' batch: its objective and
+    verdict equal scoring and checking it alone, and the choice and verdicts of the candidates are
+    those of a step without it."""
+    pts, planes = wall
+    inputs, config = _hard_scene(pts, planes)
+    config = replace(config, checks=strategy)
+    seen = set()
+    for seed in range(6):
+        base = plan(inputs, config, np.random.default_rng(seed))
+        # A previous step's candidates as the incumbents: some pass every check, some do not.
+        prev = plan(inputs, config, np.random.default_rng(100 + seed)).candidates
+        for k in (0, 1, 2, 3):
+            for policy in (config.yaw_policy, YawPolicy.HOLD):  # batched, and on its own
+                inc = Incumbent(prev.take(k), policy, 0.3 * k)
+                got = plan(inputs, config, np.random.default_rng(seed), inc)
+                assert got.index == base.index and np.array_equal(got.scores.total, base.scores.total)
+                np.testing.assert_array_equal(got.scores.eligible, base.scores.eligible)
+                for name in ("dynamic", "position", "static", "inter_agent"):
+                    np.testing.assert_array_equal(getattr(got, name), getattr(base, name))
+                assert got.counters == base.counters
+                verdict = check_trajectories(inc.trajectory, inputs, config)
+                clear = verdict["dynamic"][0] == InputFeasibility.FEASIBLE and all(
+                    bool(verdict[c][0]) for c in ("position", "static", "inter_agent"))
+                seen.add(clear)
+                if not clear:
+                    assert got.incumbent_total is None
+                    continue
+                alone = score_trajectories(inc.trajectory, inputs, config, policy, inc.yaw_rad).total[0]
+                assert got.incumbent_total == pytest.approx(alone, rel=1e-12, abs=1e-12)
+    assert seen == {True, False}
 
 
 def test_no_feasible_candidate_is_reported(wall):
