@@ -34,8 +34,9 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -160,6 +161,13 @@ def _map_header(n: int) -> bytes:
 # one b"".join: the array bytes are copied once, into the payload, where msgpack.packb would
 # copy them twice (into its buffer, then into the bytes it returns). The output is exactly
 # what msgpack.packb(envelope, use_bin_type=True) writes (tests compare the bytes).
+#
+# Each message class gets one generated straight-line function (as dataclasses generates
+# __init__): every constant run of the envelope (field names, array heads, fixed shapes, the
+# bin header of a fixed-size array) is one precomputed bytes object, and the message's values
+# go through the fewest calls. A publisher encodes after an idle gap, with cold caches, where
+# every Python operation costs several times its hot-loop time; the loop over the fields with
+# a branch per field kind that this replaces ran about twice as many.
 
 
 def encode(msg: Message) -> bytes:
@@ -168,54 +176,99 @@ def encode(msg: Message) -> bytes:
     Raises ``TypeError`` for an object that is not a covis message: that is a programming error
     of the caller, not bad wire input.
     """
-    plan = _ENCODE_PLANS.get(type(msg))
-    if plan is None:
+    encoder = _ENCODERS.get(type(msg))
+    if encoder is None:
         raise TypeError(f"not a covis message: {type(msg).__name__}")
-    head, steps = plan
-    parts: list[Any] = [head]
-    values = msg.__dict__
-    for name, key, how, array_head, dtype in steps:
-        value = values[name]
-        parts.append(key)
-        if how is _SCALAR:
-            parts.append(packb(value))
-        elif value is None:
-            parts.append(b"\xc0")
-        elif how is _ENUM:
-            parts.append(packb(value.value))
-        elif how is _IDENTS:
-            parts.append(packb(list(value)))
-        else:
-            if not _LITTLE_ENDIAN_HOST:  # message arrays are native and C-contiguous; the wire is little endian
-                value = np.ascontiguousarray(value, dtype=dtype)
-            parts.append(array_head)
-            if how is _ARRAY:  # a symbolic dimension: the shape varies
-                parts.append(packb(list(value.shape)))
-            n = value.nbytes
-            parts.append(b"\xc4" + n.to_bytes(1, "big") if n < 256 else b"\xc5" + n.to_bytes(2, "big") if n < 65536
-                         else b"\xc6" + n.to_bytes(4, "big"))
-            parts.append(value.data)  # the buffer of a C-contiguous array is its C-order bytes
-    return b"".join(parts)
+    return encoder(msg)
 
 
-# How encode() writes each field: the msgpack form of its value, or an array's pieces.
-_SCALAR, _ENUM, _IDENTS, _ARRAY, _FIXED_ARRAY = "scalar", "enum", "idents", "array", "fixed_array"
 _LITTLE_ENDIAN_HOST = sys.byteorder == "little"
 packb = msgpack.packb  # a fresh packer per call: encode() may run on several threads at once
+_FIXINTS = tuple(bytes([v]) for v in range(128))
+_U8, _U16, _U32, _U64 = (struct.Struct(f">B{c}").pack for c in "BHIQ")
 
 
-def _encode_plan(cls: type[Message]) -> tuple[bytes, tuple[tuple[str, bytes, str, bytes, np.dtype | None], ...]]:
+def _uint(v: int) -> bytes:
+    """msgpack's shortest form of a non-negative int below 2**64, as packb writes it."""
+    if v < 0x80:
+        return _FIXINTS[v]
+    if v <= 0xFF:
+        return _U8(0xCC, v)
+    if v <= 0xFFFF:
+        return _U16(0xCD, v)
+    if v <= 0xFFFFFFFF:
+        return _U32(0xCE, v)
+    return _U64(0xCF, v)
+
+
+def _bin_header(n: int) -> bytes:
+    return _U8(0xC4, n) if n <= 0xFF else _U16(0xC5, n) if n <= 0xFFFF else _U32(0xC6, n)
+
+
+def _encoder(cls: type[Message]) -> Callable[[Message], bytes]:
+    """The generated encode function of ``cls`` (see the comment above)."""
+    env: dict[str, Any] = {"_packb": packb, "_uint": _uint, "_bin": _bin_header, "_asarray": np.ascontiguousarray}
+    lines = ["    v = msg.__dict__"]
     layout = _layout(cls)
-    steps = []
-    for f in layout.fields:
-        kind = f.spec.kind
-        how = (_FIXED_ARRAY if f.fixed_shape else _ARRAY) if kind == "array" else \
-            _ENUM if kind == "enum" else _IDENTS if kind == "idents" else _SCALAR
-        steps.append((f.name, f.key, how, f.array_head, f.dtype))
-    return layout.head, tuple(steps)
+    segments: list[bytes | str] = [layout.head]  # constant bytes, or the expression of a variable piece
+    for i, f in enumerate(layout.fields):
+        kind, value = f.spec.kind, f"v[{f.name!r}]"
+        segments.append(f.key)
+        if kind == "int" and f.spec.minimum is not None and f.spec.minimum >= 0:
+            segments.append(f"_uint({value})")
+        elif kind == "enum":
+            env[f"_e{i}"] = {m: packb(m.value) for m in f.spec.enum_type}
+            segments.append(f"_e{i}[{value}]")
+        elif kind == "idents":
+            segments.append(f"_packb(list({value}))")
+        elif kind != "array":  # ident, float, counters (and a signed int): msgpack's own form
+            segments.append(f"_packb({value})")
+        else:
+            env[f"_dt{i}"] = f.dtype
+            lines.append(f"    x{i} = {value}")
+            # [dtype, shape, data]; the shape and bin header are constant for a fixed shape.
+            array: list[bytes | str] = [f.array_head]
+            if f.fixed_shape:
+                array.append(_bin_header(math.prod(f.shape) * f.dtype.itemsize))
+            else:
+                array.append(bytes([0x90 | len(f.shape)]))
+                array += [_uint(d) if isinstance(d, int) else f"_uint(x{i}.shape[{axis}])"
+                          for axis, d in enumerate(f.shape)]
+                array.append(f"_bin(x{i}.nbytes)")
+            # Message arrays are native and C-contiguous: their buffer is their C-order bytes.
+            array.append(f"x{i}.data" if _LITTLE_ENDIAN_HOST else f"_asarray(x{i}, _dt{i}).data")
+            if f.spec.optional:  # an absent array is nil: its pieces go through a tuple
+                items = _join_constants(array, env)
+                lines.append(f"    p{i} = (b'\\xc0',) if x{i} is None else ({', '.join(items)},)")
+                segments.append(f"*p{i}")
+            else:
+                segments += array
+    name = f"_encode_{cls.__name__}"
+    items = _join_constants(segments, env)
+    source = "\n".join([f"def {name}(msg):", *lines, f"    return b''.join(({', '.join(items)},))"])
+    exec(compile(source, f"<codec {name}>", "exec"), env)  # the source is built above from the specs only
+    return env[name]
 
 
-_ENCODE_PLANS = {cls: _encode_plan(cls) for cls in MESSAGE_TYPES.values()}
+def _join_constants(segments: list[bytes | str], env: dict[str, Any]) -> list[str]:
+    """Expressions for ``segments``: each run of constant bytes becomes one named constant in ``env``."""
+    out: list[str] = []
+    run = bytearray()
+    for seg in [*segments, ""]:
+        if isinstance(seg, bytes):
+            run += seg
+            continue
+        if run:
+            name = f"_c{len(env)}"
+            env[name] = bytes(run)
+            out.append(name)
+            run.clear()
+        if seg:
+            out.append(seg)
+    return out
+
+
+_ENCODERS = {cls: _encoder(cls) for cls in MESSAGE_TYPES.values()}
 
 
 # --- decoding ---------------------------------------------------------------------------

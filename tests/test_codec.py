@@ -209,6 +209,29 @@ def test_encode_writes_the_documented_envelope(rng):
     assert fields["descriptors"][0] == "|u1" and wire_dtype(np.float32) == "<f4"
 
 
+def _packb_envelope(msg):
+    """The envelope packed by msgpack itself: what encode() must write, byte for byte."""
+    fields = {}
+    for name, spec in type(msg).specs().items():
+        value = getattr(msg, name)
+        if spec.kind == "array":
+            fields[name] = None if value is None else [wire_dtype(value.dtype), list(value.shape),
+                                                       value.astype(value.dtype.newbyteorder("<")).tobytes()]
+        else:
+            fields[name] = value.value if spec.kind == "enum" else list(value) if spec.kind == "idents" else value
+    return msgpack.packb(["covis", 1, msg.KIND.value, fields], use_bin_type=True)
+
+
+@pytest.mark.parametrize("kind", list(MessageKind), ids=lambda k: k.value)
+def test_encode_is_byte_identical_to_msgpack(kind, rng):
+    # Sizes across msgpack's int and bin header widths (fixint/uint8/16/32/64, bin8/16/32).
+    for m in (0, 1, 7, 127, 128, 300, 3000):
+        msg = random_message(kind, rng, m=m)
+        for seq in (0, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1):
+            variant = dataclasses.replace(msg, seq=seq)
+            assert encode(variant) == _packb_envelope(variant), (kind, m, seq)
+
+
 def test_encode_refuses_non_messages():
     with pytest.raises(TypeError):
         encode({"agent": "a0"})
