@@ -18,6 +18,7 @@ from agent.camera import CameraConfig
 from agent.geometry import invert_transform
 from protocol.config import require
 from protocol.messages import DepthImage
+from sim_world import cast_kernel
 from sim_world.scene import Scene
 from sim_world.visibility import camera_half_angle_rad
 
@@ -51,17 +52,24 @@ class DepthRenderer:
         self._max_t = self.config.max_range_m / self._z
         self.half_angle_rad = camera_half_angle_rad(self.camera)
         self.ray_range_m = float(self._max_t.max())
+        self._pixel = np.arange(rays.shape[0], dtype=np.int64)
 
-    def render(self, scene: Scene, T_W_C: np.ndarray, rngs=None) -> np.ndarray:
+    def render(self, scene: Scene, T_W_C: np.ndarray, rngs=None, *, compiled: bool | None = None) -> np.ndarray:
         """Depth images ``(n, h, w)`` float32 (m) for cameras ``T_W_C (n, 4, 4)``.
 
         ``rngs``: one generator per camera for the depth noise (used when ``noise_scale > 0``).
+        The rays go to the compiled caster, culled by :meth:`pixel_rects` (``compiled=False`` or
+        no numba: the numpy caster with :meth:`candidate_pixels`; the same images).
         """
         T_W_C = np.asarray(T_W_C, dtype=float).reshape(-1, 4, 4)
         n, R = len(T_W_C), self._rays_C.shape[0]
         dirs = np.matmul(self._rays_C[None], np.swapaxes(T_W_C[:, :3, :3], 1, 2)).reshape(-1, 3)
         origins = np.repeat(T_W_C[:, :3, 3], R, axis=0)
-        t = scene.cast(origins, dirs, np.tile(self._max_t, n), candidates=self.candidate_pixels(scene, T_W_C))
+        if compiled if compiled is not None else cast_kernel.HAVE_NUMBA:
+            t = scene.cast_rects(origins, dirs, np.tile(self._max_t, n), np.repeat(np.arange(n), R),
+                                 np.tile(self._pixel, n), self.config.width_px, self.pixel_rects(scene, T_W_C))
+        else:
+            t = scene.cast(origins, dirs, np.tile(self._max_t, n), candidates=self.candidate_pixels(scene, T_W_C))
         z = t.reshape(n, R) * self._z
         if self.config.noise_scale > 0 and rngs is not None:
             cam = self.camera
@@ -79,6 +87,42 @@ class DepthRenderer:
         body is the hull of its projected corners); where some are behind, every pixel counts;
         where all are behind or it is out of range, none.
         """
+        u0, u1, v0, v1, seen = self._projected_rects(scene, T_W_C)
+        h, w = self.config.height_px, self.config.width_px
+        cols, rows = np.arange(w), np.arange(h)
+        n = len(T_W_C)
+        out: list[np.ndarray | None] = []
+        for p in range(scene.n_primitives):
+            cams = np.flatnonzero(seen[:, p])
+            if cams.size == 0:
+                out.append(np.zeros(0, dtype=np.intp))
+                continue
+            full = (u0[cams, p] <= 0) & (u1[cams, p] >= w - 1) & (v0[cams, p] <= 0) & (v1[cams, p] >= h - 1)
+            if cams.size == n and full.all():
+                out.append(None)
+                continue
+            col_ok = (cols >= u0[cams, p, None]) & (cols <= u1[cams, p, None])
+            row_ok = (rows >= v0[cams, p, None]) & (rows <= v1[cams, p, None])
+            mask = row_ok[:, :, None] & col_ok[:, None, :]
+            local = np.nonzero(mask)
+            out.append(cams[local[0]] * (h * w) + local[1] * w + local[2])
+        return out
+
+    def pixel_rects(self, scene: Scene, T_W_C: np.ndarray) -> np.ndarray:
+        """``(n, P, 4)`` int ``[u0, u1, v0, v1]``: the pixels (inclusive column and row ranges) of
+        each camera whose rays may hit each primitive, the same as :meth:`candidate_pixels`
+        (an empty range, ``u0 > u1``, where none may)."""
+        u0, u1, v0, v1, seen = self._projected_rects(scene, T_W_C)
+        w, h = self.config.width_px, self.config.height_px
+        # Clipped just outside the image first, so that huge values convert to int exactly as
+        # they compare with the pixel indices.
+        rect = np.stack([np.clip(u0, -1, w), np.clip(u1, -1, w), np.clip(v0, -1, h), np.clip(v1, -1, h)], axis=-1)
+        rect = np.where(seen[..., None], rect, 0.0).astype(np.int64)  # (NaN where not seen)
+        rect[~seen] = (1, 0, 1, 0)
+        return rect
+
+    def _projected_rects(self, scene: Scene, T_W_C: np.ndarray):
+        """Pixel rectangle ``u0, u1, v0, v1 (n, P)`` (float, inclusive) and ``seen (n, P)``."""
         cam = self.camera
         h, w = self.config.height_px, self.config.width_px
         T_C_W = invert_transform(T_W_C)
@@ -100,24 +144,7 @@ class DepthRenderer:
         dist = np.linalg.norm(scene.sphere_c[None] - T_W_C[:, None, :3, 3], axis=2)
         seen = any_front & (dist - scene.sphere_r[None] <= self.ray_range_m) & (u1 >= u0) & (v1 >= v0)
         seen &= (u1 >= 0) & (u0 <= w - 1) & (v1 >= 0) & (v0 <= h - 1)
-        cols, rows = np.arange(w), np.arange(h)
-        n = len(T_W_C)
-        out: list[np.ndarray | None] = []
-        for p in range(scene.n_primitives):
-            cams = np.flatnonzero(seen[:, p])
-            if cams.size == 0:
-                out.append(np.zeros(0, dtype=np.intp))
-                continue
-            full = (u0[cams, p] <= 0) & (u1[cams, p] >= w - 1) & (v0[cams, p] <= 0) & (v1[cams, p] >= h - 1)
-            if cams.size == n and full.all():
-                out.append(None)
-                continue
-            col_ok = (cols >= u0[cams, p, None]) & (cols <= u1[cams, p, None])
-            row_ok = (rows >= v0[cams, p, None]) & (rows <= v1[cams, p, None])
-            mask = row_ok[:, :, None] & col_ok[:, None, :]
-            local = np.nonzero(mask)
-            out.append(cams[local[0]] * (h * w) + local[1] * w + local[2])
-        return out
+        return u0, u1, v0, v1, seen
 
     def message(self, agent: str, seq: int, stamp_ns: int, T_B_C: np.ndarray, depth_m: np.ndarray) -> DepthImage:
         """Wrap one rendered image into a :class:`~protocol.messages.DepthImage`."""

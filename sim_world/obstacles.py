@@ -139,8 +139,8 @@ def ray_box(o3, d3, inv3, center: np.ndarray, R_W_O: np.ndarray, half: np.ndarra
         o_l = o3 - c[:, None]
         inv_l = inv3
     else:
-        o_l = R.T @ (o3 - c[:, None])
-        inv_l = safe_inverse(R.T @ d3)
+        o_l = _rotate_rows(R, o3 - c[:, None])
+        inv_l = safe_inverse(_rotate_rows(R, d3))
     if inverted:
         # From inside the enclosure the ray leaves it (hits a wall) where it crosses the first
         # far plane: on each axis the plane ahead of it. Outside the enclosure is solid.
@@ -244,6 +244,16 @@ def _march_heightfield(hf: HeightField, o: np.ndarray, d: np.ndarray, t0: np.nda
         hi = np.where(below, mid, hi)
         lo = np.where(below, lo, mid)
     return np.where(found, hi, np.inf)
+
+
+def _rotate_rows(R: np.ndarray, x3: np.ndarray) -> np.ndarray:
+    """``R^T x`` for ``(3, K)`` columns, summed left to right without fused multiply-adds (a BLAS
+    product may fuse them, machine-dependently), as the compiled caster of
+    :mod:`sim_world.cast_kernel` does: the two agree to the last bit."""
+    out = np.empty_like(x3)
+    for i in range(3):
+        out[i] = R[0, i] * x3[0] + R[1, i] * x3[1] + R[2, i] * x3[2]
+    return out
 
 
 def safe_inverse(d3: np.ndarray) -> np.ndarray:

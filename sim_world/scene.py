@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from sim_world import cast_kernel
 from sim_world.obstacles import (
     Box,
     Cylinder,
@@ -30,7 +31,7 @@ from sim_world.obstacles import (
     safe_inverse,
 )
 
-__all__ = ["Box", "Cylinder", "HeightField", "Scene", "candidates_from_groups"]
+__all__ = ["Box", "Cylinder", "HeightField", "Scene", "SceneGround", "candidates_from_groups"]
 
 
 class Scene:
@@ -96,7 +97,8 @@ class Scene:
     # --- ray casting ----------------------------------------------------------------------
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, max_t, groups: np.ndarray | None = None,
-             relevant: np.ndarray | None = None, *, candidates=None, return_ids: bool = False):
+             relevant: np.ndarray | None = None, *, candidates=None, return_ids: bool = False,
+             compiled: bool | None = None):
         """First hit distance along each ray.
 
         ``origins``, ``dirs`` ``(K, 3)`` in W (``dirs`` unit length), ``max_t`` scalar or ``(K,)``
@@ -105,7 +107,20 @@ class Scene:
         the indices of the rays to test against it (``None``: all rays). Returns ``t (K,)``
         (``inf`` where nothing is hit within ``max_t``), and with ``return_ids`` also the hit
         primitive index ``(K,)`` (-1 for none).
+
+        Without ``candidates`` the rays go to the compiled kernel of :mod:`sim_world.cast_kernel`
+        (``compiled=False``, or numba missing: the numpy reference below, with equal results).
         """
+        if candidates is None and (cast_kernel.HAVE_NUMBA if compiled is None else compiled):
+            o = np.asarray(origins, dtype=float).reshape(-1, 3)
+            K = o.shape[0]
+            limit = np.broadcast_to(np.asarray(max_t, dtype=float), (K,))
+            if relevant is None:
+                g, rect = np.zeros(K, dtype=np.int64), self._all_rect
+            else:
+                g, rect = groups, np.where(np.asarray(relevant, dtype=bool)[..., None], _PIXEL_RECT, _EMPTY_RECT)
+            t, ids = self.packed.cast(o, dirs, limit, g, np.zeros(K, dtype=np.int64), 1, rect)
+            return (t, ids) if return_ids else t
         # Component-major (3, K) arrays: the per-axis arithmetic below runs on contiguous rows.
         o3 = np.ascontiguousarray(np.asarray(origins, dtype=float).reshape(-1, 3).T)
         d3 = np.ascontiguousarray(np.asarray(dirs, dtype=float).reshape(-1, 3).T)
@@ -136,9 +151,29 @@ class Scene:
             ids[sel] = p
         return (best, ids) if return_ids else best
 
-    @property
+    def cast_rects(self, origins: np.ndarray, dirs: np.ndarray, max_t: np.ndarray, groups: np.ndarray,
+                   pixels: np.ndarray, width: int, rects: np.ndarray) -> np.ndarray:
+        """First hit distance along each ray, culled by pixel rectangles (compiled).
+
+        ``origins``, ``dirs`` ``(K, 3)`` in W, ``max_t (K,)`` (m); ray k is pixel ``pixels[k]``
+        (row-major, ``width`` columns) of camera ``groups[k]`` and is tested against primitive p
+        only if that pixel lies in ``rects[groups[k], p] = [u0, u1, v0, v1]`` (inclusive).
+        Returns ``t (K,)``, ``inf`` where nothing is hit.
+        """
+        return self.packed.cast(origins, dirs, max_t, groups, pixels, width, rects)[0]
+
+    @functools.cached_property
+    def packed(self) -> cast_kernel.PackedScene:
+        """The primitives packed for the compiled kernels."""
+        return cast_kernel.PackedScene(self)
+
+    @functools.cached_property
+    def _all_rect(self) -> np.ndarray:
+        return np.zeros((1, self.n_primitives, 4), dtype=np.int64)
+
+    @functools.cached_property
     def bounding_corners(self) -> np.ndarray:
-        """``(P, 8, 3)`` corners of a box bounding each primitive (for projection culling)."""
+        """``(P, 8, 3)`` corners of a box bounding each primitive (for projection culling), read-only."""
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
         out = []
         for i in range(self.n_boxes):
@@ -152,7 +187,9 @@ class Scene:
             lo = np.array([x0, y0, self.heightfield.heights_m.min() - 1.0])
             hi = np.array([x1, y1, self.heightfield.heights_m.max()])
             out.append(0.5 * (lo + hi) + signs * 0.5 * (hi - lo))
-        return np.array(out, dtype=float).reshape(-1, 8, 3)
+        corners = np.array(out, dtype=float).reshape(-1, 8, 3)
+        corners.flags.writeable = False
+        return corners
 
     @functools.cached_property
     def _bounding_spheres(self) -> tuple[np.ndarray, np.ndarray]:
@@ -249,6 +286,23 @@ class Scene:
         if hf is not None and hf.ground:
             out = np.where(hf.contains_xy(xy), np.maximum(out, hf.height(xy)), out)
         return np.where(np.isfinite(out), out, default_m)
+
+
+class SceneGround:
+    """A scene's :meth:`Scene.ground_height` as a ground function ``(n, 2) -> (n,)`` (m), with
+    ``default_m`` where there is no ground; the compiled fleet evaluates it itself."""
+
+    def __init__(self, scene: Scene, default_m: float = 0.0):
+        self.scene = scene
+        self.default_m = float(default_m)
+
+    def __call__(self, xy: np.ndarray) -> np.ndarray:
+        return self.scene.ground_height(xy, self.default_m)
+
+
+# Culling rectangles of a one-pixel image: relevant (the pixel is inside) and culled (empty).
+_PIXEL_RECT = np.zeros(4, dtype=np.int64)
+_EMPTY_RECT = np.array([1, 0, 1, 0], dtype=np.int64)
 
 
 def candidates_from_groups(groups: np.ndarray, relevant: np.ndarray) -> list[np.ndarray | None]:
