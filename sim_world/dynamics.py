@@ -48,7 +48,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.geometry import project_to_so3, rot_z, yaw_of
+from sim_world import dynamics_kernel as _dk
+from sim_world.scene import Scene, SceneGround
 from sim_world.vehicle_types import GroundFn, QuadrotorParams, QuadrotorState, Setpoint
+
+_RENORMALISE_EVERY = 256  # sub-steps between re-orthonormalisations of R
 
 
 def flat_ground(xy: np.ndarray) -> np.ndarray:
@@ -61,6 +65,10 @@ class QuadrotorFleet:
 
     ``rng`` drives the wind gusts only; without gusts the fleet is deterministic. Each vehicle's
     command is a :class:`Setpoint` (or ``None``) and an armed flag, given per step.
+
+    The sub-steps run compiled (:mod:`sim_world.dynamics_kernel`) when numba is there and the
+    ground is flat or a :class:`~sim_world.scene.SceneGround`, which the kernel evaluates
+    itself; otherwise, or with ``compiled=False``, in numpy (the reference; equal to rounding).
     """
 
     def __init__(
@@ -70,6 +78,7 @@ class QuadrotorFleet:
         rng: np.random.Generator | None = None,
         *,
         ground: GroundFn | None = None,
+        compiled: bool | None = None,
     ):
         self.params = params
         self.n = len(states)
@@ -101,6 +110,16 @@ class QuadrotorFleet:
         self._outer_every = max(1, round(params.physics_rate_hz / params.position_rate_hz))
         self._thrust_sp = np.tile([0.0, 0.0, params.gravity_mps2], (self.n, 1))
         self._wind_mean = np.asarray(params.wind_mean_mps, dtype=float)
+        packed = None
+        if ground is None or ground is flat_ground:
+            packed = SceneGround(Scene(), 0.0)
+        elif isinstance(ground, SceneGround):
+            packed = ground
+        self._compiled = (_dk.HAVE_NUMBA if compiled is None else compiled) and packed is not None
+        if self._compiled:
+            self._packed_ground = packed.scene.packed
+            self._par = self._kernel_par(packed.default_m)
+            self._gains = np.array([self._kp, self._kv, self._ki, self._kd, self._rate_max, self._wind_mean])
 
     # --- state access -----------------------------------------------------------------
 
@@ -131,8 +150,56 @@ class QuadrotorFleet:
         cmd = self._command(setpoints, np.broadcast_to(np.asarray(armed, dtype=bool), (self.n,)))
         n_sub = max(1, math.ceil(dt_s * self.params.physics_rate_hz - 1e-9))
         h = dt_s / n_sub
+        if self._compiled:
+            self._run_compiled(n_sub, h, cmd)
+            return
         for _ in range(n_sub):
             self._substep(h, cmd)
+
+    def _kernel_par(self, ground_default_m: float) -> np.ndarray:
+        """The kernel's scalar parameters that do not depend on the step (see dynamics_kernel)."""
+        P, par = self.params, np.zeros(_dk.PAR_SIZE)
+        par[_dk.G], par[_dk.THRUST_MIN], par[_dk.THRUST_MAX] = P.gravity_mps2, P.thrust_min_mps2, P.thrust_max_mps2
+        par[_dk.THRUST_MAX2] = P.thrust_max_mps2**2
+        par[_dk.VEL_MAX_XY], par[_dk.VEL_MAX_XY2] = P.vel_max_xy_mps, P.vel_max_xy_mps**2
+        par[_dk.VEL_UP], par[_dk.VEL_DOWN] = P.vel_max_up_mps, P.vel_max_down_mps
+        par[_dk.INTEG_MAX], par[_dk.TAN_TILT] = P.vel_integral_max_mps2, self._tan_tilt
+        par[_dk.KATT_RP], par[_dk.KATT_YAW] = self._katt_rp, self._katt_yaw
+        par[_dk.DRAG], par[_dk.GEAR], par[_dk.G_MIN] = P.drag_per_s, P.landing_gear_height_m, 0.1 * P.gravity_mps2
+        par[_dk.GROUND_DEFAULT] = ground_default_m
+        return par
+
+    def _run_compiled(self, n_sub: int, h: float, cmd: _Command) -> None:
+        """The sub-steps in the compiled kernel, on the fleet's arrays (in place)."""
+        P, par = self.params, self._par
+        # Step-dependent scalars, computed in Python exactly as the numpy path computes them.
+        par[_dk.H], par[_dk.H_OUTER] = h, h * self._outer_every
+        par[_dk.K_F] = 1.0 - math.exp(-h / P.thrust_time_constant_s)
+        par[_dk.K_W] = 1.0 - math.exp(-h / P.rate_time_constant_s)
+        if P.gust_sigma_mps > 0:
+            decay = math.exp(-h / P.gust_time_constant_s)
+            par[_dk.GUST_DECAY], par[_dk.GUST_SCALE] = decay, P.gust_sigma_mps * math.sqrt(1 - decay * decay)
+            noise = self._rng.standard_normal((n_sub, self.n, 3))  # the same stream as n_sub draws of (n, 3)
+        else:
+            par[_dk.GUST_SCALE] = 0.0
+            noise = np.zeros((n_sub, 0, 0))
+        cmd_f, cmd_b = cmd.packed()
+        for name in ("p", "v", "R", "w", "f", "a", "integ", "gust", "_thrust_sp", "yaw_sp", "on_ground"):
+            arr = getattr(self, name)  # the numpy path may have replaced an array by a non-contiguous one
+            if not arr.flags.c_contiguous or not arr.flags.writeable:
+                setattr(self, name, np.ascontiguousarray(arr).copy())
+        j = 0
+        while j < n_sub:
+            done = _dk.run_substeps(n_sub - j, self._steps, self._outer_every, _RENORMALISE_EVERY, par, self._gains,
+                                    cmd_f, cmd_b, noise[j:], self.p, self.v, self.R, self.w, self.f, self.a,
+                                    self.integ, self.gust, self._thrust_sp, self.yaw_sp, self.on_ground,
+                                    self._packed_ground)
+            j += done
+            self._steps += done
+            if self._steps % _RENORMALISE_EVERY == 0:
+                # (The numpy path re-orthonormalises before the ground contact of this sub-step;
+                # for a vehicle that touched down in it the two differ by rounding.)
+                self.R = np.ascontiguousarray(project_to_so3(self.R))
 
     def _command(self, setpoints: Sequence[Setpoint | None], armed: np.ndarray) -> _Command:
         """Pack the setpoints into per-axis arrays and the masks the cascade needs (once per step)."""
@@ -322,6 +389,17 @@ class _Command:
     has_rate: np.ndarray
     rate: np.ndarray
     armed: np.ndarray
+
+    def packed(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(n, 12)`` floats ``[p, v, a, yaw, rate, 0]`` and ints ``[has_p, acc_only, closed,
+        has_yaw, has_rate, armed]`` for the compiled kernel."""
+        n = self.p.shape[0]
+        f = np.zeros((n, 12))
+        f[:, 0:3], f[:, 3:6], f[:, 6:9], f[:, 9], f[:, 10] = self.p, self.v, self.a, self.yaw, self.rate
+        b = np.zeros((n, 12), dtype=np.int64)
+        b[:, 0:3], b[:, 3:6], b[:, 6:9] = self.has_p, self.acc_only, self.closed
+        b[:, 9], b[:, 10], b[:, 11] = self.has_yaw, self.has_rate, self.armed
+        return f, b
 
 
 _I1, _I2 = [1, 2, 0], [2, 0, 1]

@@ -16,6 +16,9 @@ which offboard setpoints arrive). Each tick it
    (``time.time_ns``) at start, so that agents on the same machine share the time base,
 5. sleeps until the next tick's deadline (deadlines are absolute: no accumulated drift).
 
+Before the first tick it compiles (or loads from numba's cache) the world's kernels, so that
+the first frames do not pay for that.
+
 :class:`ServerStats` reports the achieved frame rate, the tick work time (p50/p99), how late
 ticks started and how many frames were published late (more than one frame period after their
 stamp); ``falling_behind`` is true when the loop could not keep real time (under 98 % of the
@@ -35,6 +38,7 @@ from typing import Protocol
 import numpy as np
 
 from protocol.config import require
+from sim_world import dynamics_kernel
 from sim_world.dynamics import QuadrotorState, Setpoint
 from sim_world.world import World, hover_setpoint
 
@@ -208,6 +212,7 @@ class WorldServer:
         """Run until ``duration_s`` of simulated (= wall) time or until ``stop`` is set."""
         stop = stop or threading.Event()
         w, st = self.world, self.stats
+        dynamics_kernel.warm_up()  # compile or load the kernels now, not in the first ticks
         t0 = self._clock()
         w.epoch_ns = time.time_ns() - w.t_ns
         sim_start = w.t_s

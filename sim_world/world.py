@@ -36,6 +36,7 @@ from protocol.messages import DepthImage, GroundTruth, VioEstimate, VioHealth
 from sim_world.depth import DepthConfig, DepthRenderer
 from sim_world.dynamics import QuadrotorFleet, QuadrotorParams, QuadrotorState, Setpoint
 from sim_world.feature_map import LocalFeatureMaps
+from sim_world.scene import SceneGround
 from sim_world.vio import DriftModel, VioConfig, initial_T_W_V, pose_error_twist
 from sim_world.visibility import Visibility, visible_landmarks
 from sim_world.worlds import Environment, WorldSpec, build_environment, load_world
@@ -156,7 +157,7 @@ class World:
                   else QuadrotorState.at_rest([x, y, g + gear], yaw)
                   for (x, y, z, yaw), g in zip(starts, ground, strict=True)]
         self.fleet = QuadrotorFleet(cfg.vehicle, states, np.random.default_rng([self.seed, 0, _RNG_WIND]),
-                                    ground=self.env.ground_height)
+                                    ground=SceneGround(self.env.scene, self.env.spec.ground_default_z_m))
         self._setpoints: list[Setpoint | None] = [None] * n_agents
         self._vio_setpoints: list[Setpoint | None] = [None] * n_agents  # see command_vio
         self._armed = np.zeros(n_agents, dtype=bool)
