@@ -232,21 +232,25 @@ class QuadrotorFleet:
         self.had_setpoint = present
         sp_p[~present] = self.hold_p[~present]
         sp_yaw[~present] = self.hold_yaw[~present]
+        # Setpoints hold no infinities (Setpoint rejects them), so "finite" is "not NaN" and a
+        # plain np.where does what nan_to_num did, at a fraction of its call overhead.
         has_p = np.isfinite(sp_p)
         has_v = np.isfinite(sp_v)
-        acc_only = ~has_p & ~has_v & np.isfinite(sp_a)
+        has_a = np.isfinite(sp_a)
+        acc_only = ~has_p & ~has_v & has_a
+        has_yaw, has_rate = np.isfinite(sp_yaw), np.isfinite(sp_rate)
         return _Command(
             has_p=has_p,
-            p=np.nan_to_num(sp_p),
+            p=np.where(has_p, sp_p, 0.0),
             # Velocity term: feed-forward with a position, the setpoint without, zero with nothing.
-            v=np.nan_to_num(sp_v),
-            a=np.nan_to_num(sp_a),
+            v=np.where(has_v, sp_v, 0.0),
+            a=np.where(has_a, sp_a, 0.0),
             acc_only=acc_only,
             closed=~acc_only,
-            has_yaw=np.isfinite(sp_yaw),
-            yaw=np.nan_to_num(sp_yaw),
-            has_rate=np.isfinite(sp_rate),
-            rate=np.nan_to_num(sp_rate),
+            has_yaw=has_yaw,
+            yaw=np.where(has_yaw, sp_yaw, 0.0),
+            has_rate=has_rate,
+            rate=np.where(has_rate, sp_rate, 0.0),
             armed=armed.copy(),
         )
 

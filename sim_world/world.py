@@ -314,8 +314,10 @@ class World:
         self._check_collisions()
 
     def _check_collisions(self) -> None:
-        T, _ = self._true_poses()
-        d = self.env.scene.signed_distance(T[:, :3, 3], cutoff_m=self.config.vehicle_radius_m + 0.1)
+        p = self.fleet.p.copy()  # true positions (of every control step: no full poses needed)
+        for i, (Te, _) in self._external.items():
+            p[i] = Te[:3, 3]
+        d = self.env.scene.signed_distance(p, cutoff_m=self.config.vehicle_radius_m + 0.1)
         hit = (d < self.config.vehicle_radius_m) & ~self.collided
         if hit.any():
             self.collided |= hit
