@@ -127,6 +127,8 @@ class Transport:
         # Keys repeat (one per agent and topic): parse and build each once, not per sample.
         self._parsed_keys: dict[str, ParsedKey] = {}
         self._built_keys: dict[tuple[MessageKind, str], str] = {}
+        self._routes: dict[tuple[type[Message], str], tuple[str, str, TokenBucket | None, zenoh.Publisher, bool]] = {}
+        self._published = self._counts["published"]
         self._closed = False
         check_tls_files(self.config)
         self._tls_identity = _certificate_name(self.config)
@@ -154,6 +156,7 @@ class Transport:
             _OPEN.discard(self)
             subscriptions, self._subscriptions = self._subscriptions, []
             publishers, self._publishers = list(self._publishers.values()), {}
+            self._routes = {}
             tokens, self._tokens = self._tokens, []
         for sub in subscriptions:
             sub.close()
@@ -212,22 +215,26 @@ class Transport:
         message for another agent is still handed to Zenoh (the router's access control refuses
         it), and the first one is logged, since it usually means a wrong ``--id`` or certificate.
         """
-        key = self.key_of(msg)
-        kind = msg.KIND.value
-        identity = self._tls_identity
-        if identity is not None and identity not in _ROLE_NAMES and getattr(msg, "agent", identity) != identity:
+        # What a key needs (publisher, rate limiter, counter label) is looked up once per
+        # (class, agent), not rebuilt per message: a publisher runs after an idle gap with cold
+        # caches, where each Python operation costs several times its hot-loop time.
+        route = self._routes.get((type(msg), getattr(msg, "agent", "")))
+        if route is None:
+            route = self._route(msg)
+        key, kind, bucket, publisher, foreign = route
+        if foreign:
             self._count_once("foreign_publish", kind, f"publishing as {msg.agent!r} with the certificate of "
-                             f"{identity!r}: the swarm's access control refuses it (wrong --id or certificate?)")
-        with self._lock:
-            if self._closed:
-                raise RuntimeError("publish() on a closed Transport")
-            bucket = self._buckets.get(key)
-            if bucket is None:
-                bucket = self._buckets[key] = bucket_for(msg.KIND, self.config.rate_limits)
-            if not bucket.allow(self._clock()):
-                self._counts["rate_limited"][kind] += 1
+                             f"{self._tls_identity!r}: the swarm's access control refuses it "
+                             "(wrong --id or certificate?)")
+        if self._closed:
+            raise RuntimeError("publish() on a closed Transport")
+        if bucket is not None:
+            with self._lock:
+                allowed = bucket.allow(self._clock())
+                if not allowed:
+                    self._counts["rate_limited"][kind] += 1
+            if not allowed:
                 return PublishOutcome.RATE_LIMITED
-            publisher = self._publishers.get(key) or self._declare_publisher(key, msg.KIND)
         payload = encode(msg)
         try:
             publisher.put(payload)
@@ -235,8 +242,26 @@ class Transport:
             self._count_once("publish_failed", kind, f"publish on {key} failed: {err}")
             return PublishOutcome.FAILED
         with self._lock:
-            self._counts["published"][kind] += 1
+            self._published[kind] += 1
         return PublishOutcome.SENT
+
+    def _route(self, msg: Message) -> tuple[str, str, TokenBucket | None, zenoh.Publisher, bool]:
+        """(key, kind label, rate limiter or None if unlimited, publisher, foreign) of ``msg``'s key."""
+        key, kind = self.key_of(msg), msg.KIND
+        identity = self._tls_identity
+        foreign = identity is not None and identity not in _ROLE_NAMES and getattr(msg, "agent", identity) != identity
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("publish() on a closed Transport")
+            bucket = self._buckets.get(key)
+            if bucket is None:
+                bucket = self._buckets[key] = bucket_for(kind, self.config.rate_limits)
+            publisher = self._publishers.get(key) or self._declare_publisher(key, kind)
+            route = (key, kind.value, bucket if bucket.rate_hz > 0 else None, publisher, foreign)
+            if len(self._routes) >= MAX_CACHED_KEYS:
+                self._routes.clear()
+            self._routes[(type(msg), getattr(msg, "agent", ""))] = route
+        return route
 
     def _declare_publisher(self, key: str, kind: MessageKind) -> zenoh.Publisher:
         qos = KIND_QOS[kind]
@@ -267,43 +292,55 @@ class Transport:
             if self._closed:
                 raise RuntimeError("subscribe() on a closed Transport")
             zsub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(self.config.subscriber_queue))
-            sub = Subscription(key, kind.value, zsub, lambda sample: self._on_sample(kind, sample, callback))
+            sub = Subscription(key, kind.value, zsub, self._sample_handler(kind, callback))
             self._subscriptions.append(sub)
         sub.start()
         return sub
 
-    def _on_sample(self, kind: MessageKind, sample: zenoh.Sample, callback: Callable[[Message], Any]) -> None:
-        """Validate one sample on the worker thread; drop and count anything wrong."""
-        msg = self._admit(kind, sample)
-        if msg is None:
-            return
-        try:
-            callback(msg)
-        except Exception:  # a subscriber's bug must not kill the worker or reach Zenoh
-            self._count_once("callback_errors", kind.value, f"callback for {kind.value} raised", exc_info=True)
+    def _sample_handler(self, kind: MessageKind, callback: Callable[[Message], Any]) -> Callable[[zenoh.Sample], None]:
+        """The function the subscription's worker calls per sample: validate, count, deliver.
 
-    def _admit(self, kind: MessageKind, sample: zenoh.Sample) -> Message | None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            self._drop(kind.value, "delete", "a DELETE sample on a covis data key")
-            return None
-        key = str(sample.key_expr)
-        try:
-            parsed = self._parsed_keys.get(key) or self._parse_key(key)
-            payload = sample.payload
-            if len(payload) > self.config.decode_limits.max_bytes:  # refuse before copying
-                return self._drop(kind.value, "LimitError:payload", f"{len(payload)} bytes on {key}")
-            msg = decode(payload.to_bytes(), self.config.decode_limits)
-        except ProtocolError as err:
-            return self._drop(kind.value, err.reason, f"on {key}: {err}")
-        if msg.KIND is not kind:
-            return self._drop(kind.value, "kind_mismatch", f"a {msg.KIND.value} message on {key}")
-        if parsed.swarm != self.swarm:  # cannot happen through our own key expressions
-            return self._drop(kind.value, "swarm_mismatch", f"swarm {parsed.swarm!r} on {key}")
-        if kind is not MessageKind.TRUTH and msg.agent != parsed.agent:
-            return self._drop(kind.value, "agent_mismatch", f"agent {msg.agent!r} published on {key}")
-        with self._lock:
-            self._counts["received"][kind.value] += 1
-        return msg
+        Everything that is the same for every sample of the subscription is bound here once, so
+        that a sample costs only its own checks: it runs after an idle gap with cold caches,
+        where each Python operation costs several times its hot-loop time.
+        """
+        label, swarm, limits = kind.value, self.swarm, self.config.decode_limits
+        max_bytes, check_agent, put = limits.max_bytes, kind is not MessageKind.TRUTH, zenoh.SampleKind.PUT
+        parsed_keys, received, lock = self._parsed_keys, self._counts["received"], self._lock
+
+        def admit(sample: zenoh.Sample) -> Message | None:
+            if sample.kind != put:
+                return self._drop(label, "delete", "a DELETE sample on a covis data key")
+            key = str(sample.key_expr)
+            try:
+                parsed = parsed_keys.get(key) or self._parse_key(key)
+                payload = sample.payload
+                size = len(payload)
+                if size > max_bytes:  # refuse before copying
+                    return self._drop(label, "LimitError:payload", f"{size} bytes on {key}")
+                msg = decode(payload.to_bytes(), limits)
+            except ProtocolError as err:
+                return self._drop(label, err.reason, f"on {key}: {err}")
+            if msg.KIND is not kind:
+                return self._drop(label, "kind_mismatch", f"a {msg.KIND.value} message on {key}")
+            if parsed.swarm != swarm:  # cannot happen through our own key expressions
+                return self._drop(label, "swarm_mismatch", f"swarm {parsed.swarm!r} on {key}")
+            if check_agent and msg.agent != parsed.agent:
+                return self._drop(label, "agent_mismatch", f"agent {msg.agent!r} published on {key}")
+            with lock:
+                received[label] += 1
+            return msg
+
+        def handle(sample: zenoh.Sample) -> None:
+            msg = admit(sample)
+            if msg is None:
+                return
+            try:
+                callback(msg)
+            except Exception:  # a subscriber's bug must not kill the worker or reach Zenoh
+                self._count_once("callback_errors", label, f"callback for {label} raised", exc_info=True)
+
+        return handle
 
     def _parse_key(self, key: str) -> ParsedKey:
         parsed = parse_key(key)  # raises KeyExprError: nothing invalid is cached
