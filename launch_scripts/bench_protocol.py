@@ -138,8 +138,10 @@ def bench_delivery(shm: bool, n: int, rate_hz: float, features: int, rng: np.ran
                               rate_limits=UNLIMITED)
         with Transport(SWARM, cfg) as t:
             qos = KIND_QOS[MessageKind.FEATURES]
+            # The covis publisher's QoS, every setting spelled out (not left to Zenoh's defaults).
             raw = t.session.declare_publisher(RAW_KEY, congestion_control=ZENOH_CONGESTION[Congestion.DROP],
-                                              priority=qos.priority, express=qos.express)
+                                              priority=qos.priority, express=qos.express,
+                                              reliability=qos.reliability)
             base = random_message(MessageKind.FEATURES, rng, m=features, agent="a0", with_ids=False)
             bare = bytearray(len(encode(base)))
             _warm_up(t, raw, base, bare, receiver)
