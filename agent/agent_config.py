@@ -92,7 +92,9 @@ class BehaviourConfig:
     ``resume_settle_timeout_s``: after the vehicle is back under control, hold at most this long
     for it to return to the hold point before planning again. ``max_relaunches``: how often a
     vehicle that came down before the mission ended (a fail-safe after a lost link, a restarted
-    simulator) is taken up again (see :mod:`agent.runtime`).
+    simulator) is taken up again (see :mod:`agent.runtime`). ``hover_view_yaws``: at the goal,
+    hover facing the best of this many headings for the VIO (the most information from the known
+    map, :mod:`agent.hover_view`; 0: keep the arrival heading).
     """
 
     goal_tolerance_m: float = 0.25
@@ -113,6 +115,7 @@ class BehaviourConfig:
     max_clock_skew_s: float = 0.5
     resume_settle_timeout_s: float = 10.0
     max_relaunches: int = 3
+    hover_view_yaws: int = 24
 
     def __post_init__(self) -> None:
         for name in ("goal_tolerance_m", "tracking_error_threshold_m", "neighbour_timeout_s", "vio_timeout_s",
@@ -123,6 +126,7 @@ class BehaviourConfig:
             require(getattr(self, name) >= 0.0, name, "must be non-negative")
         require(self.max_shared_features >= 1, "max_shared_features", "must be at least 1")
         require(self.max_relaunches >= 0, "max_relaunches", "must be non-negative")
+        require(self.hover_view_yaws >= 0, "hover_view_yaws", "must be non-negative")
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,7 @@ from agent.alignment_types import AgentMapInput, AlignmentResult, AlignmentStatu
 from agent.brake import brake_trajectory
 from agent.collision import DepthView
 from agent.geometry import invert_transform, transform_points, wrap_angle, yaw_of
+from agent.hover_view import best_hover_yaw
 from agent.mavlink_frames import TrackingSetpoint
 from agent.neighbours import NeighbourTable
 from agent.obstacle_memory import ObstacleMemory
@@ -141,6 +142,7 @@ class AgentCore:
         self._last_alignment: AlignmentResult | None = None
         self._seq = collections.Counter()
         self._hover_since_ns: int | None = None
+        self._hover_view_for: int | None = -1  # the hover stay whose view was chosen
         self._turn_sign = 0.0  # direction of an ongoing recovery turn (0: none)
         self.health = HealthFlags.NONE
         self.counters: collections.Counter[str] = collections.Counter()
@@ -561,6 +563,13 @@ class AgentCore:
         if self.mode is AgentMode.HOVER and now_ns - (self._hover_since_ns or now_ns) >= b.hover_before_land_s * 1e9:
             self.mode = AgentMode.LANDING
         yaw = self.active.reference(now_ns)[3] if self.active is not None else 0.0
+        if b.hover_view_yaws and self._hover_view_for != self._hover_since_ns:
+            # Once per stay: turn to the view that keeps the VIO fed (the arrival heading may face
+            # a blank wall); the hold plan then carries that yaw.
+            self._hover_view_for = self._hover_since_ns
+            p = self.config.planner
+            yaw, record["hover_view"] = best_hover_yaw(self.goal_W, yaw, self._map_W, p.camera, p.perception,
+                                                       n_yaws=b.hover_view_yaws)
         new = hold_plan(self.goal_W, yaw, now_ns, self._next_seq("plan"), b.hover_plan_duration_s)
         record.update(decision=Decision.HOLD.value, mode=self.mode.value)
         return PlanProposal(now_ns, Decision.HOLD, new, record)

@@ -88,10 +88,13 @@ class ObstacleMemory:
             # The usual case, images in time order: the new image's cubes replace the remembered
             # ones and keep its last point per cube. Same result as the general merge below
             # (ties go to the later entry), without sorting the whole memory again per image.
-            last_first = new_keys[::-1]
-            uniq, at = np.unique(last_first, return_index=True)
-            fresh = len(new_keys) - 1 - at
-            old = ~np.isin(self._keys, uniq)
+            order = np.argsort(new_keys, kind="stable")
+            k = new_keys[order]
+            last = np.ones(len(k), dtype=bool)
+            last[:-1] = k[1:] != k[:-1]
+            uniq, fresh = k[last], order[last]  # sorted distinct cubes, and the last point of each
+            at = np.minimum(np.searchsorted(uniq, self._keys), len(uniq) - 1)
+            old = uniq[at] != self._keys
             keys = np.concatenate([self._keys[old], uniq])
             stamps = np.concatenate([self._stamps[old], np.full(len(uniq), msg.stamp_ns, dtype=np.int64)])
             points = np.concatenate([self._points_V[old], p_V[fresh]])
