@@ -84,10 +84,11 @@ class ObstacleMemory:
             return
         p_V = transform_points(np.asarray(T_V_B, dtype=float) @ msg.T_B_C, p_C)
         new_keys = voxel_keys(p_V, cfg.voxel_m)
-        if not len(self._stamps) or msg.stamp_ns >= self._stamps.max():
+        # The memory is kept in time order (stamps non-decreasing), so the cap drops a prefix.
+        if not len(self._stamps) or msg.stamp_ns >= self._stamps[-1]:
             # The usual case, images in time order: the new image's cubes replace the remembered
-            # ones and keep its last point per cube. Same result as the general merge below
-            # (ties go to the later entry), without sorting the whole memory again per image.
+            # ones and keep its last point per cube, appended. Same result as the general merge
+            # below (ties go to the later entry), without sorting the whole memory per image.
             order = np.argsort(new_keys, kind="stable")
             k = new_keys[order]
             last = np.ones(len(k), dtype=bool)
@@ -98,21 +99,21 @@ class ObstacleMemory:
             keys = np.concatenate([self._keys[old], uniq])
             stamps = np.concatenate([self._stamps[old], np.full(len(uniq), msg.stamp_ns, dtype=np.int64)])
             points = np.concatenate([self._points_V[old], p_V[fresh]])
-            keep = np.arange(len(keys))
         else:
             keys = np.concatenate([self._keys, new_keys])
             stamps = np.concatenate([self._stamps, np.full(len(p_V), msg.stamp_ns, dtype=np.int64)])
             points = np.concatenate([self._points_V, p_V])
             keep = newest_per_key(keys, stamps)
-        if len(keep) > cfg.max_points:
-            keep = keep[np.argsort(stamps[keep], kind="stable")[-cfg.max_points:]]
-        self._keys, self._stamps, self._points_V = keys[keep], stamps[keep], points[keep]
+            keep = keep[np.argsort(stamps[keep], kind="stable")]
+            keys, stamps, points = keys[keep], stamps[keep], points[keep]
+        cut = max(len(keys) - cfg.max_points, 0)  # the oldest cubes go first
+        self._keys, self._stamps, self._points_V = keys[cut:], stamps[cut:], points[cut:]
 
     def points_W(self, now_ns: int, T_W_V: np.ndarray) -> np.ndarray:
         """Remembered points ``(k, 3)`` in W, forgetting cubes not seen within the horizon."""
-        fresh = now_ns - self._stamps <= int(self.config.horizon_s * 1e9)
-        if not fresh.all():
-            self._keys, self._stamps, self._points_V = self._keys[fresh], self._stamps[fresh], self._points_V[fresh]
+        first = int(np.searchsorted(self._stamps, now_ns - int(self.config.horizon_s * 1e9), side="left"))
+        if first:  # time order: the cubes not seen within the horizon are a prefix
+            self._keys, self._stamps, self._points_V = self._keys[first:], self._stamps[first:], self._points_V[first:]
         if not len(self._points_V):
             return np.zeros((0, 3))
         return transform_points(np.asarray(T_W_V, dtype=float), self._points_V)

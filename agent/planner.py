@@ -37,7 +37,7 @@ import numpy as np
 from agent.attitude import camera_poses, sample_poses
 from agent.camera import CameraConfig
 from agent.candidates import goal_candidates, sample_candidates
-from agent.collision import DepthView, inter_agent_clear, peak_speed, static_free
+from agent.collision import FAST_BUILD, DepthView, inter_agent_clear, peak_speed, static_free
 from agent.feasibility import GRAVITY_W, InputFeasibility, dynamic_feasibility, peak_speeds, position_feasible
 from agent.planner_config import CheckStrategy, PlannerConfig
 from agent.primitives import MinJerkTrajectory
@@ -109,7 +109,7 @@ class PlannerInputs:
             return None
         from scipy.spatial import cKDTree
 
-        return cKDTree(np.asarray(pts, dtype=float).reshape(-1, 3))
+        return cKDTree(np.asarray(pts, dtype=float).reshape(-1, 3), **FAST_BUILD)
 
     def __post_init__(self) -> None:
         for name in ("p0_W", "v0_W", "a0_W", "goal_W"):

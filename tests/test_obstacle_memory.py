@@ -81,3 +81,11 @@ def test_in_order_merge_equals_the_general_newest_per_voxel_merge():
                                                                                strict=True)}
         mem.add(img, T_V_C @ np.linalg.inv(CAM.T_B_C))
         assert _as_set(mem) == expected
+        assert np.all(np.diff(mem._stamps) >= 0)  # kept in time order
+
+
+def test_the_cap_drops_the_oldest_cubes():
+    mem = ObstacleMemory(ObstacleMemoryConfig(horizon_s=10.0, near_range_m=6.0, voxel_m=0.1, max_points=500))
+    mem.add(_wall_image(2.0, 1 * S), np.eye(4))
+    mem.add(_wall_image(3.0, 2 * S), np.eye(4))
+    assert len(mem) == 500 and np.all(mem._stamps == 2 * S)
