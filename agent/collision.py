@@ -286,10 +286,11 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
                       speed_bound=None) -> np.ndarray:
     """True where a trajectory keeps ``>= d_safe_m`` from every neighbour, ``(n,)``.
 
-    ``neighbours``: a sequence of ``(trajectory, start_rel_s)`` or ``(trajectory, start_rel_s,
-    speed_bound)`` tuples. Most candidates are far from a neighbour: a coarse bound (step up to
-    1 m) proves them clear; the rest get the fine bound. Either is a lower bound on the true
-    distance, so a pass is sound.
+    ``neighbours``: a sequence of ``(trajectory, start_rel_s)``, ``(trajectory, start_rel_s,
+    speed_bound)`` or ``(trajectory, start_rel_s, speed_bound, d_required_m)`` tuples (the last
+    replaces ``d_safe_m`` for that neighbour, e.g. widened by estimation uncertainty). Most
+    candidates are far from a neighbour: a coarse bound (step up to 1 m) proves them clear; the
+    rest get the fine bound. Either is a lower bound on the true distance, so a pass is sound.
 
     Escape. Two vehicles that are already closer than ``d_safe_m`` plus half a sample step
     (brought there by estimation error or a neighbour's late change of plan) could never pass
@@ -303,12 +304,13 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
     coarse = max(spacing_m, 1.0)
     for nb in neighbours:
         nb_traj, start_rel_s = nb[0], nb[1]
-        nb_speed = nb[2] if len(nb) > 2 else float(peak_speed(nb_traj)[0])
-        todo = np.flatnonzero(neighbour_distance_bound(traj, nb_traj, start_rel_s, coarse, speeds, nb_speed) < d_safe_m)
+        nb_speed = nb[2] if len(nb) > 2 and nb[2] is not None else float(peak_speed(nb_traj)[0])
+        d_req = float(nb[3]) if len(nb) > 3 else d_safe_m
+        todo = np.flatnonzero(neighbour_distance_bound(traj, nb_traj, start_rel_s, coarse, speeds, nb_speed) < d_req)
         todo = todo[ok[todo]]
         if todo.size:
             bound, nearest, now = neighbour_separation(traj.take(todo), nb_traj, start_rel_s, spacing_m, speeds[todo],
                                                        nb_speed)
             receding = nearest >= now  # then the bound is at least ``now`` less half a step
-            ok[todo] = (bound >= d_safe_m) | receding
+            ok[todo] = (bound >= d_req) | receding
     return ok

@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import collections
 import enum
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -78,6 +78,17 @@ from protocol.messages import (
 
 _VIO_HISTORY = 64  # VIO poses kept to pair depth images with the pose they were taken at
 
+
+
+def position_sigma_m(pose_cov) -> float:
+    """The RMS standard deviation (m) of the position part of a 6x6 pose covariance ``[rho, phi]``.
+
+    Non-finite or negative diagonals (a broken covariance) count as zero: the check then falls
+    back to ``d_safe_m`` rather than freezing.
+    """
+    d = np.diag(np.asarray(pose_cov, dtype=float))[:3]
+    v = float(np.mean(d)) if np.all(np.isfinite(d)) else 0.0
+    return float(np.sqrt(v)) if v > 0.0 else 0.0
 
 class Decision(enum.Enum):
     NEW = "new"  # adopt the planner's choice
@@ -373,10 +384,15 @@ class AgentCore:
     # --- planning step --------------------------------------------------------------------
 
     def _neighbour_inputs(self, now_ns: int) -> tuple[Neighbour, ...]:
+        maps = {m.agent: m for m in self.neighbours.live_maps(now_ns)}
         out = []
         for msg in self.neighbours.live_plans(now_ns):
+            m = maps.get(msg.agent)
+            # Its uncertainty in W, as it shared it with its map (none known: trust the plan as is).
+            sigma = 0.0 if m is None else position_sigma_m(m.pose_cov)
             try:
-                out.append(Neighbour.from_plan_message(msg, now_ns, self.config.planner.camera))
+                out.append(replace(Neighbour.from_plan_message(msg, now_ns, self.config.planner.camera),
+                                   position_sigma_m=sigma))
             except ValueError:
                 self.counters["plan_unusable"] += 1
         return tuple(out)
@@ -400,7 +416,7 @@ class AgentCore:
             return self._hover_proposal(now_ns, record)
         if self.mode is not AgentMode.FLYING or est is None:
             return PlanProposal(now_ns, Decision.SKIP, None, record)
-        p_est, v_est, T_W_B, _ = est
+        p_est, v_est, T_W_B, cov_W = est
         record["p_W"] = p_est
         if self._suspended is not None:  # the vehicle is not ours right now: hold, plan nothing
             return self._brake_or_hold(now_ns, record, reason=f"vehicle_{self._suspended}")
@@ -433,7 +449,8 @@ class AgentCore:
         inputs = PlannerInputs(p0_W=p0, v0_W=v0, a0_W=a0, yaw0_rad=yaw0, T_W_B=T_W_B, goal_W=self.goal_W,
                                points_W=self._map_W, depth=self._depth_view() if depth_ok else None,
                                neighbours=self._neighbour_inputs(now_ns),
-                               obstacle_points_W=self.obstacles.points_W(now_ns, self.correction.T_W_V))
+                               obstacle_points_W=self.obstacles.points_W(now_ns, self.correction.T_W_V),
+                               position_sigma_m=position_sigma_m(cov_W))
         result = plan(inputs, self.config.planner, self.rng, self._incumbent(now_ns))
         record.update(status=result.status.value, n_map=int(inputs.points_W.shape[0]),
                       n_neighbours=len(inputs.neighbours), counters=result.counters)

@@ -63,12 +63,15 @@ class Neighbour:
     yaw_policy: YawPolicy = YawPolicy.VELOCITY
     yaw_rad: float = 0.0
     camera: CameraConfig | None = None  # None: assume the planning agent's own camera
+    position_sigma_m: float = 0.0  # std of its position estimate in W (m), from its shared pose covariance
 
     def __post_init__(self) -> None:
         if self.trajectory.n != 1:
             raise InputError("neighbours.trajectory", "a neighbour shares one trajectory")
         if not np.isfinite(self.start_rel_s):
             raise InputError("neighbours.start_rel_s", "must be finite")
+        if not (np.isfinite(self.position_sigma_m) and self.position_sigma_m >= 0.0):
+            raise InputError("neighbours.position_sigma_m", "must be finite and >= 0")
 
     @classmethod
     def from_plan_message(cls, msg: TrajectoryPlan, now_ns: int, camera: CameraConfig | None = None) -> Neighbour:
@@ -100,6 +103,7 @@ class PlannerInputs:
     neighbours: tuple[Neighbour, ...] = ()
     point_cov_W: np.ndarray | None = None
     obstacle_points_W: np.ndarray | None = None  # (k, 3) surfaces seen recently (agent.obstacle_memory)
+    position_sigma_m: float = 0.0  # std of the own position estimate in W (m): widens the neighbour separation
 
     @functools.cached_property
     def obstacle_tree(self):
@@ -124,6 +128,8 @@ class PlannerInputs:
         object.__setattr__(self, "points_W", np.ascontiguousarray(pts))
         if not np.isfinite(self.yaw0_rad):
             raise InputError("yaw0_rad", "must be finite")
+        if not (np.isfinite(self.position_sigma_m) and self.position_sigma_m >= 0.0):
+            raise InputError("position_sigma_m", "must be finite and >= 0")
         object.__setattr__(self, "neighbours", tuple(self.neighbours))
 
 
@@ -279,6 +285,17 @@ def score_trajectories(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: 
                             progress_eligible(r_goal, config.progress_floor))
 
 
+def required_separation(safety, sigma_self_m: float, sigma_neighbour_m: float) -> float:
+    """The separation (m) the estimates must keep so that the true positions keep ``d_safe_m``.
+
+    ``d_safe_m`` plus ``separation_sigma_k`` standard deviations of the relative position
+    (independent errors: ``hypot`` of the two), at most ``separation_margin_max_m`` more (a
+    diverged estimate must not push every neighbour out of a corridor).
+    """
+    margin = safety.separation_sigma_k * float(np.hypot(sigma_self_m, sigma_neighbour_m))
+    return safety.d_safe_m + min(safety.separation_margin_max_m, margin)
+
+
 def progress_eligible(r_goal: np.ndarray, progress_floor: float) -> np.ndarray:
     """``(n,)`` bool: ``R_goal >= R_max - (1 - rho) |R_max|`` with ``R_max`` the best ``R_goal`` of the set.
 
@@ -316,7 +333,9 @@ class _Checks:
 
     def neighbours(self):
         if self._neighbours is None:
-            self._neighbours = [(nb.trajectory, nb.start_rel_s, float(peak_speed(nb.trajectory)[0]))
+            s = self.config.safety
+            self._neighbours = [(nb.trajectory, nb.start_rel_s, float(peak_speed(nb.trajectory)[0]),
+                                 required_separation(s, self.inputs.position_sigma_m, nb.position_sigma_m))
                                 for nb in self.inputs.neighbours]
         return self._neighbours
 

@@ -58,15 +58,20 @@ class SafetyConfig:
     ``vehicle_radius_m``: the vehicle's bounding radius (also the margin to every half-space).
     ``depth_margin_m``: extra clearance to depth returns. ``start_free_radius_m``: the ball around
     the current position that is free by definition (the camera cannot see it). ``d_safe_m``:
-    minimum centre distance to any neighbour. ``collision_spacing_m``: sample spacing of the
-    static and inter-agent checks. ``half_spaces``: allowed sides of planes; default: above a
-    floor at z = 0 (the consensus frame's ground, as in the simulated worlds).
+    minimum centre distance to any neighbour, between the true positions: the check keeps
+    ``d_safe_m + min(separation_margin_max_m, separation_sigma_k * sigma)`` between the estimates,
+    with ``sigma`` the standard deviation of the relative position (both agents' position
+    uncertainty in W, combined; a failing VIO widens it). ``collision_spacing_m``: sample spacing
+    of the static and inter-agent checks. ``half_spaces``: allowed sides of planes; default: above
+    a floor at z = 0 (the consensus frame's ground, as in the simulated worlds).
     """
 
     vehicle_radius_m: float = 0.25
     depth_margin_m: float = 0.15
     start_free_radius_m: float = 0.4
     d_safe_m: float = 0.6
+    separation_sigma_k: float = 3.0
+    separation_margin_max_m: float = 0.4
     collision_spacing_m: float = 0.1
     half_spaces: tuple[HalfSpace, ...] = (HalfSpace(),)
 
@@ -75,6 +80,8 @@ class SafetyConfig:
         require(self.depth_margin_m >= 0.0, "depth_margin_m", "must be >= 0")
         require(self.start_free_radius_m >= 0.0, "start_free_radius_m", "must be >= 0")
         require(self.d_safe_m >= 0.0, "d_safe_m", "must be >= 0")
+        require(self.separation_sigma_k >= 0.0, "separation_sigma_k", "must be >= 0")
+        require(self.separation_margin_max_m >= 0.0, "separation_margin_max_m", "must be >= 0")
         require(self.collision_spacing_m > 0.0, "collision_spacing_m", "must be positive")
 
 

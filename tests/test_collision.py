@@ -90,6 +90,9 @@ def test_inter_agent_distances():
     assert 0.95 <= bound <= 1.0
     assert inter_agent_clear(traj, [(nb, -0.5)], 0.6, 0.1)[0]
     assert not inter_agent_clear(traj, [(nb, -0.5)], 1.1, 0.1)[0]
+    # A per-neighbour requirement (widened by estimation uncertainty) replaces d_safe for it alone.
+    assert not inter_agent_clear(traj, [(nb, -0.5, None, 1.1)], 0.6, 0.1)[0]
+    assert inter_agent_clear(traj, [(nb, -0.5, None, 0.6)], 1.1, 0.1)[0]
     # A neighbour that will arrive at our end point after we stop there (held after our end).
     late = MinJerkTrajectory.from_boundary([6.0, 5.0, 1.5], [0, 0, 0], [0, 0, 0], [[6.0, 0.2, 1.5]], 2.0,
                                            vf=[[0, 0, 0]], af=[[0, 0, 0]])

@@ -22,6 +22,7 @@ from agent.planner import (
     check_trajectories,
     plan,
     progress_eligible,
+    required_separation,
     score_trajectories,
 )
 from agent.planner_config import CheckStrategy, PlannerConfig
@@ -349,3 +350,25 @@ def test_config_round_trips_through_dicts_and_validates():
                 {"limits": {"max_speed_mps": 0.0}}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             config_from_dict(PlannerConfig, bad)
+
+
+def test_required_separation_grows_with_the_relative_uncertainty_up_to_the_cap():
+    s = CFG.safety  # d_safe 0.6, k 3, cap 0.4
+    assert required_separation(s, 0.0, 0.0) == pytest.approx(s.d_safe_m)
+    assert required_separation(s, 0.03, 0.04) == pytest.approx(s.d_safe_m + s.separation_sigma_k * 0.05)
+    assert required_separation(s, 2.0, 0.0) == pytest.approx(s.d_safe_m + s.separation_margin_max_m)
+
+
+def test_an_uncertain_neighbour_is_given_a_wider_berth(wall):
+    """A neighbour hovering 0.75 m beside a straight path (1.25 m away now): clear at d_safe, not
+    once the relative position is uncertain by 0.1 m (3 sigma: 0.9 m required)."""
+    pts, planes = wall
+    hover = MinJerkTrajectory([1.0, 0.75, 1.5], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [5.0])
+    ahead = MinJerkTrajectory.from_boundary([0.0, 0.0, 1.5], [0, 0, 0], [0, 0, 0], [[2.0, 0.0, 1.5]], 2.0,
+                                            vf=[[0, 0, 0]], af=[[0, 0, 0]])
+    for sigma_nb, clear in ((0.0, True), (0.1, False)):
+        nb = Neighbour("b", hover, -0.1, position_sigma_m=sigma_nb)
+        inputs = _inputs([0, 0, 1.5], 0.0, [20, 0, 1.5], pts, planes, neighbours=[nb])
+        assert bool(check_trajectories(ahead, inputs, CFG)["inter_agent"][0]) is clear
+    with pytest.raises(InputError, match="position_sigma_m"):
+        Neighbour("b", hover, -0.1, position_sigma_m=float("nan"))
