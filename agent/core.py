@@ -79,7 +79,6 @@ from protocol.messages import (
 _VIO_HISTORY = 64  # VIO poses kept to pair depth images with the pose they were taken at
 
 
-
 def position_sigma_m(pose_cov) -> float:
     """The RMS standard deviation (m) of the position part of a 6x6 pose covariance ``[rho, phi]``.
 
@@ -89,6 +88,7 @@ def position_sigma_m(pose_cov) -> float:
     d = np.diag(np.asarray(pose_cov, dtype=float))[:3]
     v = float(np.mean(d)) if np.all(np.isfinite(d)) else 0.0
     return float(np.sqrt(v)) if v > 0.0 else 0.0
+
 
 class Decision(enum.Enum):
     NEW = "new"  # adopt the planner's choice
@@ -454,7 +454,7 @@ class AgentCore:
         result = plan(inputs, self.config.planner, self.rng, self._incumbent(now_ns))
         record.update(status=result.status.value, n_map=int(inputs.points_W.shape[0]),
                       n_neighbours=len(inputs.neighbours), counters=result.counters)
-        current = None if result.incumbent_total is None else (None, result.incumbent_total)
+        current = result.incumbent_total  # the rest of the current trajectory's objective, if still valid
         if result.ok:
             best = float(result.scores.total[result.index])
             record.update(r_goal=float(result.scores.r_goal[result.index]),
@@ -462,15 +462,15 @@ class AgentCore:
                           visible=result.visible_counts, covisible=result.covisible_counts)
             if record["r_goal"] <= 0.0 and self._should_face_goal(p_est, T_W_B):
                 return self._face_goal(now_ns, est, record, result)
-            if current is not None and best <= current[1] + b.switch_margin:
-                record.update(decision=Decision.KEEP.value, current_total=current[1])
+            if current is not None and best <= current + b.switch_margin:
+                record.update(decision=Decision.KEEP.value, current_total=current)
                 return PlanProposal(now_ns, Decision.KEEP, None, record, result)
             new = ActivePlan(result.trajectory, now_ns, result.yaw_policy, result.yaw_rad, self._next_seq("plan"),
                              PlanKind.PLANNED, self.config.planner.min_yaw_speed_mps)
-            record.update(decision=Decision.NEW.value, current_total=None if current is None else current[1])
+            record.update(decision=Decision.NEW.value, current_total=current)
             return PlanProposal(now_ns, Decision.NEW, new, record, result)
         if current is not None:
-            record.update(decision=Decision.KEEP.value, current_total=current[1])
+            record.update(decision=Decision.KEEP.value, current_total=current)
             return PlanProposal(now_ns, Decision.KEEP, None, record, result)
         return self._brake_or_hold(now_ns, record, reason=result.status.value, result=result)
 

@@ -19,8 +19,9 @@ per-candidate verdicts of :class:`PlanResult` are therefore *as evaluated*: ``NO
 an earlier check. ``CheckStrategy.ALL`` runs every check on every candidate instead (no
 cascade), and :func:`check_trajectories` does so for any trajectories.
 
-``score_trajectories`` scores arbitrary trajectories with the same objective (the runtime's
-hysteresis scores the rest of its current trajectory with it).
+``score_trajectories`` scores arbitrary trajectories with the same objective. The runtime's
+hysteresis passes the rest of its current trajectory as ``plan(..., incumbent=)``: it is scored
+and checked in the candidates' batch and its objective returned (``incumbent_total``).
 
 Frames: everything in W (consensus frame). Times: 0 is the planning instant ("now");
 neighbours' trajectories carry their start relative to now.
