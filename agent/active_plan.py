@@ -57,11 +57,8 @@ class ActivePlan:
 
     @functools.cached_property
     def _state_table(self) -> np.ndarray:
-        """``(6, 9)``: row ``k`` multiplies ``t^k``; columns p, v, a (the 50 Hz setpoint's one product)."""
-        table = np.zeros((6, 9))
-        for order in range(3):
-            table[: 6 - order, 3 * order: 3 * order + 3] = self.trajectory.power_coefficients(order)[0]
-        return table
+        """``(6, 9)``: p, v, a from the time powers (the 50 Hz setpoint's one product)."""
+        return self.trajectory.derivative_table(2)[0]
 
     def reference(self, now_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """``(p_W, v_W, a_W, yaw_rad)`` at ``now_ns``, held at rest after the end.

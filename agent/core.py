@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import collections
 import enum
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -391,8 +391,7 @@ class AgentCore:
             # Its uncertainty in W, as it shared it with its map (none known: trust the plan as is).
             sigma = 0.0 if m is None else position_sigma_m(m.pose_cov)
             try:
-                out.append(replace(Neighbour.from_plan_message(msg, now_ns, self.config.planner.camera),
-                                   position_sigma_m=sigma))
+                out.append(Neighbour.from_plan_message(msg, now_ns, self.config.planner.camera, sigma))
             except ValueError:
                 self.counters["plan_unusable"] += 1
         return tuple(out)

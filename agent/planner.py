@@ -54,6 +54,11 @@ def _vec3(value, name: str) -> np.ndarray:
     return a
 
 
+def _check_sigma(value: float, name: str) -> None:
+    if not (np.isfinite(value) and value >= 0.0):
+        raise InputError(name, "must be finite and >= 0")
+
+
 @dataclass(frozen=True, eq=False)
 class Neighbour:
     """A neighbour's latest shared trajectory, in W, starting ``start_rel_s`` from now."""
@@ -71,14 +76,14 @@ class Neighbour:
             raise InputError("neighbours.trajectory", "a neighbour shares one trajectory")
         if not np.isfinite(self.start_rel_s):
             raise InputError("neighbours.start_rel_s", "must be finite")
-        if not (np.isfinite(self.position_sigma_m) and self.position_sigma_m >= 0.0):
-            raise InputError("neighbours.position_sigma_m", "must be finite and >= 0")
+        _check_sigma(self.position_sigma_m, "neighbours.position_sigma_m")
 
     @classmethod
-    def from_plan_message(cls, msg: TrajectoryPlan, now_ns: int, camera: CameraConfig | None = None) -> Neighbour:
+    def from_plan_message(cls, msg: TrajectoryPlan, now_ns: int, camera: CameraConfig | None = None,
+                          position_sigma_m: float = 0.0) -> Neighbour:
         """From a received plan (already in W) and the receiver's current time on the same clock."""
         return cls(msg.agent, MinJerkTrajectory.from_plan_message(msg), (msg.t_start_ns - now_ns) * 1e-9,
-                   msg.yaw_policy, msg.yaw_rad, camera)
+                   msg.yaw_policy, msg.yaw_rad, camera, position_sigma_m)
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,8 +134,7 @@ class PlannerInputs:
         object.__setattr__(self, "points_W", np.ascontiguousarray(pts))
         if not np.isfinite(self.yaw0_rad):
             raise InputError("yaw0_rad", "must be finite")
-        if not (np.isfinite(self.position_sigma_m) and self.position_sigma_m >= 0.0):
-            raise InputError("position_sigma_m", "must be finite and >= 0")
+        _check_sigma(self.position_sigma_m, "position_sigma_m")
         object.__setattr__(self, "neighbours", tuple(self.neighbours))
 
 

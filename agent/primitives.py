@@ -275,19 +275,25 @@ class MinJerkTrajectory:
             np.multiply(powers[..., k - 1], tt, out=powers[..., k])
         return powers
 
+    def derivative_table(self, max_order: int = 3) -> np.ndarray:
+        """``(n, 6, 3 (max_order + 1))``: row ``k`` multiplies ``t^k``; column block ``d`` holds
+        derivative ``d`` (0 = position), so ``[1, t, .., t^5] @ table`` gives them all at once."""
+        if not 0 <= max_order <= 5:
+            raise InputError("max_order", f"a quintic has derivatives 0..5, got {max_order}")
+        C = np.zeros((self.n, 6, 3 * (max_order + 1)))
+        for order in range(max_order + 1):
+            C[:, : 6 - order, 3 * order: 3 * order + 3] = self.power_coefficients(order)
+        return C
+
     def derivatives(self, t, max_order: int = 3) -> tuple[np.ndarray, ...]:
         """Derivatives ``0 .. max_order`` at times ``t`` (shapes as for :meth:`position`), in one pass.
 
         One shared table of time powers and one batched product with the stacked coefficients:
         much cheaper than separate calls when several derivatives are needed (pose sampling).
         """
-        if not 0 <= max_order <= 5:
-            raise InputError("max_order", f"a quintic has derivatives 0..5, got {max_order}")
+        table = self.derivative_table(max_order)  # checks max_order
         tt, scalar = self._times(t)
-        C = np.zeros((self.n, 6, 3 * (max_order + 1)))
-        for order in range(max_order + 1):
-            C[:, : 6 - order, 3 * order: 3 * order + 3] = self.power_coefficients(order)
-        out = self._powers(tt, 6) @ C  # (n, n_t, 3 (max_order + 1))
+        out = self._powers(tt, 6) @ table  # (n, n_t, 3 (max_order + 1))
         if scalar:
             out = out[:, 0]
         return tuple(out[..., 3 * k: 3 * k + 3] for k in range(max_order + 1))
