@@ -22,11 +22,13 @@ import numpy as np
 
 from agent.collision import surface_points_C
 from agent.geometry import transform_points
+from agent.obstacle_memory_kernel import merge_in_order, near_surface_points_C
 from protocol.config import require
 from protocol.messages import DepthImage
 
 _BITS = 21  # per axis in a packed voxel key: +-2^20 voxels (+-100 km at 0.1 m)
 _OFFSET = 1 << (_BITS - 1)
+_MAX_INDEX = (1 << _BITS) - 1
 
 
 @dataclass(frozen=True)
@@ -65,10 +67,15 @@ def newest_per_key(keys: np.ndarray, stamps: np.ndarray) -> np.ndarray:
 
 
 class ObstacleMemory:
-    """Surface points of recent depth images in V, one per voxel (see the module docstring)."""
+    """Surface points of recent depth images in V, one per voxel (see the module docstring).
 
-    def __init__(self, config: ObstacleMemoryConfig | None = None):
+    ``compiled``: use the numba kernels of :mod:`agent.obstacle_memory_kernel` (default: where
+    numba is installed); False keeps the numpy path, which they equal bit for bit.
+    """
+
+    def __init__(self, config: ObstacleMemoryConfig | None = None, compiled: bool | None = None):
         self.config = config or ObstacleMemoryConfig()
+        self.compiled = merge_in_order is not None if compiled is None else bool(compiled and merge_in_order)
         self._keys = np.zeros(0, dtype=np.int64)
         self._stamps = np.zeros(0, dtype=np.int64)
         self._points_V = np.zeros((0, 3))
@@ -78,17 +85,25 @@ class ObstacleMemory:
         cfg = self.config
         if cfg.horizon_s <= 0.0:
             return
-        p_C = surface_points_C(msg.depth_m, msg.fx_px, msg.fy_px, msg.cx_px, msg.cy_px, msg.max_range_m)
-        p_C = p_C[np.linalg.norm(p_C, axis=1) <= cfg.near_range_m]
+        if self.compiled:
+            p_C = near_surface_points_C(msg.depth_m, float(msg.fx_px), float(msg.fy_px), float(msg.cx_px),
+                                        float(msg.cy_px), float(msg.max_range_m), float(cfg.near_range_m))
+        else:
+            p_C = surface_points_C(msg.depth_m, msg.fx_px, msg.fy_px, msg.cx_px, msg.cy_px, msg.max_range_m)
+            p_C = p_C[np.linalg.norm(p_C, axis=1) <= cfg.near_range_m]
         if not len(p_C):
             return
         p_V = transform_points(np.asarray(T_V_B, dtype=float) @ msg.T_B_C, p_C)
-        new_keys = voxel_keys(p_V, cfg.voxel_m)
         # The memory is kept in time order (stamps non-decreasing), so the cap drops a prefix.
-        if not len(self._stamps) or msg.stamp_ns >= self._stamps[-1]:
+        in_order = not len(self._stamps) or msg.stamp_ns >= self._stamps[-1]
+        if in_order and self.compiled:
+            keys, stamps, points = merge_in_order(p_V, float(cfg.voxel_m), np.int64(_OFFSET), np.int64(_MAX_INDEX),
+                                                  self._keys, self._stamps, self._points_V, np.int64(msg.stamp_ns))
+        elif in_order:
             # The usual case, images in time order: the new image's cubes replace the remembered
             # ones and keep its last point per cube, appended. Same result as the general merge
             # below (ties go to the later entry), without sorting the whole memory per image.
+            new_keys = voxel_keys(p_V, cfg.voxel_m)
             order = np.argsort(new_keys, kind="stable")
             k = new_keys[order]
             last = np.ones(len(k), dtype=bool)
@@ -100,6 +115,7 @@ class ObstacleMemory:
             stamps = np.concatenate([self._stamps[old], np.full(len(uniq), msg.stamp_ns, dtype=np.int64)])
             points = np.concatenate([self._points_V[old], p_V[fresh]])
         else:
+            new_keys = voxel_keys(p_V, cfg.voxel_m)
             keys = np.concatenate([self._keys, new_keys])
             stamps = np.concatenate([self._stamps, np.full(len(p_V), msg.stamp_ns, dtype=np.int64)])
             points = np.concatenate([self._points_V, p_V])

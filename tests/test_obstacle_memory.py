@@ -89,3 +89,39 @@ def test_the_cap_drops_the_oldest_cubes():
     mem.add(_wall_image(2.0, 1 * S), np.eye(4))
     mem.add(_wall_image(3.0, 2 * S), np.eye(4))
     assert len(mem) == 500 and np.all(mem._stamps == 2 * S)
+
+
+def _random_scene_image(rng: np.random.Generator, stamp_ns: int) -> DepthImage:
+    """A rough depth image: planes at random depths, no-return pixels (max range, 0)."""
+    small = CAM.scaled(64, 48)
+    d = rng.uniform(0.5, 9.0) + rng.normal(0.0, 0.3, (48, 64)).cumsum(axis=1) * 0.05
+    d[rng.random((48, 64)) < 0.1] = 10.0
+    d[0, :2] = 0.0
+    return DepthImage(agent="a", seq=stamp_ns, stamp_ns=stamp_ns, fx_px=small.fx_px, fy_px=small.fy_px,
+                      cx_px=small.cx_px, cy_px=small.cy_px, max_range_m=10.0, T_B_C=CAM.T_B_C,
+                      depth_m=d.astype(np.float32))
+
+
+def test_compiled_memory_equals_the_numpy_path_bit_for_bit():
+    """The kernels (agent.obstacle_memory_kernel) give the same cubes, stamps and points as numpy,
+    over a flight-like sequence: slow motion (cubes seen again), a late image, the cap reached."""
+    import pytest
+
+    from agent.obstacle_memory_kernel import merge_in_order
+
+    if merge_in_order is None:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(5)
+    cfg = ObstacleMemoryConfig(horizon_s=3.0, near_range_m=4.0, voxel_m=0.1, max_points=3000)
+    fast, ref = ObstacleMemory(cfg), ObstacleMemory(cfg, compiled=False)
+    assert fast.compiled and not ref.compiled
+    stamp = S
+    for step in range(60):
+        stamp += S // 10 if step != 30 else -S // 20  # one image arrives late (the general merge)
+        T_V_B = make_transform(rot_z(0.02 * step), [0.05 * step, 0.01 * step, 1.5])
+        img = _random_scene_image(rng, stamp)
+        fast.add(img, T_V_B)
+        ref.add(img, T_V_B)
+        for a, b in ((fast._keys, ref._keys), (fast._stamps, ref._stamps), (fast._points_V, ref._points_V)):
+            assert a.dtype == b.dtype and np.array_equal(a, b)
+    assert len(ref) == cfg.max_points  # the cap was exercised
