@@ -65,6 +65,26 @@ class Setpoint:
             object.__setattr__(self, name, _scalar_or_none(getattr(self, name), name))
 
     @classmethod
+    def from_checked(cls, p_W: np.ndarray | None = None, v_W: np.ndarray | None = None,
+                     a_W: np.ndarray | None = None, yaw_rad: float | None = None,
+                     yaw_rate_radps: float | None = None) -> Setpoint:
+        """A setpoint from values that already pass the checks, without running them again.
+
+        For code that derives a setpoint from a checked one at every control step (the world's
+        frame change): vectors must be fresh ``(3,)`` float64 arrays the caller gives away
+        (they are frozen here, as the constructor freezes its copies) with no infinities,
+        scalars floats or None. The result equals ``Setpoint(...)`` of the same values.
+        """
+        sp = object.__new__(cls)
+        for name, vec in (("p_W", p_W), ("v_W", v_W), ("a_W", a_W)):
+            if vec is not None:
+                vec.flags.writeable = False
+            object.__setattr__(sp, name, vec)
+        object.__setattr__(sp, "yaw_rad", yaw_rad)
+        object.__setattr__(sp, "yaw_rate_radps", yaw_rate_radps)
+        return sp
+
+    @classmethod
     def hold(cls, p_W, yaw_rad: float | None = None) -> Setpoint:
         """Hold a position (and a heading, if given)."""
         return cls(p_W=p_W, yaw_rad=yaw_rad)

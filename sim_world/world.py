@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.camera import CameraConfig
-from agent.geometry import invert_transform, make_transform, wrap_angle, yaw_of
+from agent.geometry import invert_transform, make_transform
 from protocol.config import require
 from protocol.keys import validate_ident
 from protocol.messages import DepthImage, GroundTruth, VioEstimate, VioHealth
@@ -37,6 +37,7 @@ from sim_world.depth import DepthConfig, DepthRenderer
 from sim_world.dynamics import QuadrotorFleet, QuadrotorParams, QuadrotorState, Setpoint
 from sim_world.feature_map import LocalFeatureMaps
 from sim_world.scene import SceneGround
+from sim_world.setpoint_frames import SetpointFrameChange, transform_setpoint  # noqa: F401 (re-exported)
 from sim_world.vio import DriftModel, VioConfig, initial_T_W_V, pose_error_twist
 from sim_world.visibility import Visibility, visible_landmarks
 from sim_world.worlds import Environment, WorldSpec, build_environment, load_world
@@ -160,6 +161,7 @@ class World:
                                     ground=SceneGround(self.env.scene, self.env.spec.ground_default_z_m))
         self._setpoints: list[Setpoint | None] = [None] * n_agents
         self._vio_setpoints: list[Setpoint | None] = [None] * n_agents  # see command_vio
+        self._vio_maps: list[tuple[tuple[bytes, ...], SetpointFrameChange] | None] = [None] * n_agents
         self._armed = np.zeros(n_agents, dtype=bool)
         self._external: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.collided = np.zeros(n_agents, dtype=bool)
@@ -237,7 +239,21 @@ class World:
     def _resolve_vio_setpoints(self) -> None:
         for i, sp in enumerate(self._vio_setpoints):
             if sp is not None:
-                self._setpoints[i] = transform_setpoint(sp, invert_transform(self.estimate_error(i)) @ self._T_W_V[i])
+                self._setpoints[i] = self._vio_to_world(i)(sp)
+
+    def _vio_to_world(self, i: int) -> SetpointFrameChange:
+        """The map of vehicle ``i``'s V-frame setpoints to W, ``E^-1 T_W_V``.
+
+        The drift changes at camera frames (and on injections), the control steps are several
+        times as many: the map is rebuilt only when its inputs' bytes changed (a check that
+        costs less than the products, and cannot miss an in-place update).
+        """
+        key = (self.drift.D[i].tobytes(), self.drift.D_inj[i].tobytes(), self._T_W_V[i].tobytes())
+        cached = self._vio_maps[i]
+        if cached is None or cached[0] != key:
+            cached = (key, SetpointFrameChange(invert_transform(self.estimate_error(i)) @ self._T_W_V[i]))
+            self._vio_maps[i] = cached
+        return cached[1]
 
     def arm(self, i: int, armed: bool = True) -> None:
         self._armed[i] = bool(armed)
@@ -381,36 +397,6 @@ class World:
             return GroundTruth(seq=self._seq, stamp_ns=self.stamp_ns, agents=self.agents, T_W_B=T, v_W=v)
         return GroundTruth(seq=frame.seq, stamp_ns=frame.stamp_ns, agents=self.agents, T_W_B=frame.truth.T_W_B,
                            v_W=frame.truth.v_W)
-
-
-def transform_setpoint(sp: Setpoint, T_A_B: np.ndarray) -> Setpoint:
-    """A setpoint given in frame B, expressed in frame A.
-
-    NaN entries mean "not commanded" on that axis (PX4's semantics). Between gravity-aligned
-    frames (a rotation about z, as between W, V and the drift) the horizontal pair and the
-    vertical axis transform separately, so a velocity-controlled descent with a held
-    horizontal position stays one; for a general rotation a NaN spreads to the axes it mixes into.
-    """
-    R, t = T_A_B[:3, :3], T_A_B[:3, 3]
-    about_z = abs(R[2, 2] - 1.0) < 1e-9
-
-    def vec(x, offset):
-        if x is None:
-            return None
-        x = np.asarray(x, dtype=float)
-        if not about_z:
-            return R @ x + offset
-        out = np.empty(3)
-        out[:2] = R[:2, :2] @ x[:2] + offset[:2]  # NaN in x or y: the pair is uncommanded
-        out[2] = x[2] + offset[2]
-        return out
-
-    zero = np.zeros(3)
-    return Setpoint(
-        p_W=vec(sp.p_W, t), v_W=vec(sp.v_W, zero), a_W=vec(sp.a_W, zero),
-        yaw_rad=None if sp.yaw_rad is None else float(wrap_angle(sp.yaw_rad + yaw_of(R))),
-        yaw_rate_radps=sp.yaw_rate_radps,
-    )
 
 
 def hover_setpoint(start_xyzyaw: np.ndarray) -> Setpoint:

@@ -50,3 +50,50 @@ def test_vio_state_is_the_estimate_in_the_vio_frame():
     np.testing.assert_allclose(v_V, frame.vio[0].v_V, atol=0.1)  # the message adds velocity noise
     T_expected = invert_transform(world.initial_T_W_V(0)) @ world.estimate_error(0) @ frame.truth.T_W_B[0]
     np.testing.assert_allclose(T_V_B, T_expected, atol=1e-9)
+
+
+def _same_setpoint(a: Setpoint, b: Setpoint) -> bool:
+    vecs = all((x is None and y is None) or (x is not None and y is not None and not x.flags.writeable
+                                             and x.dtype == y.dtype and x.tobytes() == y.tobytes())
+               for x, y in ((a.p_W, b.p_W), (a.v_W, b.v_W), (a.a_W, b.a_W)))
+    return vecs and a.yaw_rad == b.yaw_rad and a.yaw_rate_radps == b.yaw_rate_radps
+
+
+def test_mapped_setpoints_equal_checked_ones_bit_for_bit():
+    # The frame change builds its setpoints without re-running the checks: they must equal
+    # the checked construction of the same values (including NaN axes and signed zeros).
+    from sim_world.setpoint_frames import SetpointFrameChange
+
+    tilted = make_transform(rot_z(0.3) @ np.array([[1, 0, 0], [0, 0.8, -0.6], [0, 0.6, 0.8]]), [1.0, -2.0, 0.5])
+    for T in (make_transform(rot_z(-2.1), [0.4, 5.0, -1.0]), tilted):
+        change = SetpointFrameChange(T)
+        for sp in (Setpoint(p_W=[1.0, -0.0, np.nan], v_W=[np.nan, np.nan, -0.0], yaw_rad=3.0, yaw_rate_radps=0.1),
+                   Setpoint(v_W=[0.5, 0.0, 0.2], a_W=[0.0, -1.0, 0.0]), Setpoint()):
+            got = change(sp)
+            R, t = T[:3, :3], T[:3, 3]
+
+            def ref(x, o, R=R, about_z=change.about_z):
+                if x is None:
+                    return None
+                return np.r_[R[:2, :2] @ x[:2] + o[:2], x[2] + o[2]] if about_z else R @ x + o
+            want = Setpoint(p_W=ref(sp.p_W, t), v_W=ref(sp.v_W, np.zeros(3)), a_W=ref(sp.a_W, np.zeros(3)),
+                            yaw_rad=None if sp.yaw_rad is None else
+                            float((sp.yaw_rad + np.arctan2(R[1, 0], R[0, 0]) + np.pi) % (2 * np.pi) - np.pi),
+                            yaw_rate_radps=sp.yaw_rate_radps)
+            assert _same_setpoint(got, want)
+            assert _same_setpoint(transform_setpoint(sp, T), want)
+
+
+def test_the_vio_setpoint_map_follows_drift_and_injections():
+    world = _hover_world()
+    world.step(0.5)
+    sp = Setpoint(p_W=[0.2, 0.1, 1.0], yaw_rad=0.3)
+
+    def fresh():
+        return transform_setpoint(sp, invert_transform(world.estimate_error(0)) @ world.initial_T_W_V(0))
+
+    assert _same_setpoint(world._vio_to_world(0)(sp), fresh())
+    world.inject_drift(0, [0.3, -0.2, 0.0], yaw_rad=0.1)  # changes D_inj in place
+    assert _same_setpoint(world._vio_to_world(0)(sp), fresh())
+    world.step(0.1)  # camera frames change the drift
+    assert _same_setpoint(world._vio_to_world(0)(sp), fresh())
