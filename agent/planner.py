@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import enum
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -269,25 +269,46 @@ def _neighbour_views(inputs: PlannerInputs, config: PlannerConfig, t: np.ndarray
 
 
 def score_trajectories(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig,
-                       yaw_policy: YawPolicy | None = None, yaw_rad=None) -> TrajectoryScores:
+                       yaw_policy: YawPolicy | None = None, yaw_rad=None, perception: bool = True) -> TrajectoryScores:
     """``k_goal R_goal + k_perc_eff R_perc`` of given trajectories (time 0 = now), with counts.
 
     ``k_perc_eff`` is ``config.perception_weight`` at the distance from ``inputs.p0_W`` to the
     goal. Yaw defaults to the configured policy from ``inputs.yaw0_rad``. The perception terms
-    and counts are computed even when the weight is 0 (evaluations compare the counts).
+    and counts are computed for every trajectory, also when the weight is 0, unless
+    ``perception=False``: then ``r_perc`` is NaN and the counts are -1 (see :func:`plan`, which
+    scores the perception of its choice alone when the weight is 0).
     """
     policy = config.yaw_policy if yaw_policy is None else yaw_policy
     yaw = inputs.yaw0_rad if yaw_rad is None else yaw_rad
     t = pose_times(trajs, config.perception.n_poses)
-    poses = sample_poses(trajs, t, policy, yaw, config.min_yaw_speed_mps)
-    views = CameraViews.from_poses(poses, config.camera.T_B_C)
-    perc = perception_scores(views, inputs.points_W, config.camera, config.perception,
-                             _neighbour_views(inputs, config, t))
     r_goal = goal_reward(trajs, inputs.goal_W)
-    k_perc = config.perception_weight(float(np.linalg.norm(inputs.goal_W - inputs.p0_W)))
-    total = config.k_goal * r_goal + k_perc * perc.r_perc
-    return TrajectoryScores(r_goal, perc.r_perc, total, t, perc.visible, perc.covisible, k_perc,
+    k_perc = perception_weight(inputs, config)
+    if perception:
+        poses = sample_poses(trajs, t, policy, yaw, config.min_yaw_speed_mps)
+        views = CameraViews.from_poses(poses, config.camera.T_B_C)
+        perc = perception_scores(views, inputs.points_W, config.camera, config.perception,
+                                 _neighbour_views(inputs, config, t))
+        r_perc, visible, covisible = perc.r_perc, perc.visible, perc.covisible
+        total = config.k_goal * r_goal + k_perc * r_perc
+    else:
+        r_perc, visible, covisible = np.full(trajs.n, np.nan), np.full(t.shape, -1), np.full(t.shape, -1)
+        total = config.k_goal * r_goal + k_perc * np.zeros(trajs.n)  # the arithmetic of a zero-weight sum
+    return TrajectoryScores(r_goal, r_perc, total, t, visible, covisible, k_perc,
                             progress_eligible(r_goal, config.progress_floor))
+
+
+def perception_weight(inputs: PlannerInputs, config: PlannerConfig) -> float:
+    """``k_perc_eff``: ``config.perception_weight`` at the distance from ``inputs.p0_W`` to the goal."""
+    return config.perception_weight(float(np.linalg.norm(inputs.goal_W - inputs.p0_W)))
+
+
+def _with_perception_of(scores: TrajectoryScores, index: int, trajs: MinJerkTrajectory, inputs: PlannerInputs,
+                        config: PlannerConfig) -> TrajectoryScores:
+    """``scores`` (perception not scored) with the perception terms and counts of ``index`` filled in."""
+    one = score_trajectories(trajs.take(np.array([index])), inputs, config)
+    r_perc, visible, covisible = scores.r_perc.copy(), scores.visible.copy(), scores.covisible.copy()
+    r_perc[index], visible[index], covisible[index] = one.r_perc[0], one.visible[0], one.covisible[0]
+    return replace(scores, r_perc=r_perc, visible=visible, covisible=covisible)
 
 
 def required_separation(safety, sigma_self_m: float, sigma_neighbour_m: float) -> float:
@@ -453,17 +474,20 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
     if stops is not None:
         cands = MinJerkTrajectory.concatenate([cands, stops])
     n = cands.n
+    # With no weight on perception (the agnostic planner, or at the goal) the information of the
+    # candidates cannot change the choice: only the chosen one's is computed, for the records.
+    perceive = perception_weight(inputs, config) > 0.0 or not config.perception.lazy_when_unweighted
     # The incumbent joins the batch when it shares the candidates' yaw policy (its own held yaw
     # goes in per trajectory); otherwise it is scored and checked on its own.
     batched = incumbent is not None and incumbent.yaw_policy is config.yaw_policy
     if batched:
         pool = MinJerkTrajectory.concatenate([cands, incumbent.trajectory])
         yaw = np.append(np.full(n, float(inputs.yaw0_rad)), float(incumbent.yaw_rad))
-        pooled = score_trajectories(pool, inputs, config, yaw_rad=yaw)
+        pooled = score_trajectories(pool, inputs, config, yaw_rad=yaw, perception=perceive)
         scores = _head(pooled, n, config.progress_floor)
         extra = np.array([n], dtype=np.intp)
     else:
-        pool, scores, extra = cands, score_trajectories(cands, inputs, config), None
+        pool, scores, extra = cands, score_trajectories(cands, inputs, config, perception=perceive), None
     order = scores.ranking()
     checks = _Checks(pool, inputs, config)
     if config.checks is CheckStrategy.ALL:
@@ -480,6 +504,8 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
         incumbent_total = _score_if_clear(incumbent, inputs, config)
     if index >= 0:
         status = PlanStatus.OK
+        if not perceive:
+            scores = _with_perception_of(scores, index, cands, inputs, config)
     else:
         status = PlanStatus.NO_DEPTH_IMAGE if inputs.depth is None else PlanStatus.NO_FEASIBLE_CANDIDATE
     dynamic, position, static, inter = (a[:n] for a in (checks.dynamic, checks.position, checks.static,
@@ -508,5 +534,7 @@ def _score_if_clear(incumbent: Incumbent, inputs: PlannerInputs, config: Planner
     if verdict["dynamic"][0] != int(InputFeasibility.FEASIBLE) or not all(
             bool(verdict[k][0]) for k in ("position", "static", "inter_agent")):
         return None
-    scores = score_trajectories(incumbent.trajectory, inputs, config, incumbent.yaw_policy, incumbent.yaw_rad)
+    scores = score_trajectories(incumbent.trajectory, inputs, config, incumbent.yaw_policy, incumbent.yaw_rad,
+                                perception=perception_weight(inputs, config) > 0.0
+                                or not config.perception.lazy_when_unweighted)
     return float(scores.total[0])

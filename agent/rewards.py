@@ -64,7 +64,13 @@ class RewardKernel(enum.Enum):
 
 @dataclass(frozen=True)
 class PerceptionConfig:
-    """Perception reward parameters (see the module docstring for the model and the scales)."""
+    """Perception reward parameters (see the module docstring for the model and the scales).
+
+    ``lazy_when_unweighted``: when the effective weight ``k_perc`` is 0 (the perception-agnostic
+    planner, or at the goal itself), :func:`agent.planner.plan` scores the perception of its
+    chosen trajectory alone (for the records) instead of every candidate's, which cannot change
+    the choice; False scores every candidate (their counts are then in ``PlanResult.scores``).
+    """
 
     n_poses: int = 10
     sigma_px: float = 3.0
@@ -73,6 +79,7 @@ class PerceptionConfig:
     epsilon: float = 1e-2
     cull: bool = True
     kernel: RewardKernel = RewardKernel.AUTO
+    lazy_when_unweighted: bool = True
 
     def __post_init__(self) -> None:
         require(self.n_poses >= 1, "n_poses", "must be >= 1")

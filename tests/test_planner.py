@@ -155,6 +155,35 @@ def test_incumbent_is_scored_and_checked_as_on_its_own_and_changes_nothing_else(
     assert seen == {True, False}
 
 
+def test_agnostic_planner_scores_the_perception_of_its_choice_alone(wall):
+    """With no weight on perception (k_perc = 0) the candidates' information cannot change the
+    choice: plan() skips it and scores the chosen trajectory's alone. Same choice, totals, checks
+    and incumbent objective as scoring every candidate; the chosen one's perception terms and counts
+    equal the full scoring's; the others are NaN / -1."""
+    pts, planes = wall
+    inputs, config = _hard_scene(pts, planes)
+    agnostic = replace(config, k_perc=0.0)
+    full_cfg = replace(agnostic, perception=replace(agnostic.perception, lazy_when_unweighted=False))
+    prev = plan(inputs, agnostic, np.random.default_rng(99)).candidates
+    for seed in range(6):
+        inc = Incumbent(prev.take(seed % 3), agnostic.yaw_policy if seed % 2 else YawPolicy.HOLD, 0.2)
+        lazy = plan(inputs, agnostic, np.random.default_rng(seed), inc)
+        full = plan(inputs, full_cfg, np.random.default_rng(seed), inc)
+        assert lazy.ok and lazy.index == full.index and lazy.counters == full.counters
+        np.testing.assert_array_equal(lazy.order, full.order)
+        np.testing.assert_array_equal(lazy.scores.total, full.scores.total)
+        assert lazy.incumbent_total == full.incumbent_total
+        k = lazy.index
+        assert lazy.scores.r_perc[k] == full.scores.r_perc[k] and np.isfinite(lazy.scores.r_perc[k])
+        np.testing.assert_array_equal(lazy.visible_counts, full.visible_counts)
+        np.testing.assert_array_equal(lazy.covisible_counts, full.covisible_counts)
+        others = np.arange(lazy.candidates.n) != k
+        assert np.isnan(lazy.scores.r_perc[others]).all() and (lazy.scores.visible[others] == -1).all()
+    # A positive weight scores every candidate as before.
+    aware = plan(inputs, config, np.random.default_rng(0))
+    assert np.isfinite(aware.scores.r_perc).all() and (aware.scores.visible >= 0).all()
+
+
 def test_no_feasible_candidate_is_reported(wall):
     pts, planes = wall
     inputs, config = _hard_scene(pts, planes)
