@@ -33,6 +33,7 @@ import numpy as np
 
 from agent.feasibility import max_speed
 from agent.information import camera_point
+from agent.point_grid import PointGrid
 from agent.primitives import MinJerkTrajectory
 from protocol.errors import InputError
 from protocol.messages import DepthImage
@@ -40,10 +41,6 @@ from protocol.messages import DepthImage
 MAX_TABLE_WIDTH_PX = 160
 CONTAINED_FROM_DEPTH_M = 1.0  # beyond this depth a path point's body footprint must lie inside the image
 _SPEED_SLACK = 1e-9  # relative, on the exact peak speed (root-finding accuracy)
-# k-d trees are built for every planning step and queried a few thousand times: an unbalanced,
-# non-compacted build is about 2.4x faster (20k points: 5.1 -> 2.2 ms) and answers the same
-# exact nearest-neighbour queries as fast.
-FAST_BUILD = {"balanced_tree": False, "compact_nodes": False}
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,11 +76,10 @@ class DepthView:
 
     @functools.cached_property
     def _surface(self):
-        """A k-d tree of :meth:`surface_points_C`, built once per view; None when nothing is seen."""
-        from scipy.spatial import cKDTree
-
+        """:meth:`surface_points_C` for clearance queries (:class:`agent.point_grid.PointGrid`),
+        built once per view; None when nothing is seen."""
         pts = self.surface_points_C()
-        return cKDTree(pts, **FAST_BUILD) if len(pts) else None
+        return PointGrid(pts) if len(pts) else None
 
     @classmethod
     def from_message(cls, msg: DepthImage, T_W_B: np.ndarray) -> DepthView:
@@ -181,9 +177,10 @@ def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, 
     """True where every sampled point of a trajectory is known free in the depth image, ``(n,)``.
 
     ``speed_bound``: optional ``(n,)`` upper bounds on the trajectories' speeds (see :func:`path_samples`).
-    ``remembered``: optional k-d tree (``scipy.spatial.cKDTree``) of surface points in W seen in
-    recent depth images (:mod:`agent.obstacle_memory`): every point also keeps the clearance to
-    them, which covers obstacles that have just left the view (a corner the vehicle turns around).
+    ``remembered``: optional :class:`agent.point_grid.PointGrid` (or ``scipy.spatial.cKDTree``) of
+    surface points in W seen in recent depth images (:mod:`agent.obstacle_memory`): every point
+    also keeps the clearance to them, which covers obstacles that have just left the view (a
+    corner the vehicle turns around).
     """
     if depth is None:
         return np.zeros(traj.n, dtype=bool)
@@ -223,8 +220,11 @@ def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, 
     # creeping towards: every point also keeps the Euclidean clearance to every observed point.
     for tree, pts_frame in ((depth._surface, p_C), (remembered, pts)):
         if tree is not None and tree.n and free.any():
-            gap, _ = tree.query(pts_frame[free], k=1, distance_upper_bound=clearance)
-            free[np.flatnonzero(free)] = ~np.isfinite(gap) | (gap >= clearance)
+            if isinstance(tree, PointGrid):
+                free[np.flatnonzero(free)] = ~tree.any_within(pts_frame[free], clearance)
+            else:  # a k-d tree (cKDTree)
+                gap, _ = tree.query(pts_frame[free], k=1, distance_upper_bound=clearance)
+                free[np.flatnonzero(free)] = ~np.isfinite(gap) | (gap >= clearance)
     return np.bincount(owner, weights=~free, minlength=traj.n) == 0
 
 

@@ -38,9 +38,10 @@ import numpy as np
 from agent.attitude import camera_poses, sample_poses
 from agent.camera import CameraConfig
 from agent.candidates import goal_candidates, sample_candidates
-from agent.collision import FAST_BUILD, DepthView, inter_agent_clear, peak_speed, static_free
+from agent.collision import DepthView, inter_agent_clear, peak_speed, static_free
 from agent.feasibility import GRAVITY_W, InputFeasibility, dynamic_feasibility, peak_speeds, position_feasible
 from agent.planner_config import CheckStrategy, PlannerConfig
+from agent.point_grid import PointGrid
 from agent.primitives import MinJerkTrajectory
 from agent.rewards import CameraViews, NeighbourViews, goal_reward, perception_scores, pose_times
 from protocol.errors import InputError
@@ -113,13 +114,12 @@ class PlannerInputs:
 
     @functools.cached_property
     def obstacle_tree(self):
-        """A k-d tree of ``obstacle_points_W``, built once for every check on these inputs (None if empty)."""
+        """``obstacle_points_W`` for clearance queries (:class:`agent.point_grid.PointGrid`), built
+        once for every check on these inputs (None if empty)."""
         pts = self.obstacle_points_W
         if pts is None or len(pts) == 0:
             return None
-        from scipy.spatial import cKDTree
-
-        return cKDTree(np.asarray(pts, dtype=float).reshape(-1, 3), **FAST_BUILD)
+        return PointGrid(pts)
 
     def __post_init__(self) -> None:
         for name in ("p0_W", "v0_W", "a0_W", "goal_W"):

@@ -18,6 +18,7 @@ from agent.collision import (
 from agent.geometry import make_transform, rot_z
 from agent.primitives import MinJerkTrajectory
 from launch_scripts.planner_scenes import render_depth
+from protocol.errors import InputError
 from protocol.messages import DepthImage
 
 CAM = CameraConfig()
@@ -195,3 +196,32 @@ def test_remembered_surfaces_count_although_the_image_no_longer_shows_them():
     corner = np.array([[2.0, 0.3, 1.5], [2.0, 0.3, 1.2]])  # just beside the path, 0.3 m away
     assert not static_free(straight, _view(), P0, **KW, remembered=cKDTree(corner))[0]
     assert static_free(straight, _view(), P0, **KW, remembered=cKDTree(corner + np.array([0, 0.2, 0])))[0]
+
+
+def test_point_grid_answers_bounded_nearest_queries_as_a_kd_tree():
+    """agent.point_grid.PointGrid (the static check's clearance queries) against scipy's cKDTree:
+    the same distances (inf beyond the bound) over random clouds, radii and far queries; any_within
+    is True exactly where the bounded query finds a point."""
+    from scipy.spatial import cKDTree
+
+    from agent.point_grid import PointGrid
+
+    rng = np.random.default_rng(11)
+    hits = misses = 0
+    for _ in range(60):
+        pts = rng.uniform(-3.0, 3.0, (int(rng.integers(1, 2500)), 3)) + rng.uniform(-80.0, 80.0, 3)
+        q = np.concatenate([pts[rng.integers(0, len(pts), 150)] + rng.normal(0.0, 0.3, (150, 3)),
+                            rng.uniform(-90.0, 90.0, (30, 3)), pts[:5]])  # exact hits at distance 0 too
+        r = float(rng.choice([0.1, 0.35, 0.4, 1.0]))
+        want = cKDTree(pts).query(q, k=1, distance_upper_bound=r)[0]
+        grid = PointGrid(pts)
+        got, idx = grid.query(q, k=1, distance_upper_bound=r)
+        np.testing.assert_array_equal(got, want)
+        found = np.isfinite(want)
+        np.testing.assert_allclose(np.linalg.norm(pts[idx[found]] - q[found], axis=1), want[found], rtol=1e-15)
+        assert (idx[~found] == len(pts)).all()
+        np.testing.assert_array_equal(grid.any_within(q, r), found)
+        hits, misses = hits + found.sum(), misses + (~found).sum()
+    assert hits > 1000 and misses > 1000
+    with pytest.raises(InputError):
+        PointGrid(np.zeros((3, 3))).query(np.zeros((1, 3)))  # unbounded: not offered
