@@ -53,6 +53,16 @@ class DepthRenderer:
         self.half_angle_rad = camera_half_angle_rad(self.camera)
         self.ray_range_m = float(self._max_t.max())
         self._pixel = np.arange(rays.shape[0], dtype=np.int64)
+        self._ray_tables: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def _tables(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-ray length limit, camera and pixel for ``n`` cameras (the same every frame: built once per n)."""
+        tables = self._ray_tables.get(n)
+        if tables is None:
+            R = self._rays_C.shape[0]
+            tables = (np.tile(self._max_t, n), np.repeat(np.arange(n, dtype=np.int64), R), np.tile(self._pixel, n))
+            self._ray_tables[n] = tables  # (private; the caster only reads them)
+        return tables
 
     def render(self, scene: Scene, T_W_C: np.ndarray, rngs=None, *, compiled: bool | None = None) -> np.ndarray:
         """Depth images ``(n, h, w)`` float32 (m) for cameras ``T_W_C (n, 4, 4)``.
@@ -66,8 +76,9 @@ class DepthRenderer:
         dirs = np.matmul(self._rays_C[None], np.swapaxes(T_W_C[:, :3, :3], 1, 2)).reshape(-1, 3)
         origins = np.repeat(T_W_C[:, :3, 3], R, axis=0)
         if compiled if compiled is not None else cast_kernel.HAVE_NUMBA:
-            t = scene.cast_rects(origins, dirs, np.tile(self._max_t, n), np.repeat(np.arange(n), R),
-                                 np.tile(self._pixel, n), self.config.width_px, self.pixel_rects(scene, T_W_C))
+            max_t, group, pixel = self._tables(n)
+            rects = self.pixel_rects(scene, T_W_C)
+            t = scene.cast_rects(origins, dirs, max_t, group, pixel, self.config.width_px, rects)
         else:
             t = scene.cast(origins, dirs, np.tile(self._max_t, n), candidates=self.candidate_pixels(scene, T_W_C))
         z = t.reshape(n, R) * self._z

@@ -152,7 +152,10 @@ class LocalFeatureMaps:
         points_B = (p_W - t_W_B) @ R_W_B
         A = R_W_B.T @ RJ  # R_B_C J at the last sighting
         cov_B = (A * self._sigma**2) @ np.swapaxes(A, 1, 2)
-        return LocalMap(self._descriptors(idx, rng), points_B, cov_B, idx.astype(np.int64))
+        out = LocalMap(self._descriptors(idx, rng), points_B, cov_B, idx.astype(np.int64))
+        for arr in (out.descriptors, out.points_B, out.point_cov_B, out.landmark_ids):
+            arr.flags.writeable = False  # fresh arrays: a message takes them without a copy
+        return out
 
     def _descriptors(self, idx: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         cfg = self.config
@@ -167,8 +170,10 @@ class LocalFeatureMaps:
                 desc[wrong] = base[other]
         if cfg.descriptor_flip_bits and m:
             pos = rng.integers(0, 8 * DESCRIPTOR_BYTES, (m, cfg.descriptor_flip_bits))
-            mask = np.zeros((m, DESCRIPTOR_BYTES), dtype=np.uint8)
-            rows = np.repeat(np.arange(m), cfg.descriptor_flip_bits)
-            np.bitwise_xor.at(mask, (rows, (pos >> 3).ravel()), (1 << (pos & 7)).astype(np.uint8).ravel())
-            desc ^= mask
+            byte, bit = pos >> 3, (1 << (pos & 7)).astype(np.uint8)
+            rows = np.arange(m)
+            # One flip per feature per pass, so no index repeats within a pass and a plain
+            # fancy-indexed XOR is exact (a position drawn twice flips back over two passes).
+            for k in range(cfg.descriptor_flip_bits):
+                desc[rows, byte[:, k]] ^= bit[:, k]
         return desc

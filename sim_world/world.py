@@ -24,6 +24,7 @@ its motors stop and it falls.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,7 +84,9 @@ class FrameTruth:
 
     ``T_W_B (n, 4, 4)``, ``v_W (n, 3)``: true states. ``T_W_B_est (n, 4, 4)``: each VIO's
     reported estimate mapped to W (``T_W_V T_V_B``). ``error (n, 6)``: the estimate's error
-    twist ``[rho, phi]`` with ``T_true = exp(error) T_est``. ``health``, ``n_tracked (n,)``,
+    twist ``[rho, phi]`` with ``T_true = exp(error) T_est`` (computed on first access: the
+    evaluations read it for few frames, if any, and an SE(3) log per frame is not free).
+    ``health``, ``n_tracked (n,)``,
     ``visible (n, L)`` (which landmarks each camera sees now), ``collided (n,)`` (ever),
     ``min_separation_m`` (closest pair of vehicles now; inf for one vehicle).
     """
@@ -92,12 +95,16 @@ class FrameTruth:
     T_W_B: np.ndarray
     v_W: np.ndarray
     T_W_B_est: np.ndarray
-    error: np.ndarray
     health: tuple[VioHealth, ...]
     n_tracked: np.ndarray
     visible: np.ndarray
     collided: np.ndarray
     min_separation_m: float
+
+    @functools.cached_property
+    def error(self) -> np.ndarray:
+        """``(n, 6)`` error twist of the estimates, ``T_W_B = exp(error) T_W_B_est``."""
+        return pose_error_twist(self.T_W_B, self.T_W_B_est)
 
     def covisible(self, i: int, j: int) -> np.ndarray:
         """Indices of the landmarks that vehicles ``i`` and ``j`` both see now."""
@@ -174,6 +181,7 @@ class World:
         self.depth = DepthRenderer(cfg.camera, cfg.depth)
         self._depth_rngs = [self._rng(i, _RNG_DEPTH) for i in range(n_agents)]
         self._T_B_C = cfg.camera.T_B_C
+        self._T_B_C.flags.writeable = False  # every DepthImage can hold it as it is (no copy per message)
         self.last_frame: Frame | None = None
         self._pending_faults: list[tuple[int, int, np.ndarray, float]] = []
 
@@ -367,6 +375,10 @@ class World:
         v_est_W = self.drift.velocity_W(v_W)
         T_V_B, cov_V, v_V = self.drift.in_vio_frame(T_est_W, cov_W, v_est_W)
         depth = self.depth.render(self.env.scene, T_W_C, rngs=self._depth_rngs) if cfg.render_depth else None
+        # The messages take read-only, C-contiguous arrays as they are: freezing these fresh
+        # batches lets each message hold its row as a view instead of copying it.
+        for batch in (T_V_B, cov_V, v_V) if depth is None else (T_V_B, cov_V, v_V, depth):
+            batch.flags.writeable = False
         seq = self._seq
         vio_msgs, depth_msgs = [], []
         for i, agent in enumerate(self.agents):
@@ -383,8 +395,8 @@ class World:
             min_sep = float(dd[np.triu_indices(self.n, 1)].min())
         else:
             min_sep = float("inf")
-        truth = FrameTruth(t, T_W_B, v_W, T_est_W, pose_error_twist(T_W_B, T_est_W), tuple(self.drift.health),
-                           counts, vis.visible, self.collided.copy(), min_sep)
+        truth = FrameTruth(t, T_W_B, v_W, T_est_W, tuple(self.drift.health), counts, vis.visible,
+                           self.collided.copy(), min_sep)
         self._seq += 1
         frame = Frame(seq, t, stamp, tuple(vio_msgs), tuple(depth_msgs), truth)
         self.last_frame = frame

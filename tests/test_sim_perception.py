@@ -137,6 +137,19 @@ def test_depth_culling_equals_unculled_casting_in_a_cluttered_world():
         np.testing.assert_allclose(img[i], z, atol=1e-5)
 
 
+def test_depth_images_do_not_depend_on_the_camera_count_seen_before():
+    # The per-ray tables are built once per camera count; images of the same poses are the same.
+    from sim_world.worlds import load_environment
+
+    env = load_environment("room")
+    starts = env.starts(3)
+    T_W_C = make_transform(rot_z(starts[:, 3]), starts[:, :3]) @ CAM.T_B_C
+    warm = DepthRenderer(CAM)
+    for T in (T_W_C[:1], T_W_C, T_W_C[1:], T_W_C[:1]):
+        assert np.array_equal(warm.render(env.scene, T), DepthRenderer(CAM).render(env.scene, T))
+        assert np.array_equal(warm.render(env.scene, T), DepthRenderer(CAM).render(env.scene, T, compiled=False))
+
+
 def test_depth_message_carries_the_image_intrinsics():
     r = DepthRenderer(CAM, DepthConfig(width_px=32, height_px=24, max_range_m=6.0))
     img = r.render(Scene([]), camera_at([0.0, 0.0, 1.0])[None])

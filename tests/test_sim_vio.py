@@ -279,6 +279,38 @@ def test_descriptors_flip_a_few_bits_and_confusion_swaps_a_fraction():
     assert dist[~own].min() > 80  # random 256-bit strings differ by about 128 bits
 
 
+def _descriptors_reference(base, idx, cfg, rng):
+    """The descriptor noise as first written (XOR masks accumulated by np.bitwise_xor.at)."""
+    m = idx.size
+    desc = base[idx].copy()
+    if cfg.descriptor_confusion > 0 and m and len(base) > 1:
+        wrong = rng.random(m) < cfg.descriptor_confusion
+        if wrong.any():
+            other = rng.integers(0, len(base) - 1, int(wrong.sum()))
+            other += other >= idx[wrong]
+            desc[wrong] = base[other]
+    if cfg.descriptor_flip_bits and m:
+        pos = rng.integers(0, 256, (m, cfg.descriptor_flip_bits))
+        mask = np.zeros((m, 32), dtype=np.uint8)
+        rows = np.repeat(np.arange(m), cfg.descriptor_flip_bits)
+        np.bitwise_xor.at(mask, (rows, (pos >> 3).ravel()), (1 << (pos & 7)).astype(np.uint8).ravel())
+        desc ^= mask
+    return desc
+
+
+@pytest.mark.parametrize("flips", [1, 4, 60])
+def test_descriptor_noise_equals_the_accumulated_xor_masks(flips):
+    # 60 flips per feature repeat byte and bit positions often (a bit drawn twice flips back).
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(0, 1, (300, 3))
+    cfg = VioConfig(descriptor_flip_bits=flips, descriptor_confusion=0.3)
+    maps, _, _, lm = _static_maps(1, pts, make_transform(np.eye(3), np.zeros(3))[None], cfg)
+    idx = np.sort(rng.choice(300, 200, replace=False))
+    got = maps._descriptors(idx, np.random.default_rng(9))
+    want = _descriptors_reference(lm.descriptors, idx, cfg, np.random.default_rng(9))
+    assert got.dtype == np.uint8 and np.array_equal(got, want)
+
+
 def test_map_size_is_capped_most_recent_first():
     rng = np.random.default_rng(0)
     pts = np.column_stack([rng.uniform(3, 7, 600), rng.uniform(-2, 2, 600), rng.uniform(0, 2, 600)])
