@@ -56,7 +56,7 @@ from agent.agent_config import AgentConfig, VehicleFrame
 from agent.alignment import align
 from agent.alignment_types import AgentMapInput, AlignmentResult, AlignmentStatus
 from agent.brake import brake_trajectory
-from agent.collision import DepthView
+from agent.collision import DepthView, peak_speed
 from agent.geometry import invert_transform, transform_points, wrap_angle, yaw_of
 from agent.hover_view import best_hover_yaw
 from agent.mavlink_frames import TrackingSetpoint
@@ -64,6 +64,7 @@ from agent.neighbours import NeighbourTable
 from agent.obstacle_memory import ObstacleMemory
 from agent.persistent_correction import PersistentCorrection
 from agent.planner import Incumbent, Neighbour, PlannerInputs, PlanResult, plan
+from agent.primitives import MinJerkTrajectory
 from protocol.messages import (
     AgentMode,
     AgentStatus,
@@ -146,6 +147,9 @@ class AgentCore:
         self.neighbours = NeighbourTable(agent_id, self.config.behaviour.neighbour_timeout_s,
                                          self.config.behaviour.max_clock_skew_s)
         self.obstacles = ObstacleMemory(self.config.obstacles)
+        # Per neighbour: its latest plan's (seq, start) key, trajectory and peak speed, which stay
+        # the same over the planning steps that use that plan (only the time shift changes).
+        self._nb_plans: dict[str, tuple[tuple[int, int], MinJerkTrajectory, float]] = {}
         self.mode = AgentMode.INIT
         self.active: ActivePlan | None = None
         self._own = _Own()
@@ -391,10 +395,21 @@ class AgentCore:
             # Its uncertainty in W, as it shared it with its map (none known: trust the plan as is).
             sigma = 0.0 if m is None else position_sigma_m(m.pose_cov)
             try:
-                out.append(Neighbour.from_plan_message(msg, now_ns, self.config.planner.camera, sigma))
+                traj, speed = self._neighbour_trajectory(msg)
+                out.append(Neighbour.from_plan_message(msg, now_ns, self.config.planner.camera, sigma,
+                                                       trajectory=traj, peak_speed_mps=speed))
             except ValueError:
                 self.counters["plan_unusable"] += 1
         return tuple(out)
+
+    def _neighbour_trajectory(self, msg: TrajectoryPlan) -> tuple[MinJerkTrajectory, float]:
+        """The trajectory of a neighbour's plan and its peak speed, built once per plan."""
+        key = (msg.seq, msg.t_start_ns)
+        hit = self._nb_plans.get(msg.agent)
+        if hit is None or hit[0] != key:
+            traj = MinJerkTrajectory.from_plan_message(msg)
+            hit = self._nb_plans[msg.agent] = (key, traj, float(peak_speed(traj)[0]))
+        return hit[1], hit[2]
 
     def _depth_view(self) -> DepthView | None:
         depth = self._own.depth

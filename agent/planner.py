@@ -71,6 +71,7 @@ class Neighbour:
     yaw_rad: float = 0.0
     camera: CameraConfig | None = None  # None: assume the planning agent's own camera
     position_sigma_m: float = 0.0  # std of its position estimate in W (m), from its shared pose covariance
+    peak_speed_mps: float | None = None  # collision.peak_speed of the trajectory if known (else computed)
 
     def __post_init__(self) -> None:
         if self.trajectory.n != 1:
@@ -78,13 +79,20 @@ class Neighbour:
         if not np.isfinite(self.start_rel_s):
             raise InputError("neighbours.start_rel_s", "must be finite")
         _check_sigma(self.position_sigma_m, "neighbours.position_sigma_m")
+        if self.peak_speed_mps is not None and not (np.isfinite(self.peak_speed_mps) and self.peak_speed_mps >= 0.0):
+            raise InputError("neighbours.peak_speed_mps", "must be finite and non-negative")
 
     @classmethod
     def from_plan_message(cls, msg: TrajectoryPlan, now_ns: int, camera: CameraConfig | None = None,
-                          position_sigma_m: float = 0.0) -> Neighbour:
-        """From a received plan (already in W) and the receiver's current time on the same clock."""
-        return cls(msg.agent, MinJerkTrajectory.from_plan_message(msg), (msg.t_start_ns - now_ns) * 1e-9,
-                   msg.yaw_policy, msg.yaw_rad, camera, position_sigma_m)
+                          position_sigma_m: float = 0.0, *, trajectory: MinJerkTrajectory | None = None,
+                          peak_speed_mps: float | None = None) -> Neighbour:
+        """From a received plan (already in W) and the receiver's current time on the same clock.
+
+        ``trajectory`` (and its ``peak_speed_mps``): the plan's, if the caller built it already
+        (a plan is used over several planning steps)."""
+        traj = MinJerkTrajectory.from_plan_message(msg) if trajectory is None else trajectory
+        return cls(msg.agent, traj, (msg.t_start_ns - now_ns) * 1e-9, msg.yaw_policy, msg.yaw_rad, camera,
+                   position_sigma_m, peak_speed_mps)
 
 
 @dataclass(frozen=True, eq=False)
@@ -336,6 +344,10 @@ def progress_eligible(r_goal: np.ndarray, progress_floor: float) -> np.ndarray:
     return r_goal >= r_max - (1.0 - progress_floor) * abs(r_max)
 
 
+def _peak_speed_of(nb: Neighbour) -> float:
+    return float(peak_speed(nb.trajectory)[0]) if nb.peak_speed_mps is None else nb.peak_speed_mps
+
+
 class _Checks:
     """The checks of Algorithm 1 on a candidate set, run on demand and remembered.
 
@@ -360,7 +372,7 @@ class _Checks:
     def neighbours(self):
         if self._neighbours is None:
             s = self.config.safety
-            self._neighbours = [(nb.trajectory, nb.start_rel_s, float(peak_speed(nb.trajectory)[0]),
+            self._neighbours = [(nb.trajectory, nb.start_rel_s, _peak_speed_of(nb),
                                  required_separation(s, self.inputs.position_sigma_m, nb.position_sigma_m))
                                 for nb in self.inputs.neighbours]
         return self._neighbours

@@ -401,3 +401,23 @@ def test_an_uncertain_neighbour_is_given_a_wider_berth(wall):
         assert bool(check_trajectories(ahead, inputs, CFG)["inter_agent"][0]) is clear
     with pytest.raises(InputError, match="position_sigma_m"):
         Neighbour("b", hover, -0.1, position_sigma_m=float("nan"))
+
+
+def test_a_neighbours_known_peak_speed_is_used_as_given(wall):
+    """``Neighbour.peak_speed_mps`` (the agent computes it once per received plan) replaces the
+    planner's own computation: the same verdicts when it is the true figure; a larger bound only
+    makes the check more cautious (it widens the sample spacing's bound)."""
+    from agent.collision import peak_speed
+
+    pts, planes = wall
+    crossing = MinJerkTrajectory.from_boundary([2.0, -1.0, 1.5], [0, 0, 0], [0, 0, 0], [[2.0, 1.0, 1.5]], 3.0,
+                                               vf=[[0, 0, 0]], af=[[0, 0, 0]])
+    v = float(peak_speed(crossing)[0])
+    base = _inputs([0, 0, 1.5], 0.0, [20, 0, 1.5], pts, planes, neighbours=[Neighbour("b", crossing, 0.0)])
+    cands = plan(base, CFG, np.random.default_rng(4)).candidates
+    want = check_trajectories(cands, base, CFG)["inter_agent"]
+    given = replace(base, neighbours=(Neighbour("b", crossing, 0.0, peak_speed_mps=v),))
+    np.testing.assert_array_equal(check_trajectories(cands, given, CFG)["inter_agent"], want)
+    assert 0 < want.sum() < cands.n  # the neighbour's path cuts some candidates, not all
+    with pytest.raises(InputError, match="peak_speed_mps"):
+        Neighbour("b", crossing, -0.5, peak_speed_mps=-1.0)
