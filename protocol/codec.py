@@ -15,19 +15,23 @@ float      float (64-bit; an int is not accepted where a float is due)
 enum       str, the enum's value
 counters   map of str -> int
 idents     array of str
-array      ``[dtype, shape, data]``: numpy dtype string (``"<f8"``, ``"|u1"``...),
-           array of non-negative ints, bin of exactly prod(shape) * itemsize bytes,
-           C order, little endian. An absent optional array is nil.
+array      ``[dtype, shape, pad, data]``: numpy dtype string (``"<f8"``, ``"|u1"``...),
+           array of non-negative ints, a bin of 0-7 zero bytes, and a bin of exactly
+           prod(shape) * itemsize bytes, C order, little endian. An absent optional
+           array is nil. The encoder sizes each pad so that the data starts at a
+           multiple of 8 bytes from the start of the envelope.
 ========== =========================================================================
 
 :func:`decode` trusts nothing. In order it checks: the byte size, msgpack well-formedness
 (with msgpack's own length limits, so a hostile length prefix cannot allocate more than the
 input), the envelope and header, the type and schema version, the exact field set, each
-field's wire type, each array's dtype (equal to the spec, never cast), shape and byte length,
+field's wire type, each array's dtype (equal to the spec, never cast), shape, pad and byte length,
 the size limits (features, pixels, agents, counters), and finally constructs the message,
 which validates shapes, the shared feature count, finiteness, rigid transforms and
-covariances. Arrays are zero-copy, read-only views on the received bytes. Any failure raises
-one :class:`~protocol.errors.ProtocolError` subclass naming the field; nothing else escapes.
+covariances. Arrays are zero-copy, read-only views on the received bytes (of the payload itself
+on the fast path, which the pads make possible: a float64 array can be viewed only where it is
+8-byte aligned). Any failure raises one :class:`~protocol.errors.ProtocolError` subclass naming
+the field; nothing else escapes.
 """
 
 from __future__ import annotations
@@ -111,7 +115,7 @@ class _Field(NamedTuple):
     wire_dtype: str | None
     shape: tuple[int | str, ...]
     key: bytes  # the packed field name
-    array_head: bytes  # packed: the [dtype, shape, data] array header, dtype, and a fixed shape
+    array_head: bytes  # packed: the [dtype, shape, pad, data] array header, dtype, and a fixed shape
     fixed_shape: bool  # no symbolic dimension: the packed shape is part of array_head
 
 
@@ -133,7 +137,7 @@ def _layout(cls: type[Message]) -> _Layout:
         key = msgpack.packb(name)
         if spec.kind == "array":
             le = spec.dtype.newbyteorder("<")
-            head = b"\x93" + msgpack.packb(le.str)
+            head = b"\x94" + msgpack.packb(le.str)
             fixed = all(isinstance(d, int) for d in spec.shape)
             if fixed:
                 head += msgpack.packb(list(spec.shape))  # constant: no per-message packing
@@ -205,49 +209,132 @@ def _bin_header(n: int) -> bytes:
     return _U8(0xC4, n) if n <= 0xFF else _U16(0xC5, n) if n <= 0xFFFF else _U32(0xC6, n)
 
 
+# The pad of an array: a bin of k zero bytes (2 + k bytes in all), indexed by the offset modulo
+# 8 at which the bytes following the pad (the data's bin header) would otherwise end.
+_PADS = tuple(b"\xc4" + bytes([k]) + bytes(k) for k in ((-r - 2) % 8 for r in range(8)))
+
+
+class _Offset:
+    """The payload offset at a point of the generated encoder, modulo 8: a constant plus terms
+    (Python expressions of the generated function) known only per message."""
+
+    def __init__(self) -> None:
+        self.const, self.terms = 0, []
+
+    def add(self, piece: bytes | str) -> None:
+        if isinstance(piece, bytes):
+            self.const = (self.const + len(piece)) % 8
+        else:
+            self.terms.append(piece)
+
+    def expr(self, extra: int) -> str:
+        return " + ".join([str((self.const + extra) % 8), *self.terms])
+
+
 def _encoder(cls: type[Message]) -> Callable[[Message], bytes]:
-    """The generated encode function of ``cls`` (see the comment above)."""
-    env: dict[str, Any] = {"_packb": packb, "_uint": _uint, "_bin": _bin_header, "_asarray": np.ascontiguousarray}
+    """The generated encode function of ``cls`` (see the comment above).
+
+    Each variable piece is bound to a local whose length joins the running offset (modulo 8),
+    from which each array's pad is chosen; when everything before an array has a constant
+    length (as after a fixed-size array), its pad is a constant too.
+    """
+    env: dict[str, Any] = {"_packb": packb, "_uint": _uint, "_bin": _bin_header, "_asarray": np.ascontiguousarray,
+                           "_pads": _PADS}
     lines = ["    v = msg.__dict__"]
     layout = _layout(cls)
     segments: list[bytes | str] = [layout.head]  # constant bytes, or the expression of a variable piece
+    offset = _Offset()
+    offset.add(layout.head)
+
+    def variable(name: str, expr: str, target: list[bytes | str], indent: str = "    ") -> None:
+        lines.append(f"{indent}{name} = {expr}")
+        target.append(name)
+        offset.add(f"len({name})")
+
     for i, f in enumerate(layout.fields):
         kind, value = f.spec.kind, f"v[{f.name!r}]"
         segments.append(f.key)
+        offset.add(f.key)
         if kind == "int" and f.spec.minimum is not None and f.spec.minimum >= 0:
-            segments.append(f"_uint({value})")
+            variable(f"s{i}", f"_uint({value})", segments)
         elif kind == "enum":
             env[f"_e{i}"] = {m: packb(m.value) for m in f.spec.enum_type}
-            segments.append(f"_e{i}[{value}]")
+            variable(f"s{i}", f"_e{i}[{value}]", segments)
         elif kind == "idents":
-            segments.append(f"_packb(list({value}))")
-        elif kind != "array":  # ident, float, counters (and a signed int): msgpack's own form
+            variable(f"s{i}", f"_packb(list({value}))", segments)
+        elif kind == "float":  # a Python float packs as a float 64: always 9 bytes
             segments.append(f"_packb({value})")
+            offset.add(b"\0" * 9)
+        elif kind != "array":  # ident, counters (and a signed int): msgpack's own form
+            variable(f"s{i}", f"_packb({value})", segments)
         else:
-            env[f"_dt{i}"] = f.dtype
-            lines.append(f"    x{i} = {value}")
-            # [dtype, shape, data]; the shape and bin header are constant for a fixed shape.
-            array: list[bytes | str] = [f.array_head]
-            if f.fixed_shape:
-                array.append(_bin_header(math.prod(f.shape) * f.dtype.itemsize))
-            else:
-                array.append(bytes([0x90 | len(f.shape)]))
-                array += [_uint(d) if isinstance(d, int) else f"_uint(x{i}.shape[{axis}])"
-                          for axis, d in enumerate(f.shape)]
-                array.append(f"_bin(x{i}.nbytes)")
-            # Message arrays are native and C-contiguous: their buffer is their C-order bytes.
-            array.append(f"x{i}.data" if _LITTLE_ENDIAN_HOST else f"_asarray(x{i}, _dt{i}).data")
-            if f.spec.optional:  # an absent array is nil: its pieces go through a tuple
-                items = _join_constants(array, env)
-                lines.append(f"    p{i} = (b'\\xc0',) if x{i} is None else ({', '.join(items)},)")
-                segments.append(f"*p{i}")
-            else:
-                segments += array
+            segments += _array_pieces(i, f, value, lines, env, offset)
     name = f"_encode_{cls.__name__}"
     items = _join_constants(segments, env)
     source = "\n".join([f"def {name}(msg):", *lines, f"    return b''.join(({', '.join(items)},))"])
     exec(compile(source, f"<codec {name}>", "exec"), env)  # the source is built above from the specs only
     return env[name]
+
+
+def _array_pieces(i: int, f: _Field, value: str, lines: list[str], env: dict[str, Any],
+                  offset: _Offset) -> list[bytes | str]:
+    """The pieces of array field ``i``, ``[dtype, shape, pad, data]``; advances ``offset`` past them."""
+    env[f"_dt{i}"] = f.dtype
+    lines.append(f"    x{i} = {value}")
+    indent = "        " if f.spec.optional else "    "
+    body: list[str] = []
+    start = _Offset()
+    start.const, start.terms = offset.const, list(offset.terms)
+    pieces: list[bytes | str] = [f.array_head]
+    start.add(f.array_head)
+    if f.fixed_shape:
+        bin_head = _bin_header(math.prod(f.shape) * f.dtype.itemsize)
+    else:
+        pieces.append(bytes([0x90 | len(f.shape)]))
+        start.add(pieces[-1])
+        for axis, d in enumerate(f.shape):
+            if isinstance(d, int):
+                pieces.append(_uint(d))
+                start.add(pieces[-1])
+            else:
+                body.append(f"{indent}d{i}_{axis} = _uint(x{i}.shape[{axis}])")
+                pieces.append(f"d{i}_{axis}")
+                start.add(f"len(d{i}_{axis})")
+        body.append(f"{indent}b{i} = _bin(x{i}.nbytes)")
+        bin_head = f"b{i}"
+    # The pad: chosen so that the data, after the pad and the bin header, starts at a multiple of 8.
+    if not start.terms and isinstance(bin_head, bytes):  # everything before has a constant length
+        pieces.append(_PADS[(start.const + len(bin_head)) % 8])
+    else:
+        extra = f" + len({bin_head})" if isinstance(bin_head, str) else ""
+        body.append(f"{indent}q{i} = _pads[({start.expr(len(bin_head) if extra == '' else 0)}{extra}) & 7]")
+        pieces.append(f"q{i}")
+    pieces.append(bin_head)
+    # Message arrays are native and C-contiguous: join reads their buffer, their C-order bytes.
+    pieces.append(f"x{i}" if _LITTLE_ENDIAN_HOST else f"_asarray(x{i}, _dt{i})")
+    # After the data: aligned, plus the data's size (a multiple of 8 unless the row size is not).
+    row_bytes = f.dtype.itemsize * math.prod(d for d in f.shape if isinstance(d, int))
+    after = _Offset()
+    if f.fixed_shape:
+        after.const = (row_bytes) % 8
+    elif row_bytes % 8:
+        after.terms.append(f"x{i}.nbytes")
+    if not f.spec.optional:
+        lines.extend(body)
+        offset.const, offset.terms = after.const, after.terms
+        return pieces
+    # An absent array is nil (one byte): its pieces go through a tuple, its size through r{i}.
+    items = _join_constants(pieces, env)
+    size_after = " + ".join([str(after.const), *after.terms])
+    lines.append(f"    if x{i} is None:")
+    lines.append(f"        p{i} = (b'\\xc0',)")
+    lines.append(f"        r{i} = 1")
+    lines.append("    else:")
+    lines.extend(body)
+    lines.append(f"        p{i} = ({', '.join(items)},)")
+    lines.append(f"        r{i} = {size_after}")
+    offset.const, offset.terms = 0, [f"r{i}"]
+    return [f"*p{i}"]
 
 
 def _join_constants(segments: list[bytes | str], env: dict[str, Any]) -> list[str]:
@@ -278,13 +365,20 @@ def decode(data: bytes | bytearray | memoryview, limits: DecodeLimits = DEFAULT_
            full_validation: bool = False) -> Message:
     """Decode and validate one envelope; raise a :class:`ProtocolError` subclass on any flaw.
 
-    The returned message's arrays are read-only, zero-copy views on the msgpack bins (which
-    msgpack copies out of ``data``). The message is built through a trusted path that runs only
+    The returned message's arrays are read-only, zero-copy views: of ``data`` itself when it is
+    a canonical envelope in ``bytes`` (the fast path of :mod:`protocol.wire_fast`), else of the
+    msgpack bins (which msgpack copies out of ``data``). The message is built through a trusted path that runs only
     the checks the decoder has not already made; ``full_validation=True`` builds it through
     the public constructor instead, which repeats every check: the reference that tests hold
     the fast path to (both accept and refuse exactly the same inputs, with the same errors).
     """
     try:
+        # The fast path first, inline: each call layer costs several times its hot-loop time after
+        # an idle gap, and this runs once per received message.
+        if type(data) is bytes and not full_validation and len(data) <= limits.max_bytes:
+            msg = decode_canonical(data, limits.max_features, limits.max_pixels, limits.max_str_len)
+            if msg is not None:
+                return msg
         return _decode(data, limits, full_validation)
     except ProtocolError:
         raise
@@ -298,10 +392,6 @@ def _decode(data: Any, limits: DecodeLimits, full_validation: bool) -> Message:
     size = data.nbytes if isinstance(data, memoryview) else len(data)
     if size > limits.max_bytes:
         raise LimitError("payload", f"{size} bytes exceed the limit of {limits.max_bytes}")
-    if not full_validation and type(data) is bytes:
-        msg = decode_canonical(data, limits.max_features, limits.max_pixels, limits.max_str_len)
-        if msg is not None:
-            return msg
     envelope = _unpack(data, limits)
     layout = _layout(_check_header(envelope))
     raw_fields = envelope[3]
@@ -389,9 +479,9 @@ def _decode_scalar(value: Any, f: _Field) -> Any:
 
 def _decode_array(value: Any, f: _Field, dims: dict[str, tuple[int, str]]) -> np.ndarray:
     name = f.name
-    if type(value) is not list or len(value) != 3:
-        raise DecodeError(name, "an array must be [dtype, shape, data]")
-    dtype_str, shape, data = value
+    if type(value) is not list or len(value) != 4:
+        raise DecodeError(name, "an array must be [dtype, shape, pad, data]")
+    dtype_str, shape, pad, data = value
     if dtype_str != f.wire_dtype:
         raise ValidationError(name, f"dtype {_printable(dtype_str)} where {f.wire_dtype!r} is expected")
     if type(shape) is not list or len(shape) != len(f.shape):
@@ -407,6 +497,10 @@ def _decode_array(value: Any, f: _Field, dims: dict[str, tuple[int, str]]) -> np
                 )
         elif got != expected:
             raise ValidationError(name, f"shape {tuple(shape)} where axis {axis} must be {expected}")
+    # Any pad is accepted here (msgpack has copied the data out anyway); only the fast path needs
+    # the one that aligns the data, and leaves any other to this path.
+    if type(pad) is not bytes or len(pad) > 7 or pad.count(0) != len(pad):
+        raise DecodeError(name, "the pad before the data must be a bin of 0 to 7 zero bytes")
     if type(data) is not bytes:
         raise DecodeError(name, f"array data must be msgpack bin, got {type(data).__name__}")
     expected_len = math.prod(shape) * f.dtype.itemsize

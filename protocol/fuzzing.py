@@ -6,8 +6,9 @@ tests use it. :func:`fuzz_inputs` yields an endless mix of hostile inputs for
 :func:`protocol.codec.decode`: random bytes, byte-level mutations of valid encodings (bit
 flips, truncation, insertion, splices of two encodings), structural mutations made at the
 msgpack level (missing and unknown fields, wrong wire types, wrong dtypes, shapes and byte
-lengths, inconsistent feature counts, bad headers, non-finite values, non-rigid transforms)
-and hand-crafted msgpack with hostile length prefixes and deep nesting. The CI test draws
+lengths, bad pads, inconsistent feature counts, bad headers, non-finite values, non-rigid
+transforms; repacked with :func:`packb_aligned`, so that they still reach the decoder's fast
+path) and hand-crafted msgpack with hostile length prefixes and deep nesting. The CI test draws
 10,000 of them, ``covis bench fuzz`` a million. Everything is driven by one injected
 ``numpy.random.Generator``, so a failing input can be reproduced from its seed and index.
 """
@@ -219,7 +220,7 @@ def _pick(rng: np.random.Generator, options: Sequence[Any]) -> Any:
 def _structural_mutation(env: list, rng: np.random.Generator) -> Any:
     fields: dict = env[3]
     names = list(fields)
-    arrays = [k for k, v in fields.items() if isinstance(v, list) and len(v) == 3]
+    arrays = [k for k, v in fields.items() if isinstance(v, list) and len(v) == 4]
     op = int(rng.integers(14))
     if op == 0 and names:  # drop a field
         del fields[names[int(rng.integers(len(names)))]]
@@ -240,23 +241,26 @@ def _structural_mutation(env: list, rng: np.random.Generator) -> Any:
         elif shape:
             shape[int(rng.integers(len(shape)))] = [-1, 2**40, 1.0, True, "3", 0][int(rng.integers(6))]
         a[1] = shape
-    elif op == 5 and arrays:  # data bytes too short or too long
+    elif op == 5 and arrays:  # data bytes too short or too long, or a bad pad
         a = fields[arrays[int(rng.integers(len(arrays)))]]
-        if isinstance(a[2], bytes):
-            a[2] = a[2][: max(0, len(a[2]) - int(rng.integers(1, 9)))] if rng.integers(2) else a[2] + b"\x00" * 8
+        choice = int(rng.integers(3))
+        if choice == 2:  # non-zero, too long or not a bin (an all-zero pad of 0-7 bytes is realigned)
+            a[2] = _pick(rng, [b"\x01", b"\x00\x00\x07", b"\x00" * 8, b"\x00" * 300, "", None, 0, []])
+        elif isinstance(a[3], bytes):
+            a[3] = a[3][: max(0, len(a[3]) - int(rng.integers(1, 9)))] if choice else a[3] + b"\x00" * 8
     elif op == 6 and arrays:  # a different but self-consistent feature count in one array
         a = fields[arrays[int(rng.integers(len(arrays)))]]
-        if isinstance(a[1], list) and a[1] and isinstance(a[2], bytes) and a[1][0]:
-            per_row = len(a[2]) // a[1][0]
+        if isinstance(a[1], list) and a[1] and isinstance(a[3], bytes) and a[1][0]:
+            per_row = len(a[3]) // a[1][0]
             a[1] = [a[1][0] + 1, *a[1][1:]]
-            a[2] = a[2] + b"\x00" * per_row
+            a[3] = a[3] + b"\x00" * per_row
     elif op == 7 and arrays:  # non-finite values inside float arrays
         a = fields[arrays[int(rng.integers(len(arrays)))]]
-        if a[0] == "<f8" and isinstance(a[2], bytes) and len(a[2]) >= 8:
-            raw = bytearray(a[2])
+        if a[0] == "<f8" and isinstance(a[3], bytes) and len(a[3]) >= 8:
+            raw = bytearray(a[3])
             pos = 8 * int(rng.integers(len(raw) // 8))
             raw[pos:pos + 8] = struct.pack("<d", _pick(rng, [np.nan, np.inf, -np.inf, 1e308]))
-            a[2] = bytes(raw)
+            a[3] = bytes(raw)
     elif op == 8 and arrays:  # swap the payloads of two arrays
         x, y = _pick(rng, arrays), _pick(rng, arrays)
         fields[x], fields[y] = fields[y], fields[x]
@@ -270,8 +274,8 @@ def _structural_mutation(env: list, rng: np.random.Generator) -> Any:
         env[3] = list(fields.items()) if rng.integers(2) else None
     elif op == 12 and arrays:  # random bytes of the right length (breaks rigidity, symmetry, ranges)
         a = fields[arrays[int(rng.integers(len(arrays)))]]
-        if isinstance(a[2], bytes):
-            a[2] = rng.integers(0, 256, size=len(a[2]), dtype=np.uint8).tobytes()
+        if isinstance(a[3], bytes):
+            a[3] = rng.integers(0, 256, size=len(a[3]), dtype=np.uint8).tobytes()
     else:  # change the message type, keep the fields of the old one
         env[2] = _pick(rng, _KINDS)
     return env
@@ -282,9 +286,47 @@ def _hostile(rng: np.random.Generator) -> Any:
 
 
 def mutate_structure(data: bytes, rng: np.random.Generator) -> bytes:
-    """Unpack a valid encoding, break one thing at the msgpack level, pack it again."""
+    """Unpack a valid encoding, break one thing at the msgpack level, pack it again (realigned)."""
     env = msgpack.unpackb(data, raw=False)
-    return msgpack.packb(_structural_mutation(env, rng), use_bin_type=True)
+    return packb_aligned(_structural_mutation(env, rng))
+
+
+def _map_header_len(n: int) -> int:
+    return 1 if n < 16 else 3 if n < 65536 else 5
+
+
+def _is_array(value: Any) -> bool:
+    """A ``[dtype, shape, pad, data]`` value whose pad is valid (0-7 zero bytes) and data a bin."""
+    return (isinstance(value, list) and len(value) == 4 and isinstance(value[2], bytes) and len(value[2]) <= 7
+            and not any(value[2]) and isinstance(value[3], bytes))
+
+
+def packb_aligned(env: Any) -> bytes:
+    """``msgpack.packb(env)`` after giving each array the pad that puts its data at a multiple of 8
+    bytes from the start, as :func:`protocol.codec.encode` does.
+
+    Worked out from msgpack's own packing of each piece, independently of the encoder: the
+    reference the tests hold ``encode`` to, and the way edited envelopes keep reaching the
+    decoder's fast path. Only valid pads are replaced (an invalid one is left as the hostile
+    input it is); anything that is not a 4-item envelope with a field map is packed as it is.
+    """
+    packb = msgpack.packb
+    if not (isinstance(env, list) and len(env) == 4 and isinstance(env[3], dict)):
+        return packb(env, use_bin_type=True)
+    # The envelope's array header, magic, version and kind, then the field map's header.
+    offset = len(packb([*env[:3], {}], use_bin_type=True)) - 1 + _map_header_len(len(env[3]))
+    fields = {}
+    for key, value in env[3].items():
+        offset += len(packb(key, use_bin_type=True))
+        if _is_array(value):
+            dtype, shape, _, data = value
+            # array header, dtype, shape, pad header (2 bytes) + k zero bytes, data bin header, data
+            before = 1 + len(packb(dtype, use_bin_type=True)) + len(packb(shape, use_bin_type=True)) + 2
+            before += len(packb(data, use_bin_type=True)) - len(data)
+            value = [dtype, shape, bytes(-(offset + before) % 8), data]
+        fields[key] = value
+        offset += len(packb(value, use_bin_type=True))
+    return packb([*env[:3], fields], use_bin_type=True)
 
 
 def fuzz_inputs(rng: np.random.Generator, n: int, corpus: Sequence[bytes] | None = None) -> Iterator[bytes]:

@@ -26,7 +26,7 @@ import numpy as np
 from protocol.errors import ValidationError
 from protocol.field_checks import Checks, Spec, array, choice, compile_checks, counter_map, id_list, ident, real, uint
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: every array carries a pad that aligns its data (1: [dtype, shape, data])
 DESCRIPTOR_BYTES = 32  # 256-bit binary descriptors
 
 

@@ -4,15 +4,17 @@
 It handles the large, frequent kinds (VioEstimate, FeatureMap, DepthImage, TrajectoryPlan)
 when they are encoded exactly as :func:`protocol.codec.encode` writes them (fields in spec
 order, the shortest msgpack forms), which is what every covis publisher sends. One kernel
-call (:func:`protocol.wire_kernels.scan_envelope`) parses the fields, checks every value as
-the message validators do, and copies each array to an 8-byte aligned offset of one fresh
-buffer; Python then only slices the id and enum strings and wraps the arrays, in one builder
-function generated per message class.
+call (:func:`protocol.wire_kernels.scan_envelope`) parses the fields and checks every value as
+the message validators do, each array where it lies in the payload (the encoder pads every
+array's data to a multiple of 8 bytes); Python then only slices the id and enum strings and
+wraps the arrays as read-only views of the payload ``bytes``, in one builder function
+generated per message class. Nothing is copied: the arrays keep the payload alive.
 
 Why: a received 1,000-feature map decoded by msgpack and the Python validators runs some
 hundred Python operations and a dozen numpy calls, each slow after the idle gap between two
 maps (cold caches); the scanner is one call of compact machine code (see docs/protocol.md
-for the measured effect).
+for the measured effect). Not copying matters as much: writing a fresh 137 kB buffer after an
+idle gap cost about 40 us of a cold decode's 120 (measured on the development VM).
 
 It is an accelerator, never a second definition: it accepts an envelope only when the
 general decoder would accept it and build the equal message, and returns ``None`` for
@@ -56,8 +58,7 @@ class _FastLayout(NamedTuple):
     table: np.ndarray  # (F, TABLE_COLUMNS) int64, read-only
     blob: np.ndarray  # packed keys and array heads, uint8, read-only
     start: int  # header length: the scan starts here
-    has_floats: bool
-    build: Callable[..., Message | None]  # (data, out, results, floats) -> message (see _builder)
+    build: Callable[..., Message | None]  # (data, ints, floats) -> message (see _builder)
 
 
 def _array_check(spec: Spec) -> int:
@@ -94,7 +95,7 @@ def _row(spec: Spec, name: str, blob: bytearray) -> tuple[list[int], _FastField]
     if spec.kind == "array" and len(spec.shape) <= 4 and all(
             isinstance(d, int) or d in _SYMBOLS for d in spec.shape):
         le = spec.dtype.newbyteorder("<")
-        head = b"\x93" + msgpack.packb(le.str)
+        head = b"\x94" + msgpack.packb(le.str)  # [dtype, shape, pad, data]
         row[0], row[3], row[4], row[5] = _k.KIND_ARRAY, len(blob), len(head), len(spec.shape)
         blob += head
         for axis, d in enumerate(spec.shape):
@@ -113,46 +114,42 @@ def _fast_layouts() -> dict[bytes, _FastLayout]:
     for cls in MESSAGE_TYPES.values():
         blob = bytearray()
         rows = [_row(spec, name, blob) for name, spec in cls.specs().items()]
-        if any(r is None for r in rows) or len(rows) > 15 or cls._check_relations is not Message._check_relations:
-            continue  # 15: the scanner expects a fixmap; cross-field checks are the validators' job
+        if (any(r is None for r in rows) or len(rows) > _k.MAX_FIELDS
+                or cls._check_relations is not Message._check_relations):
+            continue  # cross-field checks are the validators' job
         head = (b"\x94" + msgpack.packb("covis") + msgpack.packb(SCHEMA_VERSION) + msgpack.packb(cls.KIND.value)
                 + bytes([0x80 | len(rows)]))
         table = np.array([r for r, _ in rows], dtype=np.int64)
         table.flags.writeable = False
         blob_arr = np.frombuffer(bytes(blob), dtype=np.uint8)
         fields = tuple(f for _, f in rows)
-        out[head] = _FastLayout(cls, fields, table, blob_arr, len(head),
-                                any(f.code == _k.KIND_FLOAT for f in fields), _builder(cls, fields))
+        out[head] = _FastLayout(cls, fields, table, blob_arr, len(head), _builder(cls, fields))
     return out
 
 
-_U8, _I8 = np.dtype(np.uint8), np.dtype(np.int64)
+_U8 = np.dtype(np.uint8)
 
 
 def decode_canonical(data: bytes, max_features: int, max_pixels: int, max_str_len: int) -> Message | None:
     """The message in ``data`` if it is a valid canonical envelope of an eligible kind, else None.
 
     ``data`` must be ``bytes`` no larger than the decoder's ``max_bytes`` (the caller checks);
-    the limits are those of :class:`protocol.codec.DecodeLimits`.
+    the limits are those of :class:`protocol.codec.DecodeLimits`. The message's arrays are
+    read-only views of ``data`` (immutable, and kept alive by them).
     """
     # Every statement here runs once per received message, typically after an idle gap with
     # cold caches, where each Python or numpy call costs several times its hot-loop time: hence
-    # as few calls as possible (one kernel call, two allocations, one generated builder).
+    # as few calls as possible (one view, one kernel call, one generated builder).
     layouts = _fast_layouts()
     if len(data) < 10 or max_str_len < _MIN_STR_LEN or not layouts:
         return None
-    # The header is 0x94 "covis" 1 <kind> <map header>: its length follows from the kind's.
+    # The header is 0x94 "covis" <version> <kind> <map header>: its length follows from the kind's.
     layout = layouts.get(data[:10 + data[8] - 0xA0]) if 0xA0 <= data[8] <= 0xBF else None
     if layout is None:
         return None
-    count = len(layout.fields)
-    res = np.empty(count * _k.RESULT_COLUMNS, _I8)
-    out = np.empty(len(data) + 8 * count, _U8)  # bins (<= data) plus alignment padding
-    if _k.scan_envelope(np.frombuffer(data, _U8), layout.start, layout.table, layout.blob, res, out,
-                        max_features, max_pixels):
-        return None
-    out.setflags(write=False)  # the arrays are views of it: read-only, and cannot be made writable
-    return layout.build(data, out, res.tolist(), res.view(np.float64).tolist() if layout.has_floats else None)
+    status, ints, floats = _k.scan_envelope(np.frombuffer(data, _U8), layout.start, layout.table, layout.blob,
+                                            max_features, max_pixels)
+    return None if status else layout.build(data, ints, floats)
 
 
 def _builder(cls: type[Message], fields: tuple[_FastField, ...]) -> Callable[..., Message | None]:
@@ -160,10 +157,11 @@ def _builder(cls: type[Message], fields: tuple[_FastField, ...]) -> Callable[...
 
     Generated once per message class (like :mod:`dataclasses` generates ``__init__``): a loop over
     the fields with a branch per field kind ran several times as many Python operations per
-    message. It reads result row ``i`` at ``r[i * RESULT_COLUMNS:]`` (see scan_envelope), slices
-    the id and enum strings out of ``data``, wraps the arrays as views of ``out`` and adopts the
-    values as the new message's attribute dict (every value is already checked). An enum string
-    that is no member's value returns None (the general path then raises the precise error).
+    message. It reads field ``i``'s results at ``r[i * RESULT_COLUMNS:]`` and ``fl[i]`` (see
+    scan_envelope), slices the id and enum strings out of ``data``, wraps the arrays as views of
+    ``data`` and adopts the values as the new message's attribute dict (every value is already
+    checked). An enum string that is no member's value returns None (the general path then
+    raises the precise error).
     """
     width = _k.RESULT_COLUMNS
     env: dict[str, Any] = {"_new": object.__new__, "_set": object.__setattr__, "_nd": np.ndarray, "_cls": cls}
@@ -174,12 +172,12 @@ def _builder(cls: type[Message], fields: tuple[_FastField, ...]) -> Callable[...
             spec = cls.specs()[f.name]
             env[f"_dt{i}"] = f.dtype
             dims = [str(d) if isinstance(d, int) else f"r[{b + 1 + a}]" for a, d in enumerate(spec.shape)]
-            view = f"_nd(({', '.join(dims)},), _dt{i}, out, r[{b}])"
+            view = f"_nd(({', '.join(dims)},), _dt{i}, data, r[{b}])"
             items.append(f"None if r[{b}] < 0 else {view}" if spec.optional else view)
         elif f.code == _k.KIND_UINT:
             items.append(f"r[{b}]")
         elif f.code == _k.KIND_FLOAT:
-            items.append(f"fl[{b}]")
+            items.append(f"fl[{i}]")
         elif f.code == _k.KIND_IDENT:
             items.append(f"data[r[{b}]:r[{b + 1}]].decode('ascii')")
         else:
@@ -190,7 +188,7 @@ def _builder(cls: type[Message], fields: tuple[_FastField, ...]) -> Callable[...
             items.append(f"v{i}")
     body = ", ".join(f"{f.name!r}: {item}" for f, item in zip(fields, items, strict=True))
     name = f"_build_{cls.__name__}"
-    source = "\n".join([f"def {name}(data, out, r, fl):", *lines, "    msg = _new(_cls)",
+    source = "\n".join([f"def {name}(data, r, fl):", *lines, "    msg = _new(_cls)",
                         f"    _set(msg, '__dict__', {{{body}}})", "    return msg"])
     exec(compile(source, f"<wire_fast {name}>", "exec"), env)  # the source is built above from the specs only
     return env[name]

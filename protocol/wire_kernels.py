@@ -26,6 +26,7 @@ import functools
 import numba
 import numpy as np
 from numba import types
+from numba.np.unsafe.ndarray import to_fixed_tuple
 
 # A rotation's entries are at most 1 in magnitude; one above 2 fails orthonormality for sure
 # (a column norm >= 2), and bounding them first keeps R^T R and det R free of overflow.
@@ -170,16 +171,19 @@ def covariance_kernel(c, n):  # pragma: no cover - compiled
 # Field table, one int64 row per field in wire order (built by protocol.wire_fast):
 #   [kind, key_offset, key_len, head_offset, head_len, ndim, dim0, dim1, dim2, dim3, itemsize, check, optional,
 #    positive]
-# ``key``: the packed field name; ``head``: the packed "[dtype, " of an array (0x93 + dtype str).
+# ``key``: the packed field name; ``head``: the packed "[dtype, " of an array (0x94 + dtype str).
 # Dimensions >= 0 are fixed sizes, -1 - s a shared symbol s (0 m, 1 h, 2 w, 3 n).
-# Results: RESULT_COLUMNS int64 per field, flat (``res[f * RESULT_COLUMNS + k]``, one ``tolist``
-# for Python): ident/enum (start, end) of the string in the payload; uint (value); float (IEEE
-# bits); array (offset in ``out`` or -1 for nil, then the dimensions).
+# Results: RESULT_COLUMNS int64 per field, flat (``ints[f * RESULT_COLUMNS + k]``): ident/enum (start,
+# end) of the string in the payload; uint (value); array (offset of its data in the payload, or -1 for
+# nil, then the dimensions); and ``floats[f]`` for a float field. They come back as tuples (boxed by
+# numba's wrapper in C), so Python needs no result array, no tolist and no view per message.
 
 KIND_IDENT, KIND_UINT, KIND_FLOAT, KIND_ENUM, KIND_ARRAY = 1, 2, 3, 4, 5
 CHECK_NONE, CHECK_FINITE8, CHECK_FINITE4, CHECK_RIGID, CHECK_COVARIANCE = 0, 1, 2, 3, 4
 TABLE_COLUMNS = 14
 RESULT_COLUMNS = 5
+MAX_FIELDS = 15  # the scanner expects a fixmap
+RESULT_INTS = MAX_FIELDS * RESULT_COLUMNS
 FALLBACK = 1  # anything the scanner does not accept goes to the general decoder
 
 
@@ -231,21 +235,16 @@ def _equal(buf, p, blob, q, length):  # pragma: no cover - compiled
     return True
 
 
-@_jit(types.int64(U8, types.int64, types.Array(types.int64, 2, "C", readonly=True), U8,
-                  types.Array(types.int64, 1, "C"), types.Array(types.uint8, 1, "C"), types.int64, types.int64))
-def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels):  # pragma: no cover - compiled
-    """Parse the fields of a canonical envelope from ``start`` (just after its header) to the end.
+_TABLE = types.Array(types.int64, 2, "C", readonly=True)
 
-    Returns 0 when every field is present in table order, canonically encoded, within the
-    limits and valid (ids, ranges, finite and positive floats, array checks); the arrays are
-    then copied to 8-byte aligned offsets of ``out``. Any other input returns FALLBACK,
-    without saying why: the general decoder then accepts it (a valid but unusual encoding)
-    or refuses it with the precise error.
-    """
+
+@_inline
+def _scan(buf, start, table, blob, res, fl, max_features, max_pixels):  # pragma: no cover - compiled
+    """The body of :func:`scan_envelope`: 0 or FALLBACK, results written to ``res`` and ``fl``."""
     n = buf.size
+    base = buf.ctypes.data  # the data of an array must be aligned in memory, not only in the payload
     dims = np.full(4, -1, np.int64)
     p = start
-    cursor = 0  # next free byte in out
     for f in range(table.shape[0]):
         row = table[f]
         kind = row[0]
@@ -286,6 +285,7 @@ def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels): 
             if row[13] == 1 and bits <= 0:  # a finite double is > 0 iff its bits are > 0 as int64
                 return FALLBACK
             res[r] = bits
+            fl[f] = res[r:r + 1].view(np.float64)[0]
             p += 9
         elif kind == KIND_ARRAY:
             if buf[p] == 0xC0:
@@ -294,7 +294,7 @@ def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels): 
                 res[r] = -1
                 p += 1
                 continue
-            if not _equal(buf, p, blob, row[3], row[4]):  # 0x93 and the dtype string
+            if not _equal(buf, p, blob, row[3], row[4]):  # 0x94 and the dtype string
                 return FALLBACK
             p += row[4]
             ndim = row[5]
@@ -321,6 +321,17 @@ def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels): 
                 if count > n:
                     return FALLBACK
             nbytes = count * row[10]
+            # The pad: a bin of 0-7 zero bytes that puts the data at a multiple of 8 bytes.
+            if p + 1 >= n or buf[p] != 0xC4 or buf[p + 1] > 7:
+                return FALLBACK
+            pad = int(buf[p + 1])
+            p += 2
+            if p + pad > n:
+                return FALLBACK
+            for i in range(pad):
+                if buf[p + i] != 0:
+                    return FALLBACK
+            p += pad
             if p >= n:
                 return FALLBACK
             h = buf[p]
@@ -338,26 +349,22 @@ def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels): 
             for i in range(1, hl):
                 length = (length << 8) | int(buf[p + i])
             p += hl
-            if length != nbytes or p + length > n:
+            if length != nbytes or p + length > n or (base + p) & 7:
                 return FALLBACK
-            o = (cursor + 7) & ~7
-            src, dst = buf[p:p + length], out[o:o + length]
-            for i in range(length):  # over views with range indices: a vectorised copy (slice assignment is not)
-                dst[i] = src[i]
-            cursor = o + length
+            o = p
             p += length
             check = row[11]
             if check == CHECK_FINITE8:
-                if finite_sum(out[o:o + length].view(np.float64)) != 0.0:
+                if finite_sum(buf[o:o + length].view(np.float64)) != 0.0:
                     return FALLBACK
             elif check == CHECK_FINITE4:
-                if finite_sum(out[o:o + length].view(np.float32)) != 0.0:
+                if finite_sum(buf[o:o + length].view(np.float32)) != 0.0:
                     return FALLBACK
             elif check == CHECK_RIGID:
-                if not rigid_ok(out[o:o + length].view(np.float64)):
+                if not rigid_ok(buf[o:o + length].view(np.float64)):
                     return FALLBACK
             elif check == CHECK_COVARIANCE:
-                if length and not covariance_ok(out[o:o + length].view(np.float64), res[r + ndim]):
+                if length and not covariance_ok(buf[o:o + length].view(np.float64), res[r + ndim]):
                     return FALLBACK
             res[r] = o
         else:
@@ -367,3 +374,20 @@ def scan_envelope(buf, start, table, blob, res, out, max_features, max_pixels): 
     if dims[0] > max_features or (dims[1] >= 0 and dims[2] >= 0 and dims[1] * dims[2] > max_pixels):
         return FALLBACK
     return 0
+
+
+@_jit(types.Tuple((types.int64, types.UniTuple(types.int64, RESULT_INTS), types.UniTuple(types.float64, MAX_FIELDS)))(
+    U8, types.int64, _TABLE, U8, types.int64, types.int64))
+def scan_envelope(buf, start, table, blob, max_features, max_pixels):  # pragma: no cover - compiled
+    """Parse and check a canonical envelope in place: (0 or FALLBACK, ints, floats) (see above).
+
+    Returns 0 when every field is present in table order, canonically encoded (each array's data
+    8-byte aligned in memory, after its pad), within the limits and valid (ids, ranges, finite and
+    positive floats, array checks), which the arrays pass where they lie in ``buf``: nothing is
+    copied. Any other input returns FALLBACK, without saying why: the general decoder then accepts
+    it (a valid but unusual encoding) or refuses it with the precise error.
+    """
+    res = np.zeros(RESULT_INTS, np.int64)
+    fl = np.zeros(MAX_FIELDS, np.float64)
+    status = _scan(buf, start, table, blob, res, fl, max_features, max_pixels)
+    return status, to_fixed_tuple(res, RESULT_INTS), to_fixed_tuple(fl, MAX_FIELDS)

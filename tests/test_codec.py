@@ -16,9 +16,10 @@ from agent.geometry import se3_exp
 from protocol.codec import DecodeLimits, decode, encode, wire_dtype
 from protocol.config import config_from_dict
 from protocol.errors import ConfigError, DecodeError, LimitError, ProtocolError, SchemaError, ValidationError
-from protocol.fuzzing import random_message
+from protocol.fuzzing import packb_aligned, random_message
 from protocol.messages import (
     MESSAGE_TYPES,
+    SCHEMA_VERSION,
     AgentMode,
     AgentStatus,
     DepthImage,
@@ -162,8 +163,18 @@ def test_decoded_arrays_are_read_only_views_that_cannot_be_made_writable(rng, fu
         owner = arr
         while isinstance(owner, np.ndarray) and owner.base is not None:
             owner = owner.base
-        # one buffer per message: msgpack's immutable bin, or the fast path's frozen copy
-        assert isinstance(owner, bytes) or (isinstance(owner, np.ndarray) and not owner.flags.writeable)
+        # immutable memory: msgpack's bin, or (fast path) the payload itself, which the array keeps alive
+        assert isinstance(owner, bytes)
+
+
+def test_fast_path_arrays_are_views_of_the_payload_itself(rng):
+    msg = random_message(MessageKind.FEATURES, rng, m=50, with_ids=True)
+    wire = encode(msg)
+    back = decode(wire)
+    for arr in (back.T_W_B, back.descriptors, back.points_B, back.point_cov_B, back.landmark_ids):
+        assert arr.base is wire
+    del wire
+    assert decode(encode(msg)) == back  # the arrays hold the payload: it outlives the caller's reference
 
 
 def test_bytearray_and_memoryview_inputs_decode(rng):
@@ -175,9 +186,9 @@ def test_bytearray_and_memoryview_inputs_decode(rng):
 # --- the wire format itself ---------------------------------------------------------------
 
 
-def _f8(values):
+def _f8(values, pad=b""):
     a = np.asarray(values, dtype="<f8")
-    return ["<f8", list(a.shape), a.tobytes()]
+    return ["<f8", list(a.shape), pad, a.tobytes()]
 
 
 def _hand_made_plan() -> tuple[bytes, TrajectoryPlan]:
@@ -189,7 +200,8 @@ def _hand_made_plan() -> tuple[bytes, TrajectoryPlan]:
     expected = TrajectoryPlan(agent="uav-1", seq=7, t_start_ns=123456789, duration_s=2.5, p0=[0, 0, 1],
                               v0=[1, 0, 0], a0=[0, 0, 0], alpha=[0.5, -0.5, 0], beta=[0, 0, 0.25], gamma=[1, 2, 3],
                               yaw_policy=YawPolicy.VELOCITY, yaw_rad=-0.75)
-    return msgpack.packb(["covis", 1, "trajectory", fields], use_bin_type=True), expected
+    # Empty pads, so the data is not aligned: valid, decoded by the general path.
+    return msgpack.packb(["covis", 2, "trajectory", fields], use_bin_type=True), expected
 
 
 def test_a_hand_written_envelope_decodes_to_the_expected_message():
@@ -200,26 +212,39 @@ def test_a_hand_written_envelope_decodes_to_the_expected_message():
 def test_encode_writes_the_documented_envelope(rng):
     msg = random_message(MessageKind.VIO, rng, m=5, with_ids=False)
     env = msgpack.unpackb(encode(msg), raw=False)
-    assert env[:3] == ["covis", 1, "vio"]
+    assert env[:3] == ["covis", 2, "vio"] and SCHEMA_VERSION == 2
     fields = env[3]
     assert list(fields) == list(VioEstimate.specs())
     assert fields["health"] == msg.health.value and fields["landmark_ids"] is None
-    dtype, shape, data = fields["point_cov_B"]
+    dtype, shape, pad, data = fields["point_cov_B"]
     assert (dtype, shape) == ("<f8", [5, 3, 3]) and data == msg.point_cov_B.astype("<f8").tobytes()
+    assert len(pad) <= 7 and not any(pad)
     assert fields["descriptors"][0] == "|u1" and wire_dtype(np.float32) == "<f4"
 
 
+def test_every_array_starts_at_a_multiple_of_8_bytes(rng):
+    for kind in MessageKind:
+        for m in (1, 5, 130):
+            msg = random_message(kind, rng, m=m, agent="a" * int(rng.integers(1, 65)))
+            wire = encode(msg)
+            for name, spec in type(msg).specs().items():
+                value = getattr(msg, name)
+                if spec.kind == "array" and value is not None and value.nbytes >= 16 and np.any(value):
+                    assert wire.index(value.tobytes()) % 8 == 0, (kind, name)
+
+
 def _packb_envelope(msg):
-    """The envelope packed by msgpack itself: what encode() must write, byte for byte."""
+    """The envelope packed by msgpack itself (pads worked out from msgpack's own piece lengths):
+    what encode() must write, byte for byte."""
     fields = {}
     for name, spec in type(msg).specs().items():
         value = getattr(msg, name)
         if spec.kind == "array":
-            fields[name] = None if value is None else [wire_dtype(value.dtype), list(value.shape),
+            fields[name] = None if value is None else [wire_dtype(value.dtype), list(value.shape), b"",
                                                        value.astype(value.dtype.newbyteorder("<")).tobytes()]
         else:
             fields[name] = value.value if spec.kind == "enum" else list(value) if spec.kind == "idents" else value
-    return msgpack.packb(["covis", 1, msg.KIND.value, fields], use_bin_type=True)
+    return packb_aligned(["covis", 2, msg.KIND.value, fields])
 
 
 @pytest.mark.parametrize("kind", list(MessageKind), ids=lambda k: k.value)
@@ -263,7 +288,8 @@ def _with(env, **fields):
     [
         (lambda e: e[:3], DecodeError, "envelope"),
         (lambda e: ["kovis", *e[1:]], DecodeError, "envelope"),
-        (lambda e: [e[0], 2, *e[2:]], SchemaError, "schema"),
+        (lambda e: [e[0], 1, *e[2:]], SchemaError, "schema"),  # the unpadded arrays of version 1
+        (lambda e: [e[0], 3, *e[2:]], SchemaError, "schema"),
         (lambda e: [e[0], "1", *e[2:]], SchemaError, "schema"),
         (lambda e: [e[0], True, *e[2:]], SchemaError, "schema"),
         (lambda e: [*e[:2], "teleport", e[3]], SchemaError, "type"),
@@ -281,13 +307,18 @@ def _with(env, **fields):
         (lambda e: _with(e, agent=b"uav"), ValidationError, "agent"),
         (lambda e: _with(e, yaw_policy="spin"), ValidationError, "yaw_policy"),
         (lambda e: _with(e, yaw_policy=["hold"]), ValidationError, "yaw_policy"),
-        (lambda e: _with(e, p0=["<f4", [3], np.zeros(3, "<f4").tobytes()]), ValidationError, "p0"),  # no casts
-        (lambda e: _with(e, p0=[">f8", [3], np.zeros(3, ">f8").tobytes()]), ValidationError, "p0"),
-        (lambda e: _with(e, p0=["<f8", [3], b"\x00" * 23]), DecodeError, "p0"),
-        (lambda e: _with(e, p0=["<f8", [4], b"\x00" * 32]), ValidationError, "p0"),
-        (lambda e: _with(e, p0=["<f8", [3, 1], b"\x00" * 24]), ValidationError, "p0"),
-        (lambda e: _with(e, p0=["<f8", [-3], b""]), ValidationError, "p0"),
-        (lambda e: _with(e, p0=["<f8", [3], "not bytes"]), DecodeError, "p0"),
+        (lambda e: _with(e, p0=["<f4", [3], b"", np.zeros(3, "<f4").tobytes()]), ValidationError, "p0"),  # no casts
+        (lambda e: _with(e, p0=[">f8", [3], b"", np.zeros(3, ">f8").tobytes()]), ValidationError, "p0"),
+        (lambda e: _with(e, p0=["<f8", [3], b"", b"\x00" * 23]), DecodeError, "p0"),
+        (lambda e: _with(e, p0=["<f8", [4], b"", b"\x00" * 32]), ValidationError, "p0"),
+        (lambda e: _with(e, p0=["<f8", [3, 1], b"", b"\x00" * 24]), ValidationError, "p0"),
+        (lambda e: _with(e, p0=["<f8", [-3], b"", b""]), ValidationError, "p0"),
+        (lambda e: _with(e, p0=["<f8", [3], b"", "not bytes"]), DecodeError, "p0"),
+        (lambda e: _with(e, p0=["<f8", [3], b"\x00" * 24]), DecodeError, "p0"),  # version 1's [dtype, shape, data]
+        (lambda e: _with(e, p0=_f8([0, 0, 0], pad=b"\x00" * 8)), DecodeError, "p0"),  # pads are at most 7 bytes
+        (lambda e: _with(e, p0=_f8([0, 0, 0], pad=b"\x00\x01")), DecodeError, "p0"),  # and zero
+        (lambda e: _with(e, p0=_f8([0, 0, 0], pad="  ")), DecodeError, "p0"),  # and a bin
+        (lambda e: _with(e, p0=_f8([0, 0, 0], pad=None)), DecodeError, "p0"),
         (lambda e: _with(e, p0=["<f8", [3]]), DecodeError, "p0"),
         (lambda e: _with(e, p0=None), ValidationError, "p0"),
         (lambda e: _with(e, p0=_f8([0, np.inf, 0])), ValidationError, "p0"),
@@ -302,7 +333,7 @@ def test_bad_envelopes_are_refused_naming_the_field(mutate, error, field):
 
 def test_map_arrays_must_agree_on_the_feature_count(rng):
     env = _envelope(random_message(MessageKind.FEATURES, rng, m=4, with_ids=True))
-    env[3]["landmark_ids"] = ["<i8", [5], np.arange(5, dtype="<i8").tobytes()]
+    env[3]["landmark_ids"] = ["<i8", [5], b"", np.arange(5, dtype="<i8").tobytes()]
     with pytest.raises(ValidationError) as info:
         decode(_pack(env))
     assert info.value.field == "landmark_ids" and "m=4" in str(info.value)
@@ -366,8 +397,8 @@ def test_default_limits_accept_50000_features_and_refuse_one_more(rng):
     assert decode(encode(msg)).feature_count == 50_000
     env = _envelope(random_message(MessageKind.FEATURES, rng, m=0, with_ids=False))
     for name, row in (("descriptors", 32), ("points_B", 24), ("point_cov_B", 72)):
-        dtype, shape, _ = env[3][name]
-        env[3][name] = [dtype, [50_001, *shape[1:]], b"\x00" * (50_001 * row)]
+        dtype, shape, _, _ = env[3][name]
+        env[3][name] = [dtype, [50_001, *shape[1:]], b"", b"\x00" * (50_001 * row)]
     with pytest.raises(LimitError, match="max_features"):
         decode(_pack(env))
 

@@ -18,7 +18,7 @@ import pytest
 from protocol import array_checks, wire_fast, wire_kernels
 from protocol.codec import DecodeLimits, decode, encode
 from protocol.errors import ProtocolError
-from protocol.fuzzing import fuzz_inputs, random_message, random_spd, random_transform, seed_corpus
+from protocol.fuzzing import fuzz_inputs, packb_aligned, random_message, random_spd, random_transform, seed_corpus
 from protocol.messages import MESSAGE_TYPES, FeatureMap, MessageKind
 
 LIMITS = DecodeLimits()
@@ -65,11 +65,12 @@ def _canonical(kind, rng, **kw):
 
 
 def _pack(env) -> bytes:
-    return msgpack.packb(env, use_bin_type=True)
+    """Packed with aligned pads, so that the scanner examines the edited envelope too."""
+    return packb_aligned(env)
 
 
 def _with_array(env, name, array):
-    env[3][name] = [env[3][name][0], list(array.shape), np.ascontiguousarray(array).tobytes()]
+    env[3][name] = [env[3][name][0], list(array.shape), b"", np.ascontiguousarray(array).tobytes()]
     return _pack(env)
 
 
@@ -130,13 +131,16 @@ def test_scalars_and_ids(rng):
 def test_unusual_but_valid_encodings_take_the_general_path(rng):
     msg, env = _canonical(MessageKind.TRAJECTORY, rng)
     fields = env[3]
-    reordered = ["covis", 1, "trajectory", dict(reversed(list(fields.items())))]
+    reordered = ["covis", 2, "trajectory", dict(reversed(list(fields.items())))]
     single = msgpack.packb(env, use_bin_type=True, use_single_float=True)  # float32 on the wire
-    for data in (_pack(reordered), single):
+    dtype, shape, pad, data = fields["p0"]
+    unaligned = msgpack.packb(["covis", 2, "trajectory", {**fields, "p0": [dtype, shape, bytes((len(pad) + 1) % 8),
+                                                                           data]}])  # valid, but misaligned
+    for data in (_pack(reordered), single, unaligned):
         assert not scanner_accepts(data)
         assert_same(data)
-    assert decode(_pack(reordered)) == msg
-    long_agent = msgpack.packb(["covis", 1, "trajectory", {**fields, "agent": "q" * 40}])  # a str8 id
+    assert decode(_pack(reordered)) == msg and decode(unaligned) == msg
+    long_agent = _pack(["covis", 2, "trajectory", {**fields, "agent": "q" * 40}])  # a str8 id
     assert scanner_accepts(long_agent) and assert_same(long_agent) == "ok"
 
 
@@ -146,7 +150,7 @@ def test_structure_errors_in_canonical_envelopes(rng):
     cases = [wire + b"\x00", wire[:-1], wire[:40]]
     shape_broken = msgpack.unpackb(wire, raw=False)
     shape_broken[3]["points_B"][1] = [7, 3]  # one more feature than the other arrays
-    shape_broken[3]["points_B"][2] += b"\x00" * 24
+    shape_broken[3]["points_B"][3] += b"\x00" * 24
     cases.append(_pack(shape_broken))
     nil = msgpack.unpackb(wire, raw=False)
     nil[3]["points_B"] = None
@@ -201,7 +205,7 @@ def _reference_encode(msg) -> bytes:
     for name, spec in type(msg).specs().items():
         value = getattr(msg, name)
         if spec.kind == "array":
-            fields[name] = None if value is None else [value.dtype.newbyteorder("<").str, list(value.shape),
+            fields[name] = None if value is None else [value.dtype.newbyteorder("<").str, list(value.shape), b"",
                                                        value.astype(value.dtype.newbyteorder("<")).tobytes()]
         elif spec.kind == "enum":
             fields[name] = value.value
@@ -209,7 +213,7 @@ def _reference_encode(msg) -> bytes:
             fields[name] = list(value)
         else:
             fields[name] = value
-    return msgpack.packb(["covis", 1, msg.KIND.value, fields], use_bin_type=True)
+    return packb_aligned(["covis", 2, msg.KIND.value, fields])
 
 
 @pytest.mark.parametrize("kind", list(MessageKind), ids=lambda k: k.value)
