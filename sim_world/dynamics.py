@@ -53,6 +53,7 @@ from sim_world.scene import Scene, SceneGround
 from sim_world.vehicle_types import GroundFn, QuadrotorParams, QuadrotorState, Setpoint
 
 _RENORMALISE_EVERY = 256  # sub-steps between re-orthonormalisations of R
+_NO_NOISE = np.zeros((1, 0, 0))  # the kernel reads no gust draws without gusts
 
 
 def flat_ground(xy: np.ndarray) -> np.ndarray:
@@ -119,6 +120,7 @@ class QuadrotorFleet:
         if self._compiled:
             self._packed_ground = packed.scene.packed
             self._par = self._kernel_par(packed.default_m)
+            self._par_by_h: dict[float, np.ndarray] = {}
             self._gains = np.array([self._kp, self._kv, self._ki, self._kd, self._rate_max, self._wind_mean])
 
     # --- state access -----------------------------------------------------------------
@@ -171,18 +173,26 @@ class QuadrotorFleet:
 
     def _run_compiled(self, n_sub: int, h: float, cmd: _Command) -> None:
         """The sub-steps in the compiled kernel, on the fleet's arrays (in place)."""
-        P, par = self.params, self._par
-        # Step-dependent scalars, computed in Python exactly as the numpy path computes them.
-        par[_dk.H], par[_dk.H_OUTER] = h, h * self._outer_every
-        par[_dk.K_F] = 1.0 - math.exp(-h / P.thrust_time_constant_s)
-        par[_dk.K_W] = 1.0 - math.exp(-h / P.rate_time_constant_s)
+        P = self.params
+        # Step-dependent scalars, computed in Python exactly as the numpy path computes them;
+        # a world steps with a few distinct sub-step lengths only, so they are kept per h.
+        par = self._par_by_h.get(h)
+        if par is None:
+            par = self._par.copy()
+            par[_dk.H], par[_dk.H_OUTER] = h, h * self._outer_every
+            par[_dk.K_F] = 1.0 - math.exp(-h / P.thrust_time_constant_s)
+            par[_dk.K_W] = 1.0 - math.exp(-h / P.rate_time_constant_s)
+            if P.gust_sigma_mps > 0:
+                decay = math.exp(-h / P.gust_time_constant_s)
+                par[_dk.GUST_DECAY], par[_dk.GUST_SCALE] = decay, P.gust_sigma_mps * math.sqrt(1 - decay * decay)
+            else:
+                par[_dk.GUST_SCALE] = 0.0
+            if len(self._par_by_h) < 64:
+                self._par_by_h[h] = par
         if P.gust_sigma_mps > 0:
-            decay = math.exp(-h / P.gust_time_constant_s)
-            par[_dk.GUST_DECAY], par[_dk.GUST_SCALE] = decay, P.gust_sigma_mps * math.sqrt(1 - decay * decay)
             noise = self._rng.standard_normal((n_sub, self.n, 3))  # the same stream as n_sub draws of (n, 3)
         else:
-            par[_dk.GUST_SCALE] = 0.0
-            noise = np.zeros((n_sub, 0, 0))
+            noise = _NO_NOISE
         cmd_f, cmd_b = cmd.packed()
         for name in ("p", "v", "R", "w", "f", "a", "integ", "gust", "_thrust_sp", "yaw_sp", "on_ground"):
             arr = getattr(self, name)  # the numpy path may have replaced an array by a non-contiguous one
@@ -202,56 +212,69 @@ class QuadrotorFleet:
                 self.R = np.ascontiguousarray(project_to_so3(self.R))
 
     def _command(self, setpoints: Sequence[Setpoint | None], armed: np.ndarray) -> _Command:
-        """Pack the setpoints into per-axis arrays and the masks the cascade needs (once per step)."""
-        if len(setpoints) != self.n:
-            raise ValueError(f"{len(setpoints)} setpoints for {self.n} vehicles")
-        sp_p = np.full((self.n, 3), np.nan)
-        sp_v = np.full((self.n, 3), np.nan)
-        sp_a = np.full((self.n, 3), np.nan)
-        sp_yaw = np.full(self.n, np.nan)
-        sp_rate = np.full(self.n, np.nan)
-        present = np.zeros(self.n, dtype=bool)
+        """Pack the setpoints into per-axis arrays and the masks the cascade needs (once per step).
+
+        Built straight into the compiled kernel's two ``(n, 12)`` arrays (see
+        :meth:`_Command.packed`); the numpy path's per-axis fields are views of them. Columns:
+        ``[p (3), v (3), a (3), yaw, yaw rate, 0]``, NaN = not commanded until replaced by 0.
+        """
+        n = self.n
+        if len(setpoints) != n:
+            raise ValueError(f"{len(setpoints)} setpoints for {n} vehicles")
+        raw = np.full((n, 12), np.nan)
+        raw[:, 11] = 0.0
+        present = np.zeros(n, dtype=bool)
         for i, sp in enumerate(setpoints):
             if sp is None:
                 continue
             present[i] = True
             if sp.p_W is not None:
-                sp_p[i] = sp.p_W
+                raw[i, 0:3] = sp.p_W
             if sp.v_W is not None:
-                sp_v[i] = sp.v_W
+                raw[i, 3:6] = sp.v_W
             if sp.a_W is not None:
-                sp_a[i] = sp.a_W
+                raw[i, 6:9] = sp.a_W
             if sp.yaw_rad is not None:
-                sp_yaw[i] = sp.yaw_rad
+                raw[i, 9] = sp.yaw_rad
             if sp.yaw_rate_radps is not None:
-                sp_rate[i] = sp.yaw_rate_radps
+                raw[i, 10] = sp.yaw_rate_radps
         # Latch the hold position/heading when a vehicle's setpoint goes away, and hold them.
         lost = ~present & self.had_setpoint
-        self.hold_p[lost] = self.p[lost]
-        self.hold_yaw[lost] = yaw_of(self.R[lost])
+        if lost.any():
+            self.hold_p[lost] = self.p[lost]
+            self.hold_yaw[lost] = yaw_of(self.R[lost])
         self.had_setpoint = present
-        sp_p[~present] = self.hold_p[~present]
-        sp_yaw[~present] = self.hold_yaw[~present]
+        if not present.all():
+            absent = ~present
+            raw[absent, 0:3] = self.hold_p[absent]
+            raw[absent, 9] = self.hold_yaw[absent]
         # Setpoints hold no infinities (Setpoint rejects them), so "finite" is "not NaN" and a
         # plain np.where does what nan_to_num did, at a fraction of its call overhead.
-        has_p = np.isfinite(sp_p)
-        has_v = np.isfinite(sp_v)
-        has_a = np.isfinite(sp_a)
+        has = np.isfinite(raw)
+        vals = np.where(has, raw, 0.0)
+        has_p, has_v, has_a = has[:, 0:3], has[:, 3:6], has[:, 6:9]
         acc_only = ~has_p & ~has_v & has_a
-        has_yaw, has_rate = np.isfinite(sp_yaw), np.isfinite(sp_rate)
+        flags = np.empty((n, 12), dtype=np.int64)
+        flags[:, 0:3] = has_p
+        flags[:, 3:6] = acc_only
+        flags[:, 6:9] = ~acc_only
+        flags[:, 9:11] = has[:, 9:11]
+        flags[:, 11] = armed
         return _Command(
             has_p=has_p,
-            p=np.where(has_p, sp_p, 0.0),
+            p=vals[:, 0:3],
             # Velocity term: feed-forward with a position, the setpoint without, zero with nothing.
-            v=np.where(has_v, sp_v, 0.0),
-            a=np.where(has_a, sp_a, 0.0),
+            v=vals[:, 3:6],
+            a=vals[:, 6:9],
             acc_only=acc_only,
             closed=~acc_only,
-            has_yaw=has_yaw,
-            yaw=np.where(has_yaw, sp_yaw, 0.0),
-            has_rate=has_rate,
-            rate=np.where(has_rate, sp_rate, 0.0),
+            has_yaw=has[:, 9],
+            yaw=vals[:, 9],
+            has_rate=has[:, 10],
+            rate=vals[:, 10],
             armed=armed.copy(),
+            packed_f=vals,
+            packed_b=flags,
         )
 
     def _substep(self, h: float, cmd: _Command) -> None:
@@ -393,17 +416,13 @@ class _Command:
     has_rate: np.ndarray
     rate: np.ndarray
     armed: np.ndarray
+    packed_f: np.ndarray  # (n, 12), the fields above are views of these two
+    packed_b: np.ndarray
 
     def packed(self) -> tuple[np.ndarray, np.ndarray]:
         """``(n, 12)`` floats ``[p, v, a, yaw, rate, 0]`` and ints ``[has_p, acc_only, closed,
         has_yaw, has_rate, armed]`` for the compiled kernel."""
-        n = self.p.shape[0]
-        f = np.zeros((n, 12))
-        f[:, 0:3], f[:, 3:6], f[:, 6:9], f[:, 9], f[:, 10] = self.p, self.v, self.a, self.yaw, self.rate
-        b = np.zeros((n, 12), dtype=np.int64)
-        b[:, 0:3], b[:, 3:6], b[:, 6:9] = self.has_p, self.acc_only, self.closed
-        b[:, 9], b[:, 10], b[:, 11] = self.has_yaw, self.has_rate, self.armed
-        return f, b
+        return self.packed_f, self.packed_b
 
 
 _I1, _I2 = [1, 2, 0], [2, 0, 1]

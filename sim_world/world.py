@@ -45,6 +45,10 @@ from sim_world.worlds import Environment, WorldSpec, build_environment, load_wor
 
 # Purposes of the per-vehicle random streams: np.random.default_rng([seed, vehicle, purpose]).
 _RNG_DRIFT, _RNG_MAP, _RNG_DEPTH, _RNG_WIND = 1, 2, 3, 4
+# Collision check: obstacle distances are exact up to radius + this; the certified clearance
+# keeps a margin far above their rounding.
+_COLLISION_CUTOFF_M = 0.1
+_CLEARANCE_MARGIN_M = 1e-6
 
 
 @dataclass(frozen=True)
@@ -174,6 +178,12 @@ class World:
         self.collided = np.zeros(n_agents, dtype=bool)
         self.crashed = np.zeros(n_agents, dtype=bool)
         self.collision_t_ns = np.full(n_agents, -1, dtype=np.int64)
+        # Collision check bookkeeping (_check_collisions): where each vehicle's obstacle distance
+        # was last evaluated and how far it may move from there without coming within the radius.
+        self._clear_p = np.zeros((n_agents, 3))
+        self._clear_m = np.full(n_agents, -np.inf)
+        hf = self.env.scene.heightfield
+        self._lipschitz_distance = hf is None or hf.ground
         self._T_W_V = initial_T_W_V(self._true_poses()[0], cfg.vio.frame)
         self.drift = DriftModel(cfg.vio, self._T_W_V, [self._rng(i, _RNG_DRIFT) for i in range(n_agents)])
         self.maps = LocalFeatureMaps(cfg.vio, cfg.camera, self.env.landmarks,
@@ -341,8 +351,17 @@ class World:
         p = self.fleet.p.copy()  # true positions (of every control step: no full poses needed)
         for i, (Te, _) in self._external.items():
             p[i] = Te[:3, 3]
-        d = self.env.scene.signed_distance(p, cutoff_m=self.config.vehicle_radius_m + 0.1)
-        hit = (d < self.config.vehicle_radius_m) & ~self.collided
+        radius = self.config.vehicle_radius_m
+        # Skipped while no vehicle can have come within the radius: the scene's distance is
+        # 1-Lipschitz, so a vehicle that moved less than its certified clearance since the last
+        # evaluation is not closer than the radius now (see _certify_clearance). When any may
+        # be, all are evaluated together, the same call as without the skip (the same values).
+        if not (np.linalg.norm(p - self._clear_p, axis=1) < self._clear_m)[~self.collided].all():
+            d = self.env.scene.signed_distance(p, cutoff_m=radius + _COLLISION_CUTOFF_M)
+            self._certify_clearance(p, d)
+            hit = (d < radius) & ~self.collided
+        else:
+            hit = np.zeros(self.n, dtype=bool)
         if hit.any():
             self.collided |= hit
             self.collision_t_ns[hit] = self.t_ns
@@ -351,6 +370,20 @@ class World:
                 self.crashed |= hit
                 self.fleet.v[hit] = 0.0
                 self.fleet.w[hit] = 0.0
+
+    def _certify_clearance(self, p: np.ndarray, d: np.ndarray) -> None:
+        """Record how far the vehicles may move from ``p`` before their distances ``d`` must be
+        evaluated again.
+
+        With a cutoff the distance is exact below it and some value at or above it otherwise,
+        so ``min(d, cutoff)`` bounds the true distance from below (to rounding, far inside the
+        micrometre margin); moving by ``s`` lowers it by at most ``s``. A scene with a non-ground
+        height field has none: its distance jumps at the field's border (infinite outside).
+        """
+        if self._lipschitz_distance:
+            radius = self.config.vehicle_radius_m
+            self._clear_p = p
+            self._clear_m = np.minimum(d, radius + _COLLISION_CUTOFF_M) - radius - _CLEARANCE_MARGIN_M
 
     def capture(self) -> Frame:
         """A camera frame at the current time (e.g. at t = 0, before the first step)."""

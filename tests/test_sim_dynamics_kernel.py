@@ -72,3 +72,52 @@ def test_compiled_batch_equals_single_vehicles():
     for i, s in enumerate(singles):
         np.testing.assert_array_equal(fleet.p[i], s.p[0])
         np.testing.assert_array_equal(fleet.R[i], s.R[0])
+
+
+def _command_reference(fleet, setpoints, armed):
+    """QuadrotorFleet._command as first written (separate arrays per field, then packed)."""
+    n = fleet.n
+    sp_p, sp_v, sp_a = (np.full((n, 3), np.nan) for _ in range(3))
+    sp_yaw, sp_rate = np.full(n, np.nan), np.full(n, np.nan)
+    present = np.zeros(n, dtype=bool)
+    for i, sp in enumerate(setpoints):
+        if sp is None:
+            continue
+        present[i] = True
+        for arr, val in ((sp_p, sp.p_W), (sp_v, sp.v_W), (sp_a, sp.a_W), (sp_yaw, sp.yaw_rad),
+                         (sp_rate, sp.yaw_rate_radps)):
+            if val is not None:
+                arr[i] = val
+    lost = ~present & fleet.had_setpoint
+    hold_p, hold_yaw = fleet.hold_p.copy(), fleet.hold_yaw.copy()
+    hold_p[lost] = fleet.p[lost]
+    hold_yaw[lost] = np.arctan2(fleet.R[lost, 1, 0], fleet.R[lost, 0, 0])
+    sp_p[~present] = hold_p[~present]
+    sp_yaw[~present] = hold_yaw[~present]
+    has_p, has_v, has_a = np.isfinite(sp_p), np.isfinite(sp_v), np.isfinite(sp_a)
+    acc_only = ~has_p & ~has_v & has_a
+    f = np.zeros((n, 12))
+    f[:, 0:3], f[:, 3:6], f[:, 6:9] = (np.where(h, x, 0.0) for h, x in ((has_p, sp_p), (has_v, sp_v), (has_a, sp_a)))
+    f[:, 9], f[:, 10] = np.where(np.isfinite(sp_yaw), sp_yaw, 0.0), np.where(np.isfinite(sp_rate), sp_rate, 0.0)
+    b = np.zeros((n, 12), dtype=np.int64)
+    b[:, 0:3], b[:, 3:6], b[:, 6:9] = has_p, acc_only, ~acc_only
+    b[:, 9], b[:, 10], b[:, 11] = np.isfinite(sp_yaw), np.isfinite(sp_rate), armed
+    return f, b, hold_p, hold_yaw
+
+
+def test_fleet_command_packs_exactly_what_the_field_by_field_packing_did():
+    rng = np.random.default_rng(11)
+    n = 6
+    starts = [QuadrotorState.hovering(rng.uniform(-5, 5, 3), float(rng.uniform(-3, 3))) for _ in range(n)]
+    fleet = QuadrotorFleet(QuadrotorParams(), starts, compiled=False)
+    for _ in range(30):  # setpoints come and go, so holds are latched along the way
+        sps, armed = _setpoints(rng, n), rng.random(n) < 0.7
+        f_ref, b_ref, hold_p, hold_yaw = _command_reference(fleet, sps, armed)
+        cmd = fleet._command(sps, armed)
+        f, b = cmd.packed()
+        assert f.tobytes() == f_ref.tobytes() and np.array_equal(b, b_ref)
+        assert np.array_equal(fleet.hold_p, hold_p) and np.array_equal(fleet.hold_yaw, hold_yaw)
+        # The numpy path's fields are the same values.
+        assert np.array_equal(cmd.p, f_ref[:, 0:3]) and np.array_equal(cmd.yaw, f_ref[:, 9])
+        assert np.array_equal(cmd.has_p, b_ref[:, 0:3] != 0) and np.array_equal(cmd.closed, b_ref[:, 6:9] != 0)
+        fleet.step(0.02, sps, armed)

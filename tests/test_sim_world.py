@@ -205,3 +205,44 @@ def test_custom_placements_for_the_hover_experiment():
     np.testing.assert_allclose(f.truth.T_W_B[:, :3, 3], starts[:, :3], atol=0.01)
     assert f.truth.min_separation_m == pytest.approx(0.6, abs=0.02)
     assert len(f.truth.covisible(0, 1)) > 20  # side by side, they see much of the same wall
+
+
+@pytest.mark.parametrize("world", ["room", "hallway", "outdoor"])
+def test_collision_checks_skipped_on_clearance_find_every_collision(world, monkeypatch):
+    # Vehicles on external random walks that graze and enter obstacles: the world (which skips
+    # distance evaluations while every vehicle is certified clear) flags the same collisions at
+    # the same times as evaluating the distance at every step.
+    from sim_world.scene import Scene
+
+    calls = []
+    original = Scene.signed_distance
+
+    def counted(self, *args, **kw):
+        calls.append(1)
+        return original(self, *args, **kw)
+
+    monkeypatch.setattr(Scene, "signed_distance", counted)
+    w = World(world, 3, seed=2, config=SimConfig(start_airborne=True, render_depth=False, landmark_count=0))
+    rng = np.random.default_rng(5)
+    p = w.starts[:, :3].copy()
+    heading = rng.uniform(-np.pi, np.pi, 3)
+    first_hit = np.full(3, -1)
+    steps = 600
+    for _ in range(steps):
+        heading += rng.normal(0.0, 0.3, 3)
+        speed = rng.uniform(0.0, 0.12, 3)  # up to 6 m/s at 50 Hz
+        p[:, :2] += speed[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+        p[:, 2] = np.clip(p[:, 2] + rng.normal(0.0, 0.05, 3), 0.3, 2.5)
+        for i in range(3):
+            w.set_true_state(i, make_transform(np.eye(3), p[i]), np.zeros(3))
+        t_before = w.t_ns
+        w.step(0.02)
+        d = original(w.env.scene, p, cutoff_m=w.config.vehicle_radius_m + 0.1)
+        new = (d < w.config.vehicle_radius_m) & (first_hit < 0)
+        # (The world checks at each advance: at a camera frame inside the step, or at its end.)
+        assert np.all((w.collision_t_ns[new] > t_before) & (w.collision_t_ns[new] <= w.t_ns))
+        first_hit[new] = w.collision_t_ns[new]
+        assert np.array_equal(w.collided, first_hit >= 0)
+    np.testing.assert_array_equal(w.collision_t_ns, first_hit)
+    assert (first_hit > 0).any()  # some collide ...
+    assert len(calls) - steps < steps  # ... and the world skipped evaluations on the way
