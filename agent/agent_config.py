@@ -85,8 +85,11 @@ class BehaviourConfig:
     ``goal_approach_radius_m``: within this distance of the goal, a best candidate that makes
     no progress (the goal out of view, so no stop at it passes the depth check) is not flown:
     the agent brakes and turns to face the goal, then plans again (0: never; see
-    :meth:`agent.core.AgentCore.propose_plan`). ``facing_tolerance_rad``: facing the goal to within
-    this, the agent plans normally whatever the candidates' progress.
+    :meth:`agent.core.AgentCore.propose_plan`). ``max_retreat_s``: farther out, a retreat (best
+    candidates that recede from the goal, e.g. after a recovery turn left the goal behind) is
+    flown for at most this long; then the agent brakes and turns to face the goal likewise (0:
+    retreat without limit). ``facing_tolerance_rad``: facing the goal to within this, the agent
+    plans normally whatever the candidates' progress.
     ``max_clock_skew_s``: neighbours' messages stamped further ahead of this agent's clock are
     dropped (clocks are synchronised; a future stamp would shadow the sender's genuine messages).
     ``resume_settle_timeout_s``: after the vehicle is back under control, hold at most this long
@@ -111,6 +114,7 @@ class BehaviourConfig:
     hover_plan_duration_s: float = 1.0
     recovery_turn_rad: float = 0.785
     goal_approach_radius_m: float = 2.0
+    max_retreat_s: float = 3.0
     facing_tolerance_rad: float = 0.3
     max_clock_skew_s: float = 0.5
     resume_settle_timeout_s: float = 10.0
@@ -122,7 +126,8 @@ class BehaviourConfig:
                      "depth_timeout_s", "takeoff_altitude_m", "hover_plan_duration_s", "max_clock_skew_s"):
             require(getattr(self, name) > 0.0, name, "must be positive")
         for name in ("hover_before_land_s", "switch_margin", "min_remaining_s", "recovery_turn_rad",
-                     "resume_settle_timeout_s", "goal_approach_radius_m", "facing_tolerance_rad"):
+                     "resume_settle_timeout_s", "goal_approach_radius_m", "facing_tolerance_rad",
+                     "max_retreat_s"):
             require(getattr(self, name) >= 0.0, name, "must be non-negative")
         require(self.max_shared_features >= 1, "max_shared_features", "must be at least 1")
         require(self.max_relaunches >= 0, "max_relaunches", "must be non-negative")

@@ -159,6 +159,7 @@ class AgentCore:
         self._hover_since_ns: int | None = None
         self._hover_view_for: int | None = -1  # the hover stay whose view was chosen
         self._turn_sign = 0.0  # direction of an ongoing recovery turn (0: none)
+        self._retreat_since_ns: int | None = None  # since when the chosen candidates recede from the goal
         self.health = HealthFlags.NONE
         self.counters: collections.Counter[str] = collections.Counter()
         self._suspended: str | None = None  # why the vehicle is not following our setpoints
@@ -474,7 +475,12 @@ class AgentCore:
             record.update(r_goal=float(result.scores.r_goal[result.index]),
                           r_perc=float(result.scores.r_perc[result.index]), total=best,
                           visible=result.visible_counts, covisible=result.covisible_counts)
-            if record["r_goal"] <= 0.0 and self._should_face_goal(p_est, T_W_B):
+            retreating = record["r_goal"] <= 0.0
+            if not retreating:
+                self._retreat_since_ns = None
+            elif self._retreat_since_ns is None:
+                self._retreat_since_ns = now_ns
+            if retreating and self._should_face_goal(p_est, T_W_B, now_ns):
                 return self._face_goal(now_ns, est, record, result)
             if current is not None and best <= current + b.switch_margin:
                 record.update(decision=Decision.KEEP.value, current_total=current)
@@ -540,13 +546,19 @@ class AgentCore:
         self.counters["recovery_turns"] += 1
         return PlanProposal(now_ns, Decision.TURN, new, record, result)
 
-    def _should_face_goal(self, p_est: np.ndarray, T_W_B: np.ndarray) -> bool:
-        """Near the goal and not facing it. Candidates end in the camera's view, and a stop at a
+    def _should_face_goal(self, p_est: np.ndarray, T_W_B: np.ndarray, now_ns: int) -> bool:
+        """Not facing the goal, while the best candidate recedes from it: near the goal, or after
+        retreating for ``max_retreat_s``. Candidates end in the camera's view, and a stop at a
         goal out of view fails the depth check, so an agent that passes its goal (or arrives
-        beside it) would otherwise circle it with candidates that recede from it."""
+        beside it) would otherwise circle it with candidates that recede from it; farther out, an
+        agent whose recovery turn left the goal behind (a blocked corner) would otherwise fly the
+        least receding candidates all the way back."""
         b = self.config.behaviour
         offset = self.goal_W - p_est
-        if not b.goal_approach_radius_m or float(np.linalg.norm(offset)) > b.goal_approach_radius_m:
+        near = bool(b.goal_approach_radius_m) and float(np.linalg.norm(offset)) <= b.goal_approach_radius_m
+        since = self._retreat_since_ns
+        long_retreat = bool(b.max_retreat_s) and since is not None and now_ns - since >= b.max_retreat_s * 1e9
+        if not (near or long_retreat):
             return False
         if float(np.hypot(offset[0], offset[1])) <= b.goal_tolerance_m:
             return False  # straight above or below: facing it means nothing
@@ -586,6 +598,7 @@ class AgentCore:
         new = hold_plan(p, to_goal, now_ns, self._next_seq("plan"), self.config.behaviour.hover_plan_duration_s)
         record["decision"] = Decision.TURN.value
         self.counters["approach_turns"] += 1
+        self._retreat_since_ns = None  # facing the goal again: a later retreat gets its own time
         return PlanProposal(now_ns, Decision.TURN, new, record, result)
 
     def _hover_proposal(self, now_ns: int, record: dict) -> PlanProposal:

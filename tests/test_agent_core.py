@@ -226,9 +226,37 @@ def test_an_agent_beside_or_past_its_goal_turns_to_face_it_and_arrives():
     turn = decisions.index(Decision.TURN)
     assert Decision.NEW in decisions[turn:]  # the stop at the goal, planned once in view
     # Without the rule it does not arrive in the same time (it wanders off with the view).
-    off = AgentConfig(behaviour=BehaviourConfig(goal_approach_radius_m=0.0))
+    off = AgentConfig(behaviour=BehaviourConfig(goal_approach_radius_m=0.0, max_retreat_s=0.0))
     core_off, decisions_off = _fly_to_goal_behind(off)
     assert core_off.mode is not AgentMode.HOVER, decisions_off
+
+
+def test_a_retreat_from_a_far_goal_is_bounded_then_the_agent_faces_the_goal():
+    """A goal far behind (beyond the approach radius, as after a recovery turn away from a blocked
+    corner): every frustum candidate recedes. The agent flies the least receding ones for at most
+    ``max_retreat_s``, then brakes, turns to the goal and makes progress (here free space all
+    round; in a corridor the retreat would otherwise run back along it: hallway seeds)."""
+    def fly(config, steps=90):
+        scene = WallScene()
+        core = flying_core(scene, goal=(-8.0, 0.4, 1.5), config=config)
+        log = []
+        for k in range(steps):
+            t = 2 * S + k * S // 10
+            prop = step(core, scene, t, 1 + k)
+            log.append((t, prop.decision, prop.record.get("r_goal")))
+        return core, log
+
+    core, log = fly(AgentConfig(behaviour=BehaviourConfig(max_retreat_s=2.0)))
+    receding = [t for t, _, r in log if r is not None and r <= 0.0]
+    turns = [t for t, d, _ in log if d is Decision.TURN]
+    assert receding and turns, log
+    assert turns[0] - receding[0] >= 2.0 * S  # the retreat was flown for its allowed time first
+    assert any(d is Decision.NEW and r is not None and r > 0.0 for t, d, r in log if t > turns[0]), log
+    assert core.counters["approach_turns"] >= 1
+    p_end = core.estimate(log[-1][0])[0]
+    assert np.linalg.norm(p_end - core.goal_W) < np.linalg.norm(np.array([0.0, 0.0, 1.5]) - core.goal_W) - 2.0
+    _, log_off = fly(AgentConfig(behaviour=BehaviourConfig(max_retreat_s=0.0)))
+    assert not any(d is Decision.TURN for _, d, _ in log_off)  # it wanders with its view instead
 
 
 def test_goal_reached_then_hover_then_land():
