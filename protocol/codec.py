@@ -186,6 +186,15 @@ def encode(msg: Message) -> bytes:
     return encoder(msg)
 
 
+def encoder_of(msg: Message) -> Callable[[Message], bytes]:
+    """The function :func:`encode` calls for messages of ``msg``'s class (for a caller that encodes
+    many, such as a transport's publish path: one dictionary lookup fewer per message)."""
+    encoder = _ENCODERS.get(type(msg))
+    if encoder is None:
+        raise TypeError(f"not a covis message: {type(msg).__name__}")
+    return encoder
+
+
 _LITTLE_ENDIAN_HOST = sys.byteorder == "little"
 packb = msgpack.packb  # a fresh packer per call: encode() may run on several threads at once
 _FIXINTS = tuple(bytes([v]) for v in range(128))

@@ -39,8 +39,8 @@ from typing import Any
 
 import zenoh
 
-from protocol.codec import decode, encode
-from protocol.errors import ConfigError, ProtocolError
+from protocol.codec import decode, encoder_of
+from protocol.errors import ConfigError, LimitError, ProtocolError
 from protocol.keys import (
     ParsedKey,
     agent_key,
@@ -127,7 +127,8 @@ class Transport:
         # Keys repeat (one per agent and topic): parse and build each once, not per sample.
         self._parsed_keys: dict[str, ParsedKey] = {}
         self._built_keys: dict[tuple[MessageKind, str], str] = {}
-        self._routes: dict[tuple[type[Message], str], tuple[str, str, TokenBucket | None, zenoh.Publisher, bool]] = {}
+        self._routes: dict[tuple[type[Message], str], tuple[str, str, TokenBucket | None, zenoh.Publisher, bool,
+                                                             Callable]] = {}
         self._published = self._counts["published"]
         self._closed = False
         check_tls_files(self.config)
@@ -221,7 +222,7 @@ class Transport:
         route = self._routes.get((type(msg), getattr(msg, "agent", "")))
         if route is None:
             route = self._route(msg)
-        key, kind, bucket, publisher, foreign = route
+        key, kind, bucket, publisher, foreign, encoder = route
         if foreign:
             self._count_once("foreign_publish", kind, f"publishing as {msg.agent!r} with the certificate of "
                              f"{self._tls_identity!r}: the swarm's access control refuses it "
@@ -235,7 +236,7 @@ class Transport:
                     self._counts["rate_limited"][kind] += 1
             if not allowed:
                 return PublishOutcome.RATE_LIMITED
-        payload = encode(msg)
+        payload = encoder(msg)  # protocol.codec.encode without its dispatch on the class
         try:
             publisher.put(payload)
         except zenoh.ZError as err:  # e.g. the session is closing; a flying agent carries on
@@ -245,8 +246,8 @@ class Transport:
             self._published[kind] += 1
         return PublishOutcome.SENT
 
-    def _route(self, msg: Message) -> tuple[str, str, TokenBucket | None, zenoh.Publisher, bool]:
-        """(key, kind label, rate limiter or None if unlimited, publisher, foreign) of ``msg``'s key."""
+    def _route(self, msg: Message) -> tuple[str, str, TokenBucket | None, zenoh.Publisher, bool, Callable]:
+        """(key, kind label, rate limiter or None if unlimited, publisher, foreign, encoder) of ``msg``'s key."""
         key, kind = self.key_of(msg), msg.KIND
         identity = self._tls_identity
         foreign = identity is not None and identity not in _ROLE_NAMES and getattr(msg, "agent", identity) != identity
@@ -257,7 +258,7 @@ class Transport:
             if bucket is None:
                 bucket = self._buckets[key] = bucket_for(kind, self.config.rate_limits)
             publisher = self._publishers.get(key) or self._declare_publisher(key, kind)
-            route = (key, kind.value, bucket if bucket.rate_hz > 0 else None, publisher, foreign)
+            route = (key, kind.value, bucket if bucket.rate_hz > 0 else None, publisher, foreign, encoder_of(msg))
             if len(self._routes) >= MAX_CACHED_KEYS:
                 self._routes.clear()
             self._routes[(type(msg), getattr(msg, "agent", ""))] = route
@@ -308,18 +309,21 @@ class Transport:
         max_bytes, check_agent, put = limits.max_bytes, kind is not MessageKind.TRUTH, zenoh.SampleKind.PUT
         parsed_keys, received, lock = self._parsed_keys, self._counts["received"], self._lock
 
-        def admit(sample: zenoh.Sample) -> Message | None:
-            if sample.kind != put:
-                return self._drop(label, "delete", "a DELETE sample on a covis data key")
+        # One function, no helper call: each Python frame and each call into Zenoh's bindings
+        # costs microseconds after an idle gap. A DELETE sample has no payload, so it can never
+        # decode: its kind is looked at only once decoding has failed.
+        def handle(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             try:
                 parsed = parsed_keys.get(key) or self._parse_key(key)
                 payload = sample.payload
                 size = len(payload)
                 if size > max_bytes:  # refuse before copying
-                    return self._drop(label, "LimitError:payload", f"{size} bytes on {key}")
+                    raise LimitError("payload", f"{size} bytes exceed the limit of {max_bytes}")
                 msg = decode(payload.to_bytes(), limits)
             except ProtocolError as err:
+                if sample.kind != put:
+                    return self._drop(label, "delete", "a DELETE sample on a covis data key")
                 return self._drop(label, err.reason, f"on {key}: {err}")
             if msg.KIND is not kind:
                 return self._drop(label, "kind_mismatch", f"a {msg.KIND.value} message on {key}")
@@ -329,12 +333,6 @@ class Transport:
                 return self._drop(label, "agent_mismatch", f"agent {msg.agent!r} published on {key}")
             with lock:
                 received[label] += 1
-            return msg
-
-        def handle(sample: zenoh.Sample) -> None:
-            msg = admit(sample)
-            if msg is None:
-                return
             try:
                 callback(msg)
             except Exception:  # a subscriber's bug must not kill the worker or reach Zenoh
