@@ -18,7 +18,7 @@ from agent.camera import CameraConfig
 from agent.geometry import invert_transform
 from protocol.config import require
 from protocol.messages import DepthImage
-from sim_world import cast_kernel
+from sim_world import cast_kernel, frustum_kernel
 from sim_world.scene import Scene
 from sim_world.visibility import camera_half_angle_rad
 
@@ -119,10 +119,18 @@ class DepthRenderer:
             out.append(cams[local[0]] * (h * w) + local[1] * w + local[2])
         return out
 
-    def pixel_rects(self, scene: Scene, T_W_C: np.ndarray) -> np.ndarray:
+    def pixel_rects(self, scene: Scene, T_W_C: np.ndarray, *, compiled: bool | None = None) -> np.ndarray:
         """``(n, P, 4)`` int ``[u0, u1, v0, v1]``: the pixels (inclusive column and row ranges) of
         each camera whose rays may hit each primitive, the same as :meth:`candidate_pixels`
-        (an empty range, ``u0 > u1``, where none may)."""
+        (an empty range, ``u0 > u1``, where none may).
+
+        The corners and sphere distances are computed here; the rest of the projection runs
+        compiled (:mod:`sim_world.frustum_kernel`, the same bits; ``compiled=False``: numpy).
+        """
+        if compiled if compiled is not None else frustum_kernel.HAVE_NUMBA:
+            c_C, dist = self._projection_inputs(scene, T_W_C)
+            return frustum_kernel.pixel_rects(c_C, dist, scene.sphere_r, self.ray_range_m, self.camera,
+                                              self.config.width_px, self.config.height_px)
         u0, u1, v0, v1, seen = self._projected_rects(scene, T_W_C)
         w, h = self.config.width_px, self.config.height_px
         # Clipped just outside the image first, so that huge values convert to int exactly as
@@ -132,13 +140,20 @@ class DepthRenderer:
         rect[~seen] = (1, 0, 1, 0)
         return rect
 
+    @staticmethod
+    def _projection_inputs(scene: Scene, T_W_C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounding-box corners in each camera ``(n, P, 8, 3)`` and camera-to-sphere-centre
+        distances ``(n, P)`` (m)."""
+        T_C_W = invert_transform(T_W_C)
+        corners = scene.bounding_corners  # (P, 8, 3)
+        c_C = np.einsum("nij,pkj->npki", T_C_W[:, :3, :3], corners) + T_C_W[:, None, None, :3, 3]
+        return c_C, np.linalg.norm(scene.sphere_c[None] - T_W_C[:, None, :3, 3], axis=2)
+
     def _projected_rects(self, scene: Scene, T_W_C: np.ndarray):
         """Pixel rectangle ``u0, u1, v0, v1 (n, P)`` (float, inclusive) and ``seen (n, P)``."""
         cam = self.camera
         h, w = self.config.height_px, self.config.width_px
-        T_C_W = invert_transform(T_W_C)
-        corners = scene.bounding_corners  # (P, 8, 3)
-        c_C = np.einsum("nij,pkj->npki", T_C_W[:, :3, :3], corners) + T_C_W[:, None, None, :3, 3]
+        c_C, dist = self._projection_inputs(scene, T_W_C)
         z = c_C[..., 2]
         front = z > 1e-6
         all_front = front.all(axis=2)
@@ -152,7 +167,6 @@ class DepthRenderer:
         v0 = np.where(all_front, np.ceil(v.min(axis=2) - 0.5), 0)
         v1 = np.where(all_front, np.floor(v.max(axis=2) - 0.5), h - 1)
         # Out of range: the bounding sphere's nearest point is beyond the longest ray.
-        dist = np.linalg.norm(scene.sphere_c[None] - T_W_C[:, None, :3, 3], axis=2)
         seen = any_front & (dist - scene.sphere_r[None] <= self.ray_range_m) & (u1 >= u0) & (v1 >= v0)
         seen &= (u1 >= 0) & (u0 <= w - 1) & (v1 >= 0) & (v0 <= h - 1)
         return u0, u1, v0, v1, seen

@@ -221,14 +221,16 @@ if HAVE_NUMBA:
 
 
 def warm_up() -> float:
-    """Compile (or load from the cache) every sim_world kernel: the fleet's and the ray caster's;
-    returns the seconds it took. A real-time loop calls it before it starts."""
+    """Compile (or load from the cache) every sim_world kernel: the fleet's, the ray caster's and
+    the frustum tests'; returns the seconds it took. A real-time loop calls it before it starts."""
     import time
 
+    from sim_world import frustum_kernel
     from sim_world.dynamics import QuadrotorFleet, QuadrotorParams, QuadrotorState
 
     t0 = time.perf_counter()
     cast_kernel.warm_up()
+    frustum_kernel.warm_up()
     fleet = QuadrotorFleet(QuadrotorParams(), [QuadrotorState.hovering([0.0, 0.0, 1.0])])
     fleet.step(0.02, [None], [True])
     return time.perf_counter() - t0

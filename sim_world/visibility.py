@@ -22,6 +22,7 @@ import numpy as np
 
 from agent.camera import CameraConfig
 from agent.geometry import invert_transform
+from sim_world import frustum_kernel
 from sim_world.scene import Scene
 
 OCCLUSION_MARGIN_M = 0.02
@@ -72,7 +73,7 @@ def visible_landmarks(scene: Scene, camera: CameraConfig, T_W_C: np.ndarray, poi
     T_C_W = invert_transform(T_W_C)
     # (n, L, 3): every landmark in every camera frame.
     p_C = np.matmul(pts[None], np.swapaxes(T_C_W[:, :3, :3], 1, 2)) + T_C_W[:, None, :3, 3]
-    in_view = camera.in_frustum(p_C)
+    in_view = frustum_kernel.in_frustum(camera, p_C)  # camera.in_frustum, compiled (the same bits)
     cam_idx, lm_idx = np.nonzero(in_view)
     if cam_idx.size:
         if relevant is None:
