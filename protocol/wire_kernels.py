@@ -5,8 +5,8 @@ Two users:
 * :mod:`protocol.array_checks` calls the three check kernels (finite values, rigid transforms,
   covariances) for every message that is constructed or decoded;
 * :mod:`protocol.wire_fast` calls :func:`scan_envelope`, which parses a canonical covis
-  envelope (exactly what :func:`protocol.codec.encode` writes), copies each array into an
-  aligned buffer and runs the same checks on it, in one call.
+  envelope (exactly what :func:`protocol.codec.encode` writes) and runs the same checks on
+  each array where it lies in the payload (aligned by the encoder's pads), in one call.
 
 The statistics of every check are computed by the helpers below, shared by both users, so the
 two decide identically. All kernels live in this one file on purpose: numba's disk cache
