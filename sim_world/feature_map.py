@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.camera import CameraConfig
+from agent.jit import HAVE_NUMBA
+from agent.jit import jit as _jit
 from protocol.messages import DESCRIPTOR_BYTES
 from sim_world.landmarks import Landmarks
 from sim_world.vio import VioConfig
@@ -161,7 +163,7 @@ class LocalFeatureMaps:
         cfg = self.config
         base = self.landmarks.descriptors
         m = idx.size
-        desc = base[idx].copy()
+        desc = base[idx]  # (fancy indexing copies)
         if cfg.descriptor_confusion > 0 and m and len(base) > 1:
             wrong = rng.random(m) < cfg.descriptor_confusion
             if wrong.any():
@@ -169,11 +171,34 @@ class LocalFeatureMaps:
                 other += other >= idx[wrong]  # any landmark but its own
                 desc[wrong] = base[other]
         if cfg.descriptor_flip_bits and m:
-            pos = rng.integers(0, 8 * DESCRIPTOR_BYTES, (m, cfg.descriptor_flip_bits))
-            byte, bit = pos >> 3, (1 << (pos & 7)).astype(np.uint8)
-            rows = np.arange(m)
-            # One flip per feature per pass, so no index repeats within a pass and a plain
-            # fancy-indexed XOR is exact (a position drawn twice flips back over two passes).
-            for k in range(cfg.descriptor_flip_bits):
-                desc[rows, byte[:, k]] ^= bit[:, k]
+            flip_bits(desc, rng.integers(0, 8 * DESCRIPTOR_BYTES, (m, cfg.descriptor_flip_bits)))
         return desc
+
+
+def flip_bits_numpy(desc: np.ndarray, pos: np.ndarray) -> None:
+    """Flip bit ``pos[i, k]`` (0-255, LSB first within each byte) of row ``i`` of ``desc (m, 32)``
+    uint8, in place, for every k: a position drawn twice flips back."""
+    byte, bit = pos >> 3, (1 << (pos & 7)).astype(np.uint8)
+    rows = np.arange(len(desc))
+    # One flip per row per pass, so no index repeats within a pass and a plain fancy-indexed
+    # XOR is exact.
+    for k in range(pos.shape[1]):
+        desc[rows, byte[:, k]] ^= bit[:, k]
+
+
+def _flip_bits_kernel(desc, pos):
+    for i in range(pos.shape[0]):
+        for k in range(pos.shape[1]):
+            desc[i, pos[i, k] >> 3] ^= np.uint8(1 << (pos[i, k] & 7))
+
+
+if HAVE_NUMBA:
+    _flip_bits_kernel = _jit()(_flip_bits_kernel)
+
+
+def flip_bits(desc: np.ndarray, pos: np.ndarray) -> None:
+    """:func:`flip_bits_numpy`, compiled when numba is there (XOR is exact: the same bits)."""
+    if HAVE_NUMBA:
+        _flip_bits_kernel(desc, np.ascontiguousarray(pos, dtype=np.int64))
+    else:  # pragma: no cover
+        flip_bits_numpy(desc, pos)

@@ -43,11 +43,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.geometry import invert_transform, rot_z, se3_adjoint, se3_exp, se3_log, yaw_of
+from agent.geometry import invert_transform, rot_z, se3_adjoint, se3_log, yaw_of
 from protocol.config import require
 from protocol.messages import VioHealth
-
-_E_Z = np.array([0.0, 0.0, 1.0])
+from sim_world.se3_shared import se3_exp
 
 
 class VioFrame(enum.Enum):
@@ -189,7 +188,12 @@ class DriftModel:
         n = len(p_est_W)
         G = np.zeros((n, 6, 4))
         G[:, :3, :3] = np.eye(3)
-        G[:, :3, 3] = -np.cross(_E_Z, p_est_W)
+        # -(e_z x p), written out as np.cross evaluates it (a1 b2 - a2 b1, ...; the same bits,
+        # signed zeros included) at a fraction of its cost for a few rows.
+        x, y, z = p_est_W[:, 0], p_est_W[:, 1], p_est_W[:, 2]
+        G[:, 0, 3] = -(0.0 * z - 1.0 * y)
+        G[:, 1, 3] = -(1.0 * x - 0.0 * z)
+        G[:, 2, 3] = -(0.0 * y - 0.0 * x)
         G[:, 5, 3] = 1.0
         return G
 

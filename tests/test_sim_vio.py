@@ -311,6 +311,39 @@ def test_descriptor_noise_equals_the_accumulated_xor_masks(flips):
     assert got.dtype == np.uint8 and np.array_equal(got, want)
 
 
+def test_compiled_bit_flips_equal_the_numpy_twin():
+    from sim_world.feature_map import flip_bits, flip_bits_numpy
+
+    rng = np.random.default_rng(2)
+    desc = rng.integers(0, 256, (500, 32), dtype=np.uint8)
+    pos = rng.integers(0, 256, (500, 9))
+    pos[:20, 1] = pos[:20, 0]  # drawn twice: flips back
+    a, b = desc.copy(), desc.copy()
+    flip_bits(a, pos)
+    flip_bits_numpy(b, pos)
+    assert np.array_equal(a, b) and not np.array_equal(a, desc)
+    assert np.array_equal(np.unpackbits(a[:20] ^ desc[:20], axis=1, bitorder="little").sum(axis=1),
+                          np.unpackbits(b[:20] ^ desc[:20], axis=1, bitorder="little").sum(axis=1))
+
+
+def test_drift_jacobian_and_se3_exp_equal_the_reference_bit_for_bit():
+    from agent.geometry import se3_exp as se3_exp_reference
+    from sim_world.se3_shared import se3_exp
+    from sim_world.vio import DriftModel
+
+    rng = np.random.default_rng(8)
+    p = rng.normal(0, 20, (400, 3))
+    p[:10] = 0.0
+    p[10:20] = -0.0
+    p[20:30, :2] = [[-0.0, 3.0]] * 10
+    G = DriftModel.jacobian(p)
+    assert G[:, :3, 3].tobytes() == (-np.cross(np.array([0.0, 0.0, 1.0]), p)).tobytes()
+    xi = rng.normal(0, 1, (400, 6)) * rng.choice([1e-9, 1e-6, 1e-3, 1.0, 3.0], (400, 1))
+    xi[:5] = 0.0
+    for batch in (xi, xi[:2], xi[0]):
+        assert se3_exp(batch).tobytes() == se3_exp_reference(batch).tobytes()
+
+
 def test_map_size_is_capped_most_recent_first():
     rng = np.random.default_rng(0)
     pts = np.column_stack([rng.uniform(3, 7, 600), rng.uniform(-2, 2, 600), rng.uniform(0, 2, 600)])
