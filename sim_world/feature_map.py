@@ -76,8 +76,9 @@ class LocalFeatureMaps:
     """
 
     def __init__(self, config: VioConfig, camera: CameraConfig, landmarks: Landmarks,
-                 rngs: list[np.random.Generator]):
+                 rngs: list[np.random.Generator], *, compiled: bool | None = None):
         self.config = config
+        self._compiled = HAVE_NUMBA if compiled is None else compiled
         self.camera = camera
         self.landmarks = landmarks
         self.n = len(rngs)
@@ -98,6 +99,9 @@ class LocalFeatureMaps:
         slot = self._ring_slot(t_ns)
         self._ring_R[slot] = np.asarray(T_W_C, dtype=float)[:, :3, :3]
         self._ring_t[slot] = t_ns
+        if self._compiled:
+            self._observe_compiled(t_ns, vis, slot)
+            return
         k, j = np.nonzero(vis.visible)
         if k.size == 0:
             return
@@ -115,6 +119,23 @@ class LocalFeatureMaps:
         self._p_C[f] = vis.p_C[k, j]
         self._slot[f] = slot
         self.last_seen_ns[f] = t_ns
+
+    def _observe_compiled(self, t_ns: int, vis: Visibility, slot: int) -> None:
+        """The sightings recorded in two compiled passes (the same values as the numpy path: only
+        copies), with the new tracks' normal triples drawn in between, per vehicle, in order."""
+        visible = np.ascontiguousarray(vis.visible)
+        new_f = np.empty(visible.size, dtype=np.int64)
+        counts = np.zeros(self.n, dtype=np.int64)
+        n_new = _new_tracks(visible, self.last_seen_ns, t_ns - self._window_ns, new_f, counts)
+        if n_new:
+            z = np.empty((n_new, 3))
+            start = 0
+            for i in np.flatnonzero(counts):  # vehicle-major, as the numpy path draws them
+                z[start:start + counts[i]] = self._rngs[i].standard_normal((counts[i], 3))
+                start += counts[i]
+            self._z[new_f[:n_new]] = z
+        _record_sightings(visible, np.ascontiguousarray(vis.p_C, dtype=float), slot, t_ns, self.last_seen_ns,
+                          self._p_C, self._slot)
 
     def _ring_slot(self, t_ns: int) -> int:
         """A ring slot for this frame; the ring grows so that no frame in the window is overwritten."""
@@ -173,6 +194,36 @@ class LocalFeatureMaps:
         if cfg.descriptor_flip_bits and m:
             flip_bits(desc, rng.integers(0, 8 * DESCRIPTOR_BYTES, (m, cfg.descriptor_flip_bits)))
         return desc
+
+
+def _new_tracks(visible, last_seen, threshold, new_f, counts):
+    """Flat indices (vehicle-major) of the visible landmarks last seen before ``threshold`` into
+    ``new_f``, their number per vehicle into ``counts``; returns how many."""
+    n, L = visible.shape
+    m = 0
+    for i in range(n):
+        for j in range(L):
+            if visible[i, j] and last_seen[i * L + j] < threshold:
+                new_f[m] = i * L + j
+                counts[i] += 1
+                m += 1
+    return m
+
+
+def _record_sightings(visible, p_C, slot, t_ns, last_seen, store_p_C, store_slot):
+    n, L = visible.shape
+    for i in range(n):
+        for j in range(L):
+            if visible[i, j]:
+                f = i * L + j
+                store_p_C[f, 0], store_p_C[f, 1], store_p_C[f, 2] = p_C[i, j, 0], p_C[i, j, 1], p_C[i, j, 2]
+                store_slot[f] = slot
+                last_seen[f] = t_ns
+
+
+if HAVE_NUMBA:
+    _new_tracks = _jit()(_new_tracks)
+    _record_sightings = _jit()(_record_sightings)
 
 
 def flip_bits_numpy(desc: np.ndarray, pos: np.ndarray) -> None:

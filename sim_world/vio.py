@@ -151,6 +151,9 @@ class DriftModel:
         self.failures = np.zeros(self.n, dtype=np.int64)  # count of entries into FAILED
         self._noise = np.zeros((self.n, 9))  # this frame's jitter (6) and velocity noise (3)
         self._p_prev: np.ndarray | None = None
+        # The reported pose's white jitter, (6, 6) over [rho, phi] in the body frame.
+        self._jitter_cov = np.diag([config.jitter_pos_m**2] * 3 + [config.jitter_att_rad**2] * 3)
+        self._frame_maps: tuple[bytes, np.ndarray, np.ndarray] | None = None  # see _vio_frame_maps
 
     # --- per frame ------------------------------------------------------------------------
 
@@ -235,10 +238,8 @@ class DriftModel:
 
     def covariance_W(self, T_est_W: np.ndarray) -> np.ndarray:
         """``(n, 6, 6)`` covariance of the left perturbation of ``T~_W_B`` in W."""
-        cfg = self.config
-        J = np.diag([cfg.jitter_pos_m**2] * 3 + [cfg.jitter_att_rad**2] * 3)
         Ad = se3_adjoint(T_est_W)
-        S = self.P + Ad @ J @ np.swapaxes(Ad, 1, 2)
+        S = self.P + Ad @ self._jitter_cov @ np.swapaxes(Ad, 1, 2)
         return 0.5 * (S + np.swapaxes(S, 1, 2))
 
     def velocity_W(self, v_W: np.ndarray) -> np.ndarray:
@@ -251,11 +252,19 @@ class DriftModel:
 
     def in_vio_frame(self, T_est_W: np.ndarray, cov_W: np.ndarray, v_est_W: np.ndarray):
         """``(T_V_B, cov_V, v_V)`` from the W-frame estimate, covariance and velocity."""
-        T_V_W = invert_transform(self.T_W_V)
-        Ad = se3_adjoint(T_V_W)
+        T_V_W, Ad = self._vio_frame_maps()
         cov_V = Ad @ cov_W @ np.swapaxes(Ad, 1, 2)
         v_V = np.einsum("nij,nj->ni", T_V_W[:, :3, :3], v_est_W)
         return T_V_W @ T_est_W, 0.5 * (cov_V + np.swapaxes(cov_V, 1, 2)), v_V
+
+    def _vio_frame_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """``T_V_W (n, 4, 4)`` and its adjoint ``(n, 6, 6)``: fixed once the frames are anchored,
+        so kept until ``T_W_V`` changes (compared by value: it is a public, mutable array)."""
+        key = self.T_W_V.tobytes()
+        if self._frame_maps is None or self._frame_maps[0] != key:
+            T_V_W = invert_transform(self.T_W_V)
+            self._frame_maps = (key, T_V_W, se3_adjoint(T_V_W))
+        return self._frame_maps[1], self._frame_maps[2]
 
 
 def pose_error_twist(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:

@@ -15,6 +15,7 @@ time) for the tests and the benchmark's baseline.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -28,6 +29,7 @@ from sim_world.scene import Scene
 OCCLUSION_MARGIN_M = 0.02
 
 
+@functools.lru_cache(maxsize=64)  # a camera (a frozen config) asks every frame
 def camera_half_angle_rad(camera: CameraConfig) -> float:
     """Half the diagonal field of view: every ray of the image lies within it of the axis."""
     corners_u = np.array([0.0, camera.width_px])
@@ -37,6 +39,7 @@ def camera_half_angle_rad(camera: CameraConfig) -> float:
     return math.atan(math.hypot(tx, ty))
 
 
+@functools.lru_cache(maxsize=64)
 def feature_ray_range_m(camera: CameraConfig) -> float:
     """Longest camera-to-feature distance: the depth limit at the image corner."""
     return camera.max_depth_m / math.cos(camera_half_angle_rad(camera))

@@ -194,6 +194,7 @@ class World:
         self._T_B_C.flags.writeable = False  # every DepthImage can hold it as it is (no copy per message)
         self.last_frame: Frame | None = None
         self._pending_faults: list[tuple[int, int, np.ndarray, float]] = []
+        self._pairs = np.triu_indices(n_agents, 1)  # vehicle pairs, for the minimum separation
 
     def _rng(self, i: int, purpose: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, i + 1, purpose])
@@ -425,7 +426,7 @@ class World:
         p = T_W_B[:, :3, 3]
         if self.n > 1:
             dd = np.linalg.norm(p[:, None] - p[None], axis=2)
-            min_sep = float(dd[np.triu_indices(self.n, 1)].min())
+            min_sep = float(dd[self._pairs].min())
         else:
             min_sep = float("inf")
         truth = FrameTruth(t, T_W_B, v_W, T_est_W, tuple(self.drift.health), counts, vis.visible,

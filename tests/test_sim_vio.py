@@ -344,6 +344,33 @@ def test_drift_jacobian_and_se3_exp_equal_the_reference_bit_for_bit():
         assert se3_exp(batch).tobytes() == se3_exp_reference(batch).tobytes()
 
 
+def test_compiled_sightings_equal_the_numpy_path():
+    # Random visibility over frames with gaps longer than the window (tracks end and restart):
+    # the compiled recording leaves the same state and the same maps as the numpy path.
+    rng = np.random.default_rng(6)
+    pts = rng.uniform([-3, -3, 0], [3, 3, 2], (700, 3))
+    lm = Landmarks(pts, np.zeros_like(pts), np.zeros(len(pts), dtype=np.intp),
+                   rng.integers(0, 256, (len(pts), 32), dtype=np.uint8))
+    maps = [LocalFeatureMaps(CFG, CAM, lm, [np.random.default_rng([3, i]) for i in range(3)], compiled=c)
+            for c in (True, False)]
+    t = 0
+    for _ in range(40):
+        t += int(rng.choice([50_000_000, 50_000_000, 700_000_000]))
+        T_W_C = make_transform(rot_z(rng.uniform(-3, 3, 3)), rng.uniform(-1, 1, (3, 3)))
+        visible = rng.random((3, len(pts))) < rng.uniform(0.0, 0.5)
+        p_C = rng.normal(0, 3, (3, len(pts), 3))
+        p_C[..., 2] = rng.uniform(0.5, 8.0, (3, len(pts)))
+        for m in maps:
+            m.observe(t, Visibility(visible, p_C), T_W_C)
+        a, b = maps
+        for name in ("last_seen_ns", "_z", "_p_C", "_slot", "_ring_R", "_ring_t"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        for i in range(3):
+            ma, mb = a.build(i, t, T_W_C[i]), b.build(i, t, T_W_C[i])
+            assert all(np.array_equal(getattr(ma, k), getattr(mb, k))
+                       for k in ("descriptors", "points_B", "point_cov_B", "landmark_ids"))
+
+
 def test_map_size_is_capped_most_recent_first():
     rng = np.random.default_rng(0)
     pts = np.column_stack([rng.uniform(3, 7, 600), rng.uniform(-2, 2, 600), rng.uniform(0, 2, 600)])
