@@ -465,7 +465,8 @@ class AgentCore:
                                points_W=self._map_W, depth=self._depth_view() if depth_ok else None,
                                neighbours=self._neighbour_inputs(now_ns),
                                obstacle_points_W=self.obstacles.points_W(now_ns, self.correction.T_W_V),
-                               position_sigma_m=position_sigma_m(cov_W))
+                               position_sigma_m=position_sigma_m(cov_W),
+                               tracking_error_m=tracking_err if start == "reference" else 0.0)
         result = plan(inputs, self.config.planner, self.rng, self._incumbent(now_ns))
         record.update(status=result.status.value, n_map=int(inputs.points_W.shape[0]),
                       n_neighbours=len(inputs.neighbours), counters=result.counters)

@@ -119,6 +119,7 @@ class PlannerInputs:
     point_cov_W: np.ndarray | None = None
     obstacle_points_W: np.ndarray | None = None  # (k, 3) surfaces seen recently (agent.obstacle_memory)
     position_sigma_m: float = 0.0  # std of the own position estimate in W (m): widens the neighbour separation
+    tracking_error_m: float = 0.0  # measured position minus the start state (m): widens the obstacle clearance
 
     @functools.cached_property
     def obstacle_tree(self):
@@ -143,6 +144,7 @@ class PlannerInputs:
         if not np.isfinite(self.yaw0_rad):
             raise InputError("yaw0_rad", "must be finite")
         _check_sigma(self.position_sigma_m, "position_sigma_m")
+        _check_sigma(self.tracking_error_m, "tracking_error_m")
         object.__setattr__(self, "neighbours", tuple(self.neighbours))
 
 
@@ -396,8 +398,10 @@ class _Checks:
 
     def static_on(self, idx: np.ndarray) -> np.ndarray:
         s = self.config.safety
+        # The depth margin covers tracking errors up to its size; beyond it the clearance grows.
+        margin = min(max(s.depth_margin_m, self.inputs.tracking_error_m), s.depth_margin_m + s.tracking_margin_max_m)
         ok = static_free(self.cands.take(idx), self.inputs.depth, self.inputs.p0_W, vehicle_radius_m=s.vehicle_radius_m,
-                         depth_margin_m=s.depth_margin_m, start_free_radius_m=s.start_free_radius_m,
+                         depth_margin_m=margin, start_free_radius_m=s.start_free_radius_m,
                          spacing_m=s.collision_spacing_m, speed_bound=self.speed_bound[idx],
                          remembered=self.remembered)
         self._mark(self.static, idx, ok)

@@ -64,6 +64,10 @@ class SafetyConfig:
     uncertainty in W, combined; a failing VIO widens it). ``collision_spacing_m``: sample spacing
     of the static and inter-agent checks. ``half_spaces``: allowed sides of planes; default: above
     a floor at z = 0 (the consensus frame's ground, as in the simulated worlds).
+    ``tracking_margin_max_m``: the clearance to depth returns and remembered surfaces grows by the
+    vehicle's current tracking error (``PlannerInputs.tracking_error_m``: how far the measured
+    position is from the reference state a plan starts from), up to this much: the path is
+    checked where it is planned, the vehicle flies it offset by that error (0: never).
     """
 
     vehicle_radius_m: float = 0.25
@@ -74,6 +78,7 @@ class SafetyConfig:
     separation_margin_max_m: float = 0.4
     collision_spacing_m: float = 0.1
     half_spaces: tuple[HalfSpace, ...] = (HalfSpace(),)
+    tracking_margin_max_m: float = 0.15
 
     def __post_init__(self) -> None:
         require(self.vehicle_radius_m >= 0.0, "vehicle_radius_m", "must be >= 0")
@@ -83,6 +88,7 @@ class SafetyConfig:
         require(self.separation_sigma_k >= 0.0, "separation_sigma_k", "must be >= 0")
         require(self.separation_margin_max_m >= 0.0, "separation_margin_max_m", "must be >= 0")
         require(self.collision_spacing_m > 0.0, "collision_spacing_m", "must be positive")
+        require(self.tracking_margin_max_m >= 0.0, "tracking_margin_max_m", "must be >= 0")
 
 
 class CheckStrategy(enum.Enum):

@@ -421,3 +421,22 @@ def test_a_neighbours_known_peak_speed_is_used_as_given(wall):
     assert 0 < want.sum() < cands.n  # the neighbour's path cuts some candidates, not all
     with pytest.raises(InputError, match="peak_speed_mps"):
         Neighbour("b", crossing, -0.5, peak_speed_mps=-1.0)
+
+
+def test_obstacle_clearance_grows_with_the_tracking_error_beyond_the_depth_margin(wall):
+    """A straight path 1 m beside a wall (in view): clear at the default clearance (0.25 m radius
+    + 0.15 m margin) and with a tracking error the margin covers (0.1 m); not with 0.3 m (the
+    clearance grows to 0.25 + min(0.3, 0.15 + 0.15) = 0.55 m, which the depth image's footprint
+    test no longer proves free this close to the wall); capped there."""
+    pts, planes = wall
+    beside = [*planes, ((0.0, 1.0, 0.0), (0.0, -1.0, 0.0))]  # a wall along the path, at y = 1
+    path = MinJerkTrajectory.from_boundary([0.0, 0.0, 1.5], [1.0, 0, 0], [0, 0, 0], [[4.5, 0.0, 1.5]], 3.0,
+                                           vf=[[1.0, 0, 0]], af=[[0, 0, 0]])
+    base = _inputs([0, 0, 1.5], 0.0, [20, 0, 1.5], pts, beside, v0=[1.0, 0, 0])
+    verdict = {err: bool(check_trajectories(path, replace(base, tracking_error_m=err), CFG)["static"][0])
+               for err in (0.0, 0.1, 0.3, 5.0)}
+    assert verdict == {0.0: True, 0.1: True, 0.3: False, 5.0: False}
+    off = replace(CFG, safety=replace(CFG.safety, tracking_margin_max_m=0.0))
+    assert bool(check_trajectories(path, replace(base, tracking_error_m=0.3), off)["static"][0])  # not added
+    with pytest.raises(InputError, match="tracking_error_m"):
+        replace(base, tracking_error_m=-0.1)
