@@ -54,6 +54,7 @@ from sim_world.vehicle_types import GroundFn, QuadrotorParams, QuadrotorState, S
 
 _RENORMALISE_EVERY = 256  # sub-steps between re-orthonormalisations of R
 _NO_NOISE = np.zeros((1, 0, 0))  # the kernel reads no gust draws without gusts
+_NAN3, _NAN6 = (math.nan,) * 3, (math.nan,) * 6
 
 
 def flat_ground(xy: np.ndarray) -> np.ndarray:
@@ -149,12 +150,15 @@ class QuadrotorFleet:
         """Advance all vehicles by ``dt_s`` under constant commands (sub-stepped at the physics rate)."""
         if not dt_s > 0:
             return
-        cmd = self._command(setpoints, np.broadcast_to(np.asarray(armed, dtype=bool), (self.n,)))
+        armed = np.asarray(armed, dtype=bool)
+        if armed.shape != (self.n,):
+            armed = np.broadcast_to(armed, (self.n,))
         n_sub = max(1, math.ceil(dt_s * self.params.physics_rate_hz - 1e-9))
         h = dt_s / n_sub
         if self._compiled:
-            self._run_compiled(n_sub, h, cmd)
+            self._run_compiled(n_sub, h, *self._packed_command(setpoints, armed))
             return
+        cmd = self._command(setpoints, armed)
         for _ in range(n_sub):
             self._substep(h, cmd)
 
@@ -171,8 +175,9 @@ class QuadrotorFleet:
         par[_dk.GROUND_DEFAULT] = ground_default_m
         return par
 
-    def _run_compiled(self, n_sub: int, h: float, cmd: _Command) -> None:
-        """The sub-steps in the compiled kernel, on the fleet's arrays (in place)."""
+    def _run_compiled(self, n_sub: int, h: float, cmd_f: np.ndarray, cmd_b: np.ndarray) -> None:
+        """The sub-steps in the compiled kernel, on the fleet's arrays (in place); ``cmd_f``,
+        ``cmd_b``: the command as :meth:`_Command.packed` gives it."""
         P = self.params
         # Step-dependent scalars, computed in Python exactly as the numpy path computes them;
         # a world steps with a few distinct sub-step lengths only, so they are kept per h.
@@ -193,7 +198,6 @@ class QuadrotorFleet:
             noise = self._rng.standard_normal((n_sub, self.n, 3))  # the same stream as n_sub draws of (n, 3)
         else:
             noise = _NO_NOISE
-        cmd_f, cmd_b = cmd.packed()
         for name in ("p", "v", "R", "w", "f", "a", "integ", "gust", "_thrust_sp", "yaw_sp", "on_ground"):
             arr = getattr(self, name)  # the numpy path may have replaced an array by a non-contiguous one
             if not arr.flags.c_contiguous or not arr.flags.writeable:
@@ -210,6 +214,36 @@ class QuadrotorFleet:
                 # (The numpy path re-orthonormalises before the ground contact of this sub-step;
                 # for a vehicle that touched down in it the two differ by rounding.)
                 self.R = np.ascontiguousarray(project_to_so3(self.R))
+
+    def _packed_command(self, setpoints: Sequence[Setpoint | None], armed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``self._command(setpoints, armed).packed()`` (the same bits, the same holds latched),
+        built row by row from Python floats: for a few vehicles that is a fraction of the whole-
+        array operations' call overhead, at every control step."""
+        n = self.n
+        if len(setpoints) != n:
+            raise ValueError(f"{len(setpoints)} setpoints for {n} vehicles")
+        present = [sp is not None for sp in setpoints]
+        lost = [had and not now for had, now in zip(self.had_setpoint.tolist(), present, strict=True)]
+        if any(lost):  # latch the hold position/heading where a setpoint went away
+            mask = np.array(lost)
+            self.hold_p[mask] = self.p[mask]
+            self.hold_yaw[mask] = yaw_of(self.R[mask])
+        self.had_setpoint = np.array(present)
+        rows_f, rows_b = [], []
+        for sp, on in zip(setpoints, armed.tolist(), strict=True):
+            if sp is None:
+                i = len(rows_f)
+                raw = [*self.hold_p[i].tolist(), *_NAN6, float(self.hold_yaw[i]), math.nan]
+            else:
+                raw = [*(_NAN3 if sp.p_W is None else sp.p_W.tolist()), *(_NAN3 if sp.v_W is None else sp.v_W.tolist()),
+                       *(_NAN3 if sp.a_W is None else sp.a_W.tolist()),
+                       math.nan if sp.yaw_rad is None else sp.yaw_rad,
+                       math.nan if sp.yaw_rate_radps is None else sp.yaw_rate_radps]
+            has = [math.isfinite(x) for x in raw]
+            rows_f.append([x if ok else 0.0 for x, ok in zip(raw, has, strict=True)] + [0.0])
+            acc_only = [not (has[k] or has[3 + k]) and has[6 + k] for k in range(3)]
+            rows_b.append([*has[0:3], *acc_only, *(not x for x in acc_only), has[9], has[10], on])
+        return np.array(rows_f, dtype=float), np.array(rows_b, dtype=np.int64)
 
     def _command(self, setpoints: Sequence[Setpoint | None], armed: np.ndarray) -> _Command:
         """Pack the setpoints into per-axis arrays and the masks the cascade needs (once per step).

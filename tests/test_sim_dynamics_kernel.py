@@ -121,3 +121,24 @@ def test_fleet_command_packs_exactly_what_the_field_by_field_packing_did():
         assert np.array_equal(cmd.p, f_ref[:, 0:3]) and np.array_equal(cmd.yaw, f_ref[:, 9])
         assert np.array_equal(cmd.has_p, b_ref[:, 0:3] != 0) and np.array_equal(cmd.closed, b_ref[:, 6:9] != 0)
         fleet.step(0.02, sps, armed)
+
+
+def test_row_by_row_packing_equals_the_command_arrays():
+    # The compiled path packs the command from Python floats; it must equal _command(...).packed()
+    # bit for bit and latch the same holds.
+    rng = np.random.default_rng(12)
+    n = 5
+    starts = [QuadrotorState.hovering(rng.uniform(-5, 5, 3), float(rng.uniform(-3, 3))) for _ in range(n)]
+    a, b = (QuadrotorFleet(QuadrotorParams(), starts, compiled=False) for _ in range(2))
+    extra = [Setpoint(p_W=[-0.0, np.nan, 1.0], v_W=[0.0, -0.0, np.nan], yaw_rate_radps=-0.0), None, None,
+             Setpoint(a_W=[np.nan, -0.0, 0.3]), Setpoint(yaw_rad=-0.0)]
+    for k in range(30):
+        sps, armed = (extra, rng.random(n) < 0.5) if k % 7 == 3 else (_setpoints(rng, n), rng.random(n) < 0.7)
+        f_ref, b_ref = a._command(sps, armed).packed()
+        f, flags = b._packed_command(sps, armed)
+        assert f.dtype == f_ref.dtype and f.tobytes() == f_ref.tobytes()
+        assert flags.dtype == np.int64 and np.array_equal(flags, b_ref)
+        for name in ("hold_p", "hold_yaw", "had_setpoint"):
+            assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+        a.step(0.02, sps, armed)
+        b.step(0.02, sps, armed)
