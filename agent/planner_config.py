@@ -67,7 +67,8 @@ class SafetyConfig:
     ``tracking_margin_max_m``: the clearance to depth returns and remembered surfaces grows by the
     vehicle's current tracking error (``PlannerInputs.tracking_error_m``: how far the measured
     position is from the reference state a plan starts from), up to this much: the path is
-    checked where it is planned, the vehicle flies it offset by that error (0: never).
+    checked where it is planned, the vehicle flies it offset by that error (0, the default: never;
+    docs/planner.md has the trade-off measured so far).
     """
 
     vehicle_radius_m: float = 0.25
@@ -78,7 +79,7 @@ class SafetyConfig:
     separation_margin_max_m: float = 0.4
     collision_spacing_m: float = 0.1
     half_spaces: tuple[HalfSpace, ...] = (HalfSpace(),)
-    tracking_margin_max_m: float = 0.15
+    tracking_margin_max_m: float = 0.0
 
     def __post_init__(self) -> None:
         require(self.vehicle_radius_m >= 0.0, "vehicle_radius_m", "must be >= 0")

@@ -433,10 +433,11 @@ def test_obstacle_clearance_grows_with_the_tracking_error_beyond_the_depth_margi
     path = MinJerkTrajectory.from_boundary([0.0, 0.0, 1.5], [1.0, 0, 0], [0, 0, 0], [[4.5, 0.0, 1.5]], 3.0,
                                            vf=[[1.0, 0, 0]], af=[[0, 0, 0]])
     base = _inputs([0, 0, 1.5], 0.0, [20, 0, 1.5], pts, beside, v0=[1.0, 0, 0])
-    verdict = {err: bool(check_trajectories(path, replace(base, tracking_error_m=err), CFG)["static"][0])
+    on = replace(CFG, safety=replace(CFG.safety, tracking_margin_max_m=0.15))
+    verdict = {err: bool(check_trajectories(path, replace(base, tracking_error_m=err), on)["static"][0])
                for err in (0.0, 0.1, 0.3, 5.0)}
     assert verdict == {0.0: True, 0.1: True, 0.3: False, 5.0: False}
-    off = replace(CFG, safety=replace(CFG.safety, tracking_margin_max_m=0.0))
-    assert bool(check_trajectories(path, replace(base, tracking_error_m=0.3), off)["static"][0])  # not added
+    assert CFG.safety.tracking_margin_max_m == 0.0  # off by default (see docs/planner.md)
+    assert bool(check_trajectories(path, replace(base, tracking_error_m=0.3), CFG)["static"][0])  # not added
     with pytest.raises(InputError, match="tracking_error_m"):
         replace(base, tracking_error_m=-0.1)
