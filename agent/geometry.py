@@ -44,7 +44,7 @@ def unskew(S: np.ndarray) -> np.ndarray:
     )
 
 
-def _angle_coefficients(theta: np.ndarray):
+def angle_coefficients(theta: np.ndarray):
     """A = sin(t)/t, B = (1-cos t)/t^2, C = (t - sin t)/t^3, stable near zero."""
     small = theta < _SMALL_ANGLE
     t = np.where(small, 1.0, theta)
@@ -59,7 +59,7 @@ def so3_exp(phi: np.ndarray) -> np.ndarray:
     """Rodrigues' formula: rotation vector (rad) to rotation matrix. ``(..., 3) -> (..., 3, 3)``."""
     phi = np.asarray(phi, dtype=float)
     theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    A, B, _ = _angle_coefficients(theta)
+    A, B, _ = angle_coefficients(theta)
     S = skew(phi)
     return np.eye(3) + A * S + B * (S @ S)
 
@@ -100,7 +100,7 @@ def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
     """Left Jacobian ``J_l(phi) = I + B S + C S^2`` of SO(3). ``(..., 3) -> (..., 3, 3)``."""
     phi = np.asarray(phi, dtype=float)
     theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    _, B, C = _angle_coefficients(theta)
+    _, B, C = angle_coefficients(theta)
     S = skew(phi)
     return np.eye(3) + B * S + C * (S @ S)
 
@@ -109,7 +109,7 @@ def so3_left_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     """Inverse left Jacobian ``I - S/2 + D S^2`` with ``D = (1 - A/(2B)) / t^2``."""
     phi = np.asarray(phi, dtype=float)
     theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    A, B, _ = _angle_coefficients(theta)
+    A, B, _ = angle_coefficients(theta)
     small = theta < _SMALL_ANGLE
     t2 = np.where(small, 1.0, theta * theta)
     D = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, (1.0 - A / (2.0 * B)) / t2)

@@ -157,15 +157,7 @@ class PointGrid:
             from scipy.spatial import cKDTree
 
             return cKDTree(self.data).query(q, k=1, distance_upper_bound=r)
-        # Cubes a little larger than r: a point nearer than r is then at most one cube away along
-        # each axis even after the rounding of coordinate / cube.
-        cell = r * (1.0 + 1e-9)
-        grid = self._grids.get(r)
-        if grid is None:
-            grid = self._grids[r] = _build(self.data, cell)
-        gap = np.empty(q.shape[0])
-        index = np.empty(q.shape[0], dtype=np.int64)
-        _query(q, cell, r**2, False, *grid, gap, index)
+        gap, index = self._run(q, r, first_only=False)
         index[index < 0] = self.n
         return gap, index
 
@@ -177,14 +169,19 @@ class PointGrid:
         q = np.ascontiguousarray(np.asarray(x, dtype=float).reshape(-1, 3))
         if not HAVE_NUMBA:  # pragma: no cover
             return np.isfinite(self.query(q, distance_upper_bound=r)[0])
+        return self._run(q, r, first_only=True)[1] >= 0
+
+    def _run(self, q: np.ndarray, r: float, first_only: bool) -> tuple[np.ndarray, np.ndarray]:
+        # Cubes a little larger than r: a point nearer than r is then at most one cube away along
+        # each axis even after the rounding of coordinate / cube.
         cell = r * (1.0 + 1e-9)
         grid = self._grids.get(r)
         if grid is None:
             grid = self._grids[r] = _build(self.data, cell)
         gap = np.empty(q.shape[0])
         index = np.empty(q.shape[0], dtype=np.int64)
-        _query(q, cell, r**2, True, *grid, gap, index)
-        return index >= 0
+        _query(q, cell, r**2, first_only, *grid, gap, index)
+        return gap, index
 
 
 def warm_up() -> None:

@@ -13,21 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.geometry import make_transform, skew
+from agent.geometry import angle_coefficients, make_transform, skew
 
-_SMALL_ANGLE = 1e-5  # agent.geometry's switch to the Taylor series
 _EYE3 = np.eye(3)
-
-
-def _angle_coefficients(theta: np.ndarray):
-    """A = sin(t)/t, B = (1-cos t)/t^2, C = (t - sin t)/t^3, as agent.geometry computes them."""
-    small = theta < _SMALL_ANGLE
-    t = np.where(small, 1.0, theta)
-    t2 = t * t
-    A = np.where(small, 1.0 - theta**2 / 6.0, np.sin(t) / t)
-    B = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(t)) / t2)
-    C = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (t - np.sin(t)) / (t2 * t))
-    return A, B, C
 
 
 def se3_exp(xi: np.ndarray) -> np.ndarray:
@@ -35,7 +23,7 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     xi = np.asarray(xi, dtype=float)
     rho, phi = xi[..., :3], xi[..., 3:]
     theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    A, B, C = _angle_coefficients(theta)
+    A, B, C = angle_coefficients(theta)
     S = skew(phi)
     SS = S @ S
     J = _EYE3 + B * S + C * SS  # so3_left_jacobian(phi)
