@@ -325,11 +325,13 @@ def required_separation(safety, sigma_self_m: float, sigma_neighbour_m: float) -
     """The separation (m) the estimates must keep so that the true positions keep ``d_safe_m``.
 
     ``d_safe_m`` plus ``separation_sigma_k`` standard deviations of the relative position
-    (independent errors: ``hypot`` of the two), at most ``separation_margin_max_m`` more (a
-    diverged estimate must not push every neighbour out of a corridor).
+    (independent errors: ``hypot`` of the two), at least ``separation_margin_min_m`` (reported
+    covariances can be over-confident: two corrected estimates 0.1 m apart in relative error
+    came 0.53 m close with a 3-sigma margin of ~2 cm) and at most ``separation_margin_max_m``
+    more (a diverged estimate must not push every neighbour out of a corridor).
     """
     margin = safety.separation_sigma_k * float(np.hypot(sigma_self_m, sigma_neighbour_m))
-    return safety.d_safe_m + min(safety.separation_margin_max_m, margin)
+    return safety.d_safe_m + min(safety.separation_margin_max_m, max(safety.separation_margin_min_m, margin))
 
 
 def progress_eligible(r_goal: np.ndarray, progress_floor: float) -> np.ndarray:

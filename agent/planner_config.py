@@ -59,7 +59,8 @@ class SafetyConfig:
     ``depth_margin_m``: extra clearance to depth returns. ``start_free_radius_m``: the ball around
     the current position that is free by definition (the camera cannot see it). ``d_safe_m``:
     minimum centre distance to any neighbour, between the true positions: the check keeps
-    ``d_safe_m + min(separation_margin_max_m, separation_sigma_k * sigma)`` between the estimates,
+    ``d_safe_m + clip(separation_sigma_k * sigma, separation_margin_min_m, separation_margin_max_m)``
+    between the estimates,
     with ``sigma`` the standard deviation of the relative position (both agents' position
     uncertainty in W, combined; a failing VIO widens it). ``collision_spacing_m``: sample spacing
     of the static and inter-agent checks. ``half_spaces``: allowed sides of planes; default: above
@@ -77,6 +78,7 @@ class SafetyConfig:
     d_safe_m: float = 0.6
     separation_sigma_k: float = 3.0
     separation_margin_max_m: float = 0.4
+    separation_margin_min_m: float = 0.1
     collision_spacing_m: float = 0.1
     half_spaces: tuple[HalfSpace, ...] = (HalfSpace(),)
     tracking_margin_max_m: float = 0.0
@@ -88,6 +90,8 @@ class SafetyConfig:
         require(self.d_safe_m >= 0.0, "d_safe_m", "must be >= 0")
         require(self.separation_sigma_k >= 0.0, "separation_sigma_k", "must be >= 0")
         require(self.separation_margin_max_m >= 0.0, "separation_margin_max_m", "must be >= 0")
+        require(0.0 <= self.separation_margin_min_m <= self.separation_margin_max_m, "separation_margin_min_m",
+                "must be in [0, separation_margin_max_m]")
         require(self.collision_spacing_m > 0.0, "collision_spacing_m", "must be positive")
         require(self.tracking_margin_max_m >= 0.0, "tracking_margin_max_m", "must be >= 0")
 

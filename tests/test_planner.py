@@ -382,8 +382,9 @@ def test_config_round_trips_through_dicts_and_validates():
 
 
 def test_required_separation_grows_with_the_relative_uncertainty_up_to_the_cap():
-    s = CFG.safety  # d_safe 0.6, k 3, cap 0.4
-    assert required_separation(s, 0.0, 0.0) == pytest.approx(s.d_safe_m)
+    s = CFG.safety  # d_safe 0.6, k 3, floor 0.1, cap 0.4
+    assert required_separation(s, 0.0, 0.0) == pytest.approx(s.d_safe_m + s.separation_margin_min_m)
+    assert required_separation(replace(s, separation_margin_min_m=0.0), 0.0, 0.0) == pytest.approx(s.d_safe_m)
     assert required_separation(s, 0.03, 0.04) == pytest.approx(s.d_safe_m + s.separation_sigma_k * 0.05)
     assert required_separation(s, 2.0, 0.0) == pytest.approx(s.d_safe_m + s.separation_margin_max_m)
 
