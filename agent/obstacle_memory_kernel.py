@@ -24,6 +24,7 @@ import numpy as np
 
 from agent.jit import HAVE_NUMBA
 from agent.jit import jit as _jit
+from agent.point_grid import hash_slot
 
 
 def _near_surface_points_C(depth, fx, fy, cx, cy, max_range, near_range):
@@ -44,11 +45,6 @@ def _near_surface_points_C(depth, fx, fy, cx, cy, max_range, near_range):
                 out[n, 2] = d
                 n += 1
     return out[:n]
-
-
-def _hash(key, mask):
-    # Fibonacci hashing of the packed cube key (a 64-bit multiply, wrapping).
-    return int((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)) & mask
 
 
 def _merge_in_order(p_V, voxel, offset, max_index, mem_keys, mem_stamps, mem_points, stamp):
@@ -81,7 +77,7 @@ def _merge_in_order(p_V, voxel, offset, max_index, mem_keys, mem_stamps, mem_poi
     mask = size - 1
     table = np.full(size, -1, dtype=np.int64)  # slot -> index into uniq
     for j in range(u):
-        s = _hash(uniq[j], mask)
+        s = hash_slot(uniq[j], mask)
         while table[s] >= 0:
             s = (s + 1) & mask
         table[s] = j
@@ -92,7 +88,7 @@ def _merge_in_order(p_V, voxel, offset, max_index, mem_keys, mem_stamps, mem_poi
     q = 0
     for i in range(m):
         k = mem_keys[i]
-        s = _hash(k, mask)
+        s = hash_slot(k, mask)
         found = False
         while table[s] >= 0:
             if uniq[table[s]] == k:
@@ -119,7 +115,6 @@ def _merge_in_order(p_V, voxel, offset, max_index, mem_keys, mem_stamps, mem_poi
 
 
 if HAVE_NUMBA:
-    _hash = _jit()(_hash)
     near_surface_points_C = _jit()(_near_surface_points_C)
     merge_in_order = _jit()(_merge_in_order)
 else:  # pragma: no cover - the numpy path of ObstacleMemory is used instead

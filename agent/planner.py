@@ -312,6 +312,11 @@ def perception_weight(inputs: PlannerInputs, config: PlannerConfig) -> float:
     return config.perception_weight(float(np.linalg.norm(inputs.goal_W - inputs.p0_W)))
 
 
+def _perception_counts(inputs: PlannerInputs, config: PlannerConfig) -> bool:
+    """Whether every candidate's perception must be scored (a positive weight, or not lazy)."""
+    return perception_weight(inputs, config) > 0.0 or not config.perception.lazy_when_unweighted
+
+
 def _with_perception_of(scores: TrajectoryScores, index: int, trajs: MinJerkTrajectory, inputs: PlannerInputs,
                         config: PlannerConfig) -> TrajectoryScores:
     """``scores`` (perception not scored) with the perception terms and counts of ``index`` filled in."""
@@ -494,7 +499,7 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
     n = cands.n
     # With no weight on perception (the agnostic planner, or at the goal) the information of the
     # candidates cannot change the choice: only the chosen one's is computed, for the records.
-    perceive = perception_weight(inputs, config) > 0.0 or not config.perception.lazy_when_unweighted
+    perceive = _perception_counts(inputs, config)
     # The incumbent joins the batch when it shares the candidates' yaw policy (its own held yaw
     # goes in per trajectory); otherwise it is scored and checked on its own.
     batched = incumbent is not None and incumbent.yaw_policy is config.yaw_policy
@@ -553,6 +558,5 @@ def _score_if_clear(incumbent: Incumbent, inputs: PlannerInputs, config: Planner
             bool(verdict[k][0]) for k in ("position", "static", "inter_agent")):
         return None
     scores = score_trajectories(incumbent.trajectory, inputs, config, incumbent.yaw_policy, incumbent.yaw_rad,
-                                perception=perception_weight(inputs, config) > 0.0
-                                or not config.perception.lazy_when_unweighted)
+                                perception=_perception_counts(inputs, config))
     return float(scores.total[0])

@@ -35,7 +35,9 @@ def _cell_key(ix, iy, iz):
     return ((ix + _OFFSET) << (2 * _BITS)) | ((iy + _OFFSET) << _BITS) | (iz + _OFFSET)
 
 
-def _slot(key, mask):
+def hash_slot(key, mask):
+    """Slot of a non-negative int64 key in an open-addressing table of ``mask + 1`` (a power of
+    two) slots: Fibonacci hashing (a wrapping 64-bit multiply, high bits kept)."""
     return int((np.uint64(key) * np.uint64(_GOLDEN)) >> np.uint64(32)) & mask
 
 
@@ -59,7 +61,7 @@ def _build(points, cell):
     slot_of = np.empty(n, dtype=np.int64)
     for i in range(n):
         k = keys[i]
-        s = _slot(k, mask)
+        s = hash_slot(k, mask)
         while t_key[s] >= 0 and t_key[s] != k:
             s = (s + 1) & mask
         t_key[s] = k
@@ -99,7 +101,7 @@ def _query(queries, cell, radius_sq, first_only, t_key, t_start, t_count, pts, o
                     if not (-_OFFSET <= ix < _OFFSET and -_OFFSET <= iy < _OFFSET and -_OFFSET <= iz < _OFFSET):
                         continue
                     k = _cell_key(ix, iy, iz)
-                    s = _slot(k, mask)
+                    s = hash_slot(k, mask)
                     while t_key[s] >= 0 and t_key[s] != k:
                         s = (s + 1) & mask
                     if t_key[s] < 0:
@@ -128,7 +130,7 @@ def _query(queries, cell, radius_sq, first_only, t_key, t_start, t_count, pts, o
 
 if HAVE_NUMBA:
     _cell_key = _jit()(_cell_key)
-    _slot = _jit()(_slot)
+    hash_slot = _jit()(hash_slot)
     _build = _jit()(_build)
     _query = _jit()(_query)
 
