@@ -9,7 +9,9 @@ Pipeline, per call (the agent runtime calls it every communication step, 0.1 s):
    gate are skipped, an out-of-gate probe falls back to ungated matching for maps that are far
    off), then RANSAC verification of the matched points mapped into W through each agent's
    current estimate (:mod:`agent.matching`), then the consistency gate on the relative
-   corrections RANSAC found (:class:`GateConfig`, all pairs at once).
+   corrections RANSAC found (:class:`GateConfig`, all pairs at once), and the cycle check:
+   the weakest pair of a triangle that does not close is contradicted
+   (:mod:`agent.alignment_cycles`).
 3. Accepted pairs' inliers are merged into tracks (:mod:`agent.tracks`).
 4. One joint solve over the agents with accepted edges (:mod:`agent.alignment_solver`).
 5. Outputs: corrections and marginal covariances, fused landmarks, singly observed features
@@ -36,6 +38,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from agent.alignment_cycles import VerifiedPair, contradicted_pairs
 from agent.alignment_inputs import CheckedAgent, check_input, order_inputs
 from agent.alignment_jit import Backend, use_kernels
 from agent.alignment_kernel_ops import warm_up_solver
@@ -79,7 +82,7 @@ def pair_seed(seed: int, agent_a: str, agent_b: str) -> np.random.SeedSequence:
 def _gate(pending: list, valid: list[CheckedAgent], cfg: AlignmentConfig) -> list[tuple[bool, float, float, float]]:
     """Size of each verified pair's relative correction and its chi-square against the two priors.
 
-    ``pending``: ``(i, j, verification, centroid)`` per verified pair; all pairs at once (one
+    ``pending``: ``(i, j, verification, centroid of b's inliers)`` per verified pair; all pairs at once (one
     batched SE(3) log and solve instead of one per pair).
     """
     if not pending:
@@ -116,7 +119,7 @@ def _chi2_or_inf(C: np.ndarray, delta: np.ndarray) -> float:
 
 
 def _match_and_verify(a: CheckedAgent, b: CheckedAgent, cfg: AlignmentConfig):
-    """Match and verify one pair: ``(report, None)`` if it failed, else ``(partial report, (ver, matches, centroid))``.
+    """Match and verify one pair: ``(report, None)`` if it failed, else ``(partial report, (ver, matches, centroids))``.
 
     The partial report still needs the gate (:func:`_gate`).
     """
@@ -139,8 +142,8 @@ def _match_and_verify(a: CheckedAgent, b: CheckedAgent, cfg: AlignmentConfig):
                        rng, lmax_a=a.lmax[ia], lmax_b=b.lmax[ib], backend=cfg.backend)
     if ver.status is not VerificationStatus.OK:
         return dataclasses.replace(report, status=_VERIFY_TO_EDGE[ver.status]), None
-    centroid = b.p_W[ib[ver.inliers]].mean(axis=0)
-    return dataclasses.replace(report, n_inliers=ver.n_inliers, inlier_rms_m=ver.rms_m), (ver, matches, centroid)
+    centroids = (a.p_W[ia[ver.inliers]].mean(axis=0), b.p_W[ib[ver.inliers]].mean(axis=0))
+    return dataclasses.replace(report, n_inliers=ver.n_inliers, inlier_rms_m=ver.rms_m), (ver, matches, centroids)
 
 
 def align(maps: Sequence[AgentMapInput], config: AlignmentConfig | None = None) -> AlignmentResult:
@@ -164,7 +167,7 @@ def _align(maps: Sequence[AgentMapInput], cfg: AlignmentConfig) -> AlignmentResu
         ag.box = bounding_box(ag.p_W)
 
     edges: list[EdgeReport] = []
-    pending = []  # (edge index, i, j, verification, matches, centroid) of verified pairs
+    pending = []  # (edge index, i, j, verification, matches, (centroid of a's inliers, of b's)) of verified pairs
     for i in range(len(valid)):
         for j in range(i + 1, len(valid)):
             report, verified = _match_and_verify(valid[i], valid[j], cfg)
@@ -172,9 +175,15 @@ def _align(maps: Sequence[AgentMapInput], cfg: AlignmentConfig) -> AlignmentResu
                 pending.append((len(edges), i, j, *verified))
             edges.append(report)
     accepted: list[tuple[int, int, np.ndarray, np.ndarray]] = []
-    gates = _gate([(i, j, ver, c) for _, i, j, ver, _, c in pending], valid, cfg)
-    for (e, i, j, ver, matches, _), (ok, shift, angle, chi2) in zip(pending, gates, strict=True):
+    gates = _gate([(i, j, ver, c_b) for _, i, j, ver, _, (_, c_b) in pending], valid, cfg)
+    g = cfg.gate
+    contradicted = contradicted_pairs([VerifiedPair(i, j, ver.R_ab, ver.t_ab, ver.n_inliers, c_a, ver.fit_cov)
+                                       for _, i, j, ver, _, (c_a, _) in pending],
+                                      g.max_cycle_error_m, g.max_cycle_error_rad, g.cycle_chi2)
+    for q, ((e, i, j, ver, matches, _), (ok, shift, angle, chi2)) in enumerate(zip(pending, gates, strict=True)):
         status = EdgeStatus.ACCEPTED if ok else EdgeStatus.INCONSISTENT
+        if ok and q in contradicted:
+            ok, status = False, EdgeStatus.CONTRADICTED
         edges[e] = dataclasses.replace(edges[e], status=status, correction_m=shift, correction_rad=angle,
                                        gate_chi2=chi2)
         if ok:

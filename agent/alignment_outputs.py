@@ -69,8 +69,8 @@ def agent_results(checked, inputs, valid, edges, xi, post_cov, solved, in_solve,
             status, reason = AlignmentStatus.ALIGNED, ""
         elif a in in_solve:
             status, reason = AlignmentStatus.NOT_OBSERVABLE, "the joint solve failed (singular system)"
-        elif EdgeStatus.INCONSISTENT in k:
-            status, reason = AlignmentStatus.REJECTED, "every verified edge failed the consistency gate"
+        elif k & {EdgeStatus.INCONSISTENT, EdgeStatus.CONTRADICTED}:
+            status, reason = AlignmentStatus.REJECTED, "every verified edge failed the consistency gate or a cycle"
         elif EdgeStatus.DEGENERATE in k:
             status, reason = AlignmentStatus.NOT_OBSERVABLE, "shared features are degenerate (nearly collinear)"
         else:

@@ -39,6 +39,7 @@ class EdgeStatus(enum.Enum):
     TOO_FEW_INLIERS = "too_few_inliers"
     DEGENERATE = "degenerate"
     INCONSISTENT = "inconsistent"  # failed the gate: the implied correction is implausible
+    CONTRADICTED = "contradicted"  # passed the gate, but a triangle of verified pairs does not close with it
 
 
 @dataclass(frozen=True)
@@ -53,16 +54,32 @@ class GateConfig:
     the right test when the VIO covariances are honest; with typical over-confident VIO
     covariances (or injected drift) it rejects true alignments, hence opt-in (e.g. 35.9 for a
     1e-6 false-rejection rate).
+
+    ``max_cycle_error_m`` / ``max_cycle_error_rad`` / ``cycle_chi2``: a triangle of verified
+    pairs whose closure error is beyond either size bound and whose chi-square (6 dof, under
+    the three fits' covariances) exceeds ``cycle_chi2`` does not close, and its two weaker
+    pairs are contradicted (:mod:`agent.alignment_cycles`); ``cycle_chi2 = inf`` turns the
+    check off. 35.9: a 1e-6 false alarm rate if the fit covariances were honest; they are
+    over-confident (honest closures in a three-agent flight: chi-square median 36, 99th
+    percentile 295), so the size bounds decide: there, 99 % of the closures were within 0.20 m
+    and 0.16 rad (all within 0.31 m; the few beyond 0.25 rad held a weak pair, ~20 inliers,
+    off by 0.4 rad against two strong ones), and a rogue map turned 45 degrees was 1.0 rad off.
     """
 
     max_correction_m: float = 3.0
     max_correction_rad: float = 0.35
     chi2_threshold: float | None = None
+    max_cycle_error_m: float = 0.75
+    max_cycle_error_rad: float = 0.25
+    cycle_chi2: float = 35.9
 
     def __post_init__(self) -> None:
         require(self.max_correction_m > 0.0, "max_correction_m", "must be positive")
         require(0.0 < self.max_correction_rad <= np.pi, "max_correction_rad", "must be within (0, pi]")
         require(self.chi2_threshold is None or self.chi2_threshold > 0.0, "chi2_threshold", "must be positive")
+        require(self.max_cycle_error_m > 0.0, "max_cycle_error_m", "must be positive")
+        require(0.0 < self.max_cycle_error_rad <= np.pi, "max_cycle_error_rad", "must be within (0, pi]")
+        require(self.cycle_chi2 > 0.0, "cycle_chi2", "must be positive")
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.network]
 
 WORLD = Path(__file__).resolve().parent / "worlds" / "faults.toml"
 D_SAFE_M = 0.6
-REJECTED_EDGES = {"inconsistent", "no_overlap", "too_few_matches", "too_few_inliers", "degenerate"}
+REJECTED_EDGES = {"inconsistent", "contradicted", "no_overlap", "too_few_matches", "too_few_inliers", "degenerate"}
 
 
 def _plan(tmp_path: Path, agents: int, duration_s: float = 90.0) -> cmd_launch.Plan:
