@@ -28,12 +28,12 @@ candidates x 10 poses x thousands of features take a few milliseconds on one cor
 
    So ``Lambda = [[sum Q, -sum T], [-sum T^T, sum S^T T]]`` with ``T = Q S(p_C)``: 21 sums of
    terms that are cheap to form (about 60 % fewer operations than summing ``J^T W J`` of the
-   2x6 Jacobians). The sums run over ``LANES`` interleaved partial sums (feature ``s`` goes to
-   lane ``s mod LANES``), which lets the compiler vectorise the loop across features without
-   any fast-math licence (every lane is summed in order; only the grouping differs from the
-   reference's, at the 1e-16 level).
+   2x6 Jacobians). The accumulation alone may reassociate its sums and contract multiply-adds,
+   so that the compiler vectorises it across features (4x faster than without): the sums then
+   differ from the reference's at the 1e-16 level, and may differ between CPUs of different
+   vector widths (a run is deterministic on one machine).
 
-No fast-math anywhere (the frustum tests must round exactly like numpy's). The kernel is
+No other fast-math (the frustum tests must round exactly like numpy's, so the counts are exact). The kernel is
 compiled on first use (cached on disk by numba); :func:`warm_up` forces it.
 """
 
@@ -49,8 +49,8 @@ from agent.jit import jit as _jit
 
 # Intrinsics row layout: fx, fy, cx, cy, width, height, min_depth, max_depth.
 _SLACK = 1e-6
-LANES = 16  # interleaved partial sums of the accumulation (a multiple of the SIMD width)
-_N_SUMS = 21  # sum Q (6), sum T (9), sum S^T T (6)
+LANES = 16  # features are padded to a multiple of this (at least the widest SIMD width)
+_SUM_FLAGS = {"reassoc", "contract"}  # the accumulation's licence, and no other (no nnan, ninf)
 _SYM3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # order of the 6 sums of a symmetric 3x3 block
 
 
@@ -196,13 +196,19 @@ def _covisible(nb_R, nb_t, nb_cam, q, nv, wx, wy, wz, seen):
     return int(n)
 
 
-@_jit()
-def _accumulate(npad, R, t, wx, wy, wz, seen, real, v_C, w_C, cam, noise, acc, out):
+@_jit(fastmath=_SUM_FLAGS)
+def _accumulate(npad, R, t, wx, wy, wz, seen, real, v_C, w_C, cam, noise, out):
     """``Lambda = sum G^T Q G`` over ``npad`` (a multiple of LANES) features into ``out (6, 6)``.
 
     Features: world points ``wx, wy, wz`` seen by the pose ``(R = R_C_W, t = t_W_C)`` moving at
     ``v_C``, ``w_C``; ``seen`` 1.0 where covisible (adds the stereo terms), ``real`` 0.0 for
-    padding (contributes nothing). ``acc``: scratch of ``21 * LANES``.
+    padding (contributes nothing).
+
+    The 21 sums are plain scalars and this function alone may reassociate them and contract
+    multiply-adds (``_SUM_FLAGS``), so the compiler vectorises the loop across features: a
+    quarter of the time of interleaved partial sums in memory, which it did not keep in
+    registers. The terms change by contraction alone (a fused multiply-add rounds once), the
+    sums by their order; both at the 1e-16 level.
     """
     fx, fy = cam[0], cam[1]
     sigma_sq = noise[0] * noise[0]
@@ -217,90 +223,83 @@ def _accumulate(npad, R, t, wx, wy, wz, seen, real, v_C, w_C, cam, noise, acc, o
     tx, ty, tz = t[0], t[1], t[2]
     vcx, vcy, vcz = v_C[0], v_C[1], v_C[2]
     ox, oy, oz = w_C[0], w_C[1], w_C[2]
-    for i in range(_N_SUMS * LANES):
-        acc[i] = 0.0
-    for s0 in range(0, npad, LANES):
-        for lane in range(LANES):
-            s = s0 + lane
-            # p_C, with the arithmetic of the visibility test (so the same values).
-            dx = wx[s] - tx
-            dy = wy[s] - ty
-            dz = wz[s] - tz
-            z = r20 * dx + r21 * dy + r22 * dz
-            x = r00 * dx + r01 * dy + r02 * dz
-            y = r10 * dx + r11 * dy + r12 * dz
-            iz = 1.0 / z
-            xb = x * iz
-            yb = y * iz
-            # Image-plane velocity b_dot = Pi p_dot, p_dot = -omega x p - v (px/s).
-            qx = -(oy * z - oz * y) - vcx
-            qy = -(oz * x - ox * z) - vcy
-            qz = -(ox * y - oy * x) - vcz
-            bu = fx * iz * (qx - xb * qz)
-            bv = fy * iz * (qy - yb * qz)
-            # W = w_iso I - h b_dot b_dot^T: the blur removes c / sigma^2 along u_hat = b_dot / |b_dot|.
-            m = real[s]
-            cv = seen[s]
-            kb = m * w_blur
-            h = kb / (sigma_sq * (sigma_sq + kb * (bu * bu + bv * bv)))
-            wi = m * (w_prior + cv * w_stereo)
-            w11 = wi - h * bu * bu
-            w12 = -h * bu * bv
-            w22 = wi - h * bv * bv
-            # Q = Pi^T W Pi with Pi = [[a, 0, -a xb], [0, b, -b yb]], plus the disparity term.
-            a = fx * iz
-            b = fy * iz
-            k00 = w11 * a
-            k01 = w12 * b
-            k02 = -(k00 * xb + k01 * yb)
-            k10 = w12 * a
-            k11 = w22 * b
-            k12 = -(k10 * xb + k11 * yb)
-            kd = fxb * iz * iz
-            q00 = a * k00
-            q01 = a * k01
-            q02 = a * k02
-            q11 = b * k11
-            q12 = b * k12
-            q22 = -(a * xb) * k02 - (b * yb) * k12 + (m * cv * w_d) * kd * kd
-            # T = Q S(p), S(p) = [[0, -z, y], [z, 0, -x], [-y, x, 0]].
-            t00 = q01 * z - q02 * y
-            t01 = q02 * x - q00 * z
-            t02 = q00 * y - q01 * x
-            t10 = q11 * z - q12 * y
-            t11 = q12 * x - q01 * z
-            t12 = q01 * y - q11 * x
-            t20 = q12 * z - q22 * y
-            t21 = q22 * x - q02 * z
-            t22 = q02 * y - q12 * x
-            acc[0 * LANES + lane] += q00
-            acc[1 * LANES + lane] += q01
-            acc[2 * LANES + lane] += q02
-            acc[3 * LANES + lane] += q11
-            acc[4 * LANES + lane] += q12
-            acc[5 * LANES + lane] += q22
-            acc[6 * LANES + lane] += t00
-            acc[7 * LANES + lane] += t01
-            acc[8 * LANES + lane] += t02
-            acc[9 * LANES + lane] += t10
-            acc[10 * LANES + lane] += t11
-            acc[11 * LANES + lane] += t12
-            acc[12 * LANES + lane] += t20
-            acc[13 * LANES + lane] += t21
-            acc[14 * LANES + lane] += t22
-            # S^T T (symmetric: the upper triangle).
-            acc[15 * LANES + lane] += z * t10 - y * t20
-            acc[16 * LANES + lane] += z * t11 - y * t21
-            acc[17 * LANES + lane] += z * t12 - y * t22
-            acc[18 * LANES + lane] += x * t21 - z * t01
-            acc[19 * LANES + lane] += x * t22 - z * t02
-            acc[20 * LANES + lane] += y * t02 - x * t12
-    sums = np.empty(_N_SUMS)
-    for e in range(_N_SUMS):
-        total = 0.0
-        for lane in range(LANES):
-            total += acc[e * LANES + lane]
-        sums[e] = total
+    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = a10 = 0.0
+    a11 = a12 = a13 = a14 = a15 = a16 = a17 = a18 = a19 = a20 = 0.0
+    for s in range(npad):
+        # p_C, with the arithmetic of the visibility test (so the same values).
+        dx = wx[s] - tx
+        dy = wy[s] - ty
+        dz = wz[s] - tz
+        z = r20 * dx + r21 * dy + r22 * dz
+        x = r00 * dx + r01 * dy + r02 * dz
+        y = r10 * dx + r11 * dy + r12 * dz
+        iz = 1.0 / z
+        xb = x * iz
+        yb = y * iz
+        # Image-plane velocity b_dot = Pi p_dot, p_dot = -omega x p - v (px/s).
+        qx = -(oy * z - oz * y) - vcx
+        qy = -(oz * x - ox * z) - vcy
+        qz = -(ox * y - oy * x) - vcz
+        bu = fx * iz * (qx - xb * qz)
+        bv = fy * iz * (qy - yb * qz)
+        # W = w_iso I - h b_dot b_dot^T: the blur removes c / sigma^2 along u_hat = b_dot / |b_dot|.
+        m = real[s]
+        cv = seen[s]
+        kb = m * w_blur
+        h = kb / (sigma_sq * (sigma_sq + kb * (bu * bu + bv * bv)))
+        wi = m * (w_prior + cv * w_stereo)
+        w11 = wi - h * bu * bu
+        w12 = -h * bu * bv
+        w22 = wi - h * bv * bv
+        # Q = Pi^T W Pi with Pi = [[a, 0, -a xb], [0, b, -b yb]], plus the disparity term.
+        a = fx * iz
+        b = fy * iz
+        k00 = w11 * a
+        k01 = w12 * b
+        k02 = -(k00 * xb + k01 * yb)
+        k10 = w12 * a
+        k11 = w22 * b
+        k12 = -(k10 * xb + k11 * yb)
+        kd = fxb * iz * iz
+        q00 = a * k00
+        q01 = a * k01
+        q02 = a * k02
+        q11 = b * k11
+        q12 = b * k12
+        q22 = -(a * xb) * k02 - (b * yb) * k12 + (m * cv * w_d) * kd * kd
+        # T = Q S(p), S(p) = [[0, -z, y], [z, 0, -x], [-y, x, 0]].
+        t00 = q01 * z - q02 * y
+        t01 = q02 * x - q00 * z
+        t02 = q00 * y - q01 * x
+        t10 = q11 * z - q12 * y
+        t11 = q12 * x - q01 * z
+        t12 = q01 * y - q11 * x
+        t20 = q12 * z - q22 * y
+        t21 = q22 * x - q02 * z
+        t22 = q02 * y - q12 * x
+        a0 += q00
+        a1 += q01
+        a2 += q02
+        a3 += q11
+        a4 += q12
+        a5 += q22
+        a6 += t00
+        a7 += t01
+        a8 += t02
+        a9 += t10
+        a10 += t11
+        a11 += t12
+        a12 += t20
+        a13 += t21
+        a14 += t22
+        # S^T T (symmetric: the upper triangle).
+        a15 += z * t10 - y * t20
+        a16 += z * t11 - y * t21
+        a17 += z * t12 - y * t22
+        a18 += x * t21 - z * t01
+        a19 += x * t22 - z * t02
+        a20 += y * t02 - x * t12
+    sums = (a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15, a16, a17, a18, a19, a20)
     # Lambda = [[sum Q, -sum T], [-sum T^T, sum S^T T]] over xi_C = [rho, phi]; upper triangles first.
     for k in range(6):
         i, j = _SYM3[k]
@@ -347,7 +346,6 @@ def _information_kernel(R_C_W, t_W_C, v_C, w_C, nb_R, nb_t, nb_cam, points, cell
     flag = np.empty(N, dtype=np.bool_)
     wx, wy, wz = np.empty(cap), np.empty(cap), np.empty(cap)
     seen, real = np.empty(cap), np.ones(cap)
-    acc = np.empty(_N_SUMS * LANES)
     for c in range(n_cand):
         p0 = c * k_poses
         n_cells = _candidate_cells(R_C_W, t_W_C, p0, k_poses, cell_center, cell_radius, reach, theta_corner, cull,
@@ -374,7 +372,7 @@ def _information_kernel(R_C_W, t_W_C, v_C, w_C, nb_R, nb_t, nb_cam, points, cell
                 wz[s] = t[2] + R[2, 2]
                 seen[s] = 0.0
                 real[s] = 0.0
-            _accumulate(npad, R, t, wx, wy, wz, seen, real, v_C[q], w_C[q], cam, noise, acc, lam[q])
+            _accumulate(npad, R, t, wx, wy, wz, seen, real, v_C[q], w_C[q], cam, noise, lam[q])
             for s in range(nv, npad):
                 real[s] = 1.0
     return lam, vis, covis
