@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.poly_roots import roots_in_interval
 from agent.primitives import MinJerkTrajectory
 from protocol.config import require
 
@@ -262,7 +263,7 @@ def max_speed(traj: MinJerkTrajectory) -> np.ndarray:
     T = traj.duration_s
     zero = np.zeros(traj.n)
     Cv, Ca = traj.power_coefficients(1), traj.power_coefficients(2)  # (n, 5, 3), (n, 4, 3)
-    t = np.concatenate([zero[:, None], T[:, None], _real_roots_clipped(_product_sum(Cv, Ca), zero, T)], axis=1)
+    t = np.concatenate([zero[:, None], T[:, None], roots_in_interval(_product_sum(Cv, Ca), zero, T)], axis=1)
     v = traj.velocity(t)
     return np.sqrt(np.max(np.sum(v * v, axis=-1), axis=1))
 
@@ -274,7 +275,7 @@ def max_vertical_speed(traj: MinJerkTrajectory, vertical_W=(0.0, 0.0, 1.0)) -> n
     T = traj.duration_s
     zero = np.zeros(traj.n)
     Ca = traj.power_coefficients(2)
-    t = np.concatenate([zero[:, None], T[:, None], _real_roots_clipped(Ca @ up, zero, T)], axis=1)
+    t = np.concatenate([zero[:, None], T[:, None], roots_in_interval(Ca @ up, zero, T)], axis=1)
     return np.max(np.abs(traj.velocity(t) @ up), axis=1)
 
 
@@ -283,9 +284,8 @@ def peak_speeds(traj: MinJerkTrajectory, vertical_W=(0.0, 0.0, 1.0)) -> tuple[np
 
     ``|v|^2`` is a polynomial of degree 8: its maximum is at an end or at a real root of its
     derivative ``2 v . a`` (degree 7); ``v . up`` is a quartic whose extremes are at the ends or
-    at roots of ``a . up`` (a cubic). Roots come from companion-matrix eigenvalues (their real
-    parts, clipped to [0, T]: extra evaluation points can only lower a maximum, never miss it),
-    so the result is exact to floating-point and root-finding accuracy (~1e-12 relative).
+    at roots of ``a . up`` (a cubic). The roots in [0, T] come from :mod:`agent.poly_roots`
+    (isolation by derivatives), so the result is exact to floating-point accuracy.
     """
     return max_speed(traj), max_vertical_speed(traj, vertical_W)
 
@@ -336,6 +336,8 @@ class HalfSpace:
 def _real_roots_clipped(coeffs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Real parts of all roots of polynomials ``coeffs (k, d+1)`` (ascending powers), clipped to [lo, hi].
 
+    The companion-matrix reference of :func:`agent.poly_roots.roots_in_interval` (used without numba).
+
     Complex roots are kept (their real parts, clipped): every returned time lies in [lo, hi], so
     evaluating there never undershoots the true minimum, and every real root inside is included.
     Degree drops (vanishing leading coefficients) are handled by grouping.
@@ -376,7 +378,7 @@ def min_plane_distance(traj: MinJerkTrajectory, points_W, normals) -> np.ndarray
         axis=-1,
     ).reshape(n * m, 5)
     T = np.repeat(traj.duration_s, m)
-    roots = _real_roots_clipped(coeffs, np.zeros(n * m), T).reshape(n, m, 4)
+    roots = roots_in_interval(coeffs, np.zeros(n * m), T).reshape(n, m, 4)
     times = np.concatenate([np.zeros((n, m, 1)), T.reshape(n, m, 1), roots], axis=2)  # (n, m, 6)
     pos = traj.position(times.reshape(n, m * 6)).reshape(n, m, 6, 3)
     d = np.einsum("nmkj,mj->nmk", pos - P[None, :, None, :], N)
