@@ -122,10 +122,13 @@ else:  # pragma: no cover - the numpy path of ObstacleMemory is used instead
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) both kernels."""
+    """Compile (or load from numba's cache) both kernels; the depth image writable and read-only
+    (as a decoded message delivers it)."""
     if not HAVE_NUMBA:
         return
     d = np.full((2, 2), 1.0, dtype=np.float32)
     p = near_surface_points_C(d, 1.0, 1.0, 1.0, 1.0, 10.0, 4.0)
+    d.flags.writeable = False
+    near_surface_points_C(d, 1.0, 1.0, 1.0, 1.0, 10.0, 4.0)
     merge_in_order(p, 0.1, np.int64(1 << 20), np.int64((1 << 21) - 1), np.zeros(0, dtype=np.int64),
                    np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.int64(1))

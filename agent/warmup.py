@@ -37,11 +37,15 @@ def warm_up(config: AgentConfig) -> float:
     wall = np.column_stack([np.full(n, 5.0), rng.uniform(-3, 3, n), rng.uniform(0.2, 3.0, n)])
     cam = config.planner.camera.scaled(64, 48)
     T_W_B = make_transform(np.eye(3), [0.0, 0.0, 1.5])
-    depth = DepthView(np.full((48, 64), 10.0, np.float32), cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px,
-                      T_W_B @ config.planner.camera.T_B_C)
-    inputs = PlannerInputs(p0_W=[0, 0, 1.5], v0_W=[0, 0, 0], a0_W=[0, 0, 0], yaw0_rad=0.0, T_W_B=T_W_B,
-                           goal_W=[4.0, 1.0, 1.5], points_W=wall, depth=depth)
-    plan(inputs, config.planner, rng)
+    # Twice: with writable arrays, and read-only ones as decoded messages deliver them (zero-copy
+    # views), which numba compiles as another type.
+    for writable in (True, False):
+        image, points = np.full((48, 64), 10.0, np.float32), wall.copy()
+        image.flags.writeable = points.flags.writeable = writable
+        depth = DepthView(image, cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, T_W_B @ config.planner.camera.T_B_C)
+        inputs = PlannerInputs(p0_W=[0, 0, 1.5], v0_W=[0, 0, 0], a0_W=[0, 0, 0], yaw0_rad=0.0, T_W_B=T_W_B,
+                               goal_W=[4.0, 1.0, 1.5], points_W=points, depth=depth)
+        plan(inputs, config.planner, rng)
     desc = random_descriptors(n, rng)
     p_B = wall - [0.0, 0.0, 1.5]
     cov = np.tile(np.eye(3) * 1e-4, (n, 1, 1))
