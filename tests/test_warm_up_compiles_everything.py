@@ -18,7 +18,6 @@ _SCRIPT = textwrap.dedent("""
     import numba.core.registry
     from agent.agent_config import AgentConfig
     from agent.warmup import warm_up
-    import agent, protocol
 
     def dispatchers():
         out = {}
@@ -34,7 +33,8 @@ _SCRIPT = textwrap.dedent("""
     from launch_scripts.eval_planning import agent_config
     from launch_scripts.lockstep import LockstepConfig, run_lockstep
     before = dispatchers()
-    run_lockstep(LockstepConfig(world="room", n_agents=3, seed=4, duration_s=4.0, agent=agent_config("aware", None, 100, None)))
+    aware = agent_config("aware", None, 100, None)
+    run_lockstep(LockstepConfig(world="room", n_agents=3, seed=4, duration_s=4.0, agent=aware))
     after = dispatchers()
     print(json.dumps({"before": before, "after": after}))
 """)
