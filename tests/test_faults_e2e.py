@@ -188,19 +188,24 @@ def _check_replays(run_dir: Path, replayer: Replayer) -> None:
 
 
 def _check_rogue(run_dir: Path, rogue: Rogue) -> None:
-    """Every edge to a rogue map was rejected and the honest agents' corrections stayed small."""
+    """Every edge to a rogue map was rejected and the honest agents' corrected estimates stayed
+    accurate (the consensus was not dragged towards the rogue's frame)."""
     assert rogue.sent > 50
-    for name in ("a1", "a2"):
+    stamps, p_true = _truth(run_dir)
+    for k, name in ((1, "a1"), (2, "a2")):  # the world's vehicle index and the agent (a0 restarts)
         comms = _records(run_dir, name, "comm")
-        start = _records(run_dir, name, "start")[0]
-        T0 = np.array(start["T_W_V0"])
         rogue_edges = [e for c in comms for e in c.get("edges", []) if set(e["agents"]) & set(Rogue.IDS)]
         assert rogue_edges, f"{name} never considered the rogue maps"
         assert {e["status"] for e in rogue_edges} <= REJECTED_EDGES, {e["status"] for e in rogue_edges}
         assert any(c.get("status") == "aligned" for c in comms), f"{name} never aligned with an honest neighbour"
-        shifts = [np.linalg.norm(np.array(c["T_W_V_translation_m"]) - T0[:3, 3]) for c in comms
-                  if "T_W_V_translation_m" in c]
-        assert max(shifts) < 0.5, (name, max(shifts))
+        # The corrected estimate (what the agent plans with) against the truth at the same time.
+        # Not the shift of T_W_V's origin: a VIO that failed for a while (a2 at the end of its lane
+        # in one run) needs a yaw correction, which moves the origin of its frame, 12 m away, by
+        # 0.8 m while the estimate moves by centimetres.
+        plans = [p for p in _records(run_dir, name, "plan") if "p_W" in p]
+        at = np.clip(np.searchsorted(stamps, [p["t_ns"] for p in plans]), 0, len(stamps) - 1)
+        err = np.linalg.norm(np.array([p["p_W"] for p in plans]) - p_true[at, k], axis=1)
+        assert err.max() < 0.5, (name, float(err.max()))
 
 
 def _client_mode(argv: list[str], router: str) -> list[str]:
