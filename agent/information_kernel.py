@@ -226,7 +226,9 @@ def _accumulate(npad, R, t, wx, wy, wz, seen, real, v_C, w_C, cam, noise, out):
     a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = a10 = 0.0
     a11 = a12 = a13 = a14 = a15 = a16 = a17 = a18 = a19 = a20 = 0.0
     for s in range(npad):
-        # p_C, with the arithmetic of the visibility test (so the same values).
+        # p_C as the visibility test computes it, written out again because this function has a
+        # licence that one must not have (contraction may round p_C an ulp differently here, which
+        # touches the information at 1e-16 and no count: visibility was decided there).
         dx = wx[s] - tx
         dy = wy[s] - ty
         dz = wz[s] - tz
