@@ -38,6 +38,14 @@ from launch_scripts.cli_common import parse_sets
 from protocol.errors import ConfigError
 from protocol.keys import validate_ident
 
+# Agents run at a lower scheduling priority than the world server (and than PX4 SITL with
+# --px4): the simulated physics and sensors must keep real time, so when one machine cannot
+# serve everything it is the agents that fall behind (and record their missed deadlines), not
+# the world. At equal priority, 8 agents on 2 cores starved the world server: in three 600 s
+# soaks its frames fell up to 60-190 s behind the wall clock, so the agents flew on stale VIO
+# and the soak did not measure a real-time flight. Positive niceness needs no privileges.
+AGENT_NICENESS = 5
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world", default="room", help="world name (room, hallway, outdoor, sparse, wall)")
@@ -226,7 +234,7 @@ def run(plan: Plan, duration_s: float, *, quiet: bool = False, on_started=None, 
             raise RuntimeError(f"the world server did not start; see {group.children['sim'].log_path}")
         say(f"world running (swarm {plan.swarm}, zenoh {plan.zenoh_endpoint}); starting {len(plan.agent_argv)} agents")
         for name, argv in plan.agent_argv.items():
-            group.start(name, argv)
+            group.start(name, argv, niceness=AGENT_NICENESS)
         if on_started is not None:
             on_started(group)
         t0 = time.monotonic()

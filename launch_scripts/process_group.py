@@ -27,7 +27,9 @@ from pathlib import Path
 _PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
+def _die_with_parent(niceness: int = 0) -> None:  # runs in the child between fork and exec
+    if niceness > 0:
+        os.nice(niceness)
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL("libc.so.6", use_errno=True)
@@ -63,7 +65,9 @@ class ProcessGroup:
         self.env = {**os.environ, **(env or {})}
         self.children: dict[str, Child] = {}
 
-    def start(self, name: str, argv: list[str]) -> Child:
+    def start(self, name: str, argv: list[str], *, niceness: int = 0) -> Child:
+        """Start ``argv`` as child ``name``; ``niceness`` > 0 lowers its scheduling priority
+        (unprivileged; see :data:`launch_scripts.cmd_launch.AGENT_NICENESS` for why)."""
         if name in self.children and self.children[name].returncode() is None:
             raise RuntimeError(f"child {name!r} is already running")
         log_path = self.log_dir / f"{name}.log"
@@ -71,7 +75,7 @@ class ProcessGroup:
         try:
             proc = subprocess.Popen(
                 argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                env=self.env, preexec_fn=_die_with_parent,
+                env=self.env, preexec_fn=lambda: _die_with_parent(niceness),
             )
         finally:
             log.close()  # the child holds its own descriptor

@@ -71,3 +71,15 @@ def test_poll_reports_exited_children(tmp_path):
     group.wait(timeout_s=10)
     assert group.poll() == {"quick": 3}
     assert group.running() == []
+
+
+def test_a_child_started_with_niceness_runs_at_that_lower_priority(tmp_path):
+    group = ProcessGroup(tmp_path)
+    try:
+        nice = group.start("nice", [sys.executable, "-c", "import time; time.sleep(30)"], niceness=5)
+        plain = group.start("plain", [sys.executable, "-c", "import time; time.sleep(30)"])
+        base = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, nice.pid) == min(base + 5, 19)
+        assert os.getpriority(os.PRIO_PROCESS, plain.pid) == base
+    finally:
+        group.stop(grace_s=2.0)
