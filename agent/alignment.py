@@ -10,8 +10,8 @@ Pipeline, per call (the agent runtime calls it every communication step, 0.1 s):
    off), then RANSAC verification of the matched points mapped into W through each agent's
    current estimate (:mod:`agent.matching`), then the consistency gate on the relative
    corrections RANSAC found (:class:`GateConfig`, all pairs at once), and the cycle check:
-   the weakest pair of a triangle that does not close is contradicted
-   (:mod:`agent.alignment_cycles`).
+   a triangle of verified pairs that does not close suspects its two weaker pairs, and a
+   suspect that no closing triangle confirms is contradicted (:mod:`agent.alignment_cycles`).
 3. Accepted pairs' inliers are merged into tracks (:mod:`agent.tracks`).
 4. One joint solve over the agents with accepted edges (:mod:`agent.alignment_solver`).
 5. Outputs: corrections and marginal covariances, fused landmarks, singly observed features

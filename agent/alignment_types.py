@@ -58,7 +58,8 @@ class GateConfig:
     ``max_cycle_error_m`` / ``max_cycle_error_rad`` / ``cycle_chi2``: a triangle of verified
     pairs whose closure error is beyond either size bound and whose chi-square (6 dof, under
     the three fits' covariances) exceeds ``cycle_chi2`` does not close, and its two weaker
-    pairs are contradicted (:mod:`agent.alignment_cycles`); ``cycle_chi2 = inf`` turns the
+    pairs are contradicted unless a triangle that closes confirms them
+    (:mod:`agent.alignment_cycles`); ``cycle_chi2 = inf`` turns the
     check off. 35.9: a 1e-6 false alarm rate if the fit covariances were honest; they are
     over-confident (honest closures in a three-agent flight: chi-square median 36, 99th
     percentile 295), so the size bounds decide: there, 99 % of the closures were within 0.20 m
