@@ -64,20 +64,42 @@ def closure_error(pairs: tuple[VerifiedPair, VerifiedPair, VerifiedPair]) -> tup
     ``log(E)^T S^-1 log(E)`` with the first-order covariance of the left perturbation of E,
     ``S = C_ij + Ad(D_ij) C_jk Ad(D_ij)^T + Ad(E) C_ik Ad(E)^T``; ``inf`` if S is singular.
     """
-    ij, jk, ik = pairs
-    D_ij, D_jk, D_ik = (make_transform(p.R, p.t) for p in pairs)
-    E = D_ij @ D_jk @ invert_transform(D_ik)
-    c = 0.5 * (ij.centroid + ik.centroid)
-    shift = float(np.linalg.norm(E[:3, :3] @ c + E[:3, 3] - c))
-    angle = float(np.linalg.norm(so3_log(E[:3, :3])))
-    A_ij, A_E = se3_adjoint(D_ij), se3_adjoint(E)
-    S = ij.cov + A_ij @ jk.cov @ A_ij.T + A_E @ ik.cov @ A_E.T
+    shift, angle, chi2 = closure_errors(list(pairs), np.array([[0, 1, 2]]))
+    return float(shift[0]), float(angle[0]), float(chi2[0])
+
+
+def closure_errors(pairs: list[VerifiedPair], triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`closure_error` of many triangles at once.
+
+    ``triangles (n, 3)``: indices into ``pairs`` of the pairs (i, j), (j, k), (i, k) of each
+    triangle. Returns ``shift_m``, ``angle_rad`` and ``chi2``, each ``(n,)``. Batched because
+    eight agents have 56 triangles per communication step, and one small linear solve each in
+    Python cost a quarter of the alignment.
+    """
+    R = np.stack([p.R for p in pairs])
+    t = np.stack([p.t for p in pairs])
+    centroid = np.stack([p.centroid for p in pairs])
+    cov = np.stack([p.cov for p in pairs])
+    D = make_transform(R, t)
+    q_ij, q_jk, q_ik = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    E = D[q_ij] @ D[q_jk] @ invert_transform(D[q_ik])
+    c = 0.5 * (centroid[q_ij] + centroid[q_ik])
+    moved = np.einsum("nij,nj->ni", E[:, :3, :3], c) + E[:, :3, 3] - c
+    shift = np.sqrt(np.sum(moved * moved, axis=1))
+    angle = np.linalg.norm(so3_log(E[:, :3, :3]), axis=1)
+    A_ij, A_E = se3_adjoint(D[q_ij]), se3_adjoint(E)
+    S = cov[q_ij] + A_ij @ cov[q_jk] @ np.swapaxes(A_ij, 1, 2) + A_E @ cov[q_ik] @ np.swapaxes(A_E, 1, 2)
     xi = se3_log(E)
     try:
-        chi2 = float(xi @ np.linalg.solve(S, xi))
-    except np.linalg.LinAlgError:
-        chi2 = float("inf")
-    chi2 = chi2 if np.isfinite(chi2) else float("inf")
+        chi2 = np.einsum("ni,ni->n", xi, np.linalg.solve(S, xi[..., None])[..., 0])
+    except np.linalg.LinAlgError:  # one singular S: one by one, so that it costs only its own triangle
+        chi2 = np.full(len(triangles), np.inf)
+        for n in range(len(triangles)):
+            try:
+                chi2[n] = xi[n] @ np.linalg.solve(S[n], xi[n])
+            except np.linalg.LinAlgError:
+                pass
+    chi2[~np.isfinite(chi2)] = np.inf
     return shift, angle, chi2
 
 
@@ -93,15 +115,19 @@ def contradicted_pairs(pairs: list[VerifiedPair], max_error_m: float, max_error_
     neighbours: dict[int, set[int]] = {}
     for p in pairs:
         neighbours.setdefault(p.i, set()).add(p.j)
+    triangles = [(q_ij, by_ids[(j, k)], by_ids[(i, k)])
+                 for (i, j), q_ij in by_ids.items()
+                 for k in sorted(neighbours.get(j, set()) & neighbours.get(i, set()))]  # k > j > i
     confirmed: set[int] = set()
     suspects: set[int] = set()
-    for (i, j), q_ij in by_ids.items():
-        for k in sorted(neighbours.get(j, set()) & neighbours.get(i, set())):  # k > j > i
-            tri = (q_ij, by_ids[(j, k)], by_ids[(i, k)])
-            shift, angle, chi2 = closure_error(tuple(pairs[q] for q in tri))
-            if (shift <= max_error_m and angle <= max_error_rad) or chi2 <= chi2_threshold:
-                confirmed.update(tri)
-                continue
-            kept = max(tri, key=lambda q: (pairs[q].n_inliers, -pairs[q].i, -pairs[q].j))
-            suspects.update(set(tri) - {kept})
+    if not triangles:
+        return suspects
+    shift, angle, chi2 = closure_errors(pairs, np.array(triangles, dtype=np.int64))
+    closes = ((shift <= max_error_m) & (angle <= max_error_rad)) | (chi2 <= chi2_threshold)
+    for tri, ok in zip(triangles, closes, strict=True):
+        if ok:
+            confirmed.update(tri)
+            continue
+        kept = max(tri, key=lambda q: (pairs[q].n_inliers, -pairs[q].i, -pairs[q].j))
+        suspects.update(set(tri) - {kept})
     return suspects - confirmed

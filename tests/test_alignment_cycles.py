@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 
 from agent.alignment import align
-from agent.alignment_cycles import VerifiedPair, closure_error, contradicted_pairs
+from agent.alignment_cycles import VerifiedPair, closure_error, closure_errors, contradicted_pairs
 from agent.alignment_types import AgentMapInput, AlignmentConfig, AlignmentStatus, EdgeStatus, GateConfig
 from agent.descriptors import random_descriptors
-from agent.geometry import invert_transform, make_transform, rot_z, se3_exp
+from agent.geometry import invert_transform, make_transform, rot_z, se3_adjoint, se3_exp, se3_log, so3_log
 
 
 def _pair(i, j, D, n, centroid=(0.0, 0.0, 0.0), sigma=1e-3):
@@ -41,6 +41,38 @@ def test_closure_error_is_the_perturbation_of_one_edge(rng):
     off = c + np.array([1.0, 0.0, 0.0])
     shift, _, _ = closure_error((_pair(0, 1, ij, 10, off), _pair(1, 2, jk, 10, off), _pair(0, 2, turn @ ik, 10, off)))
     assert abs(shift - 2 * np.sin(0.15)) < 1e-12
+
+
+def _one_closure(ij, jk, ik):
+    """The closure of one triangle written out plainly, the reference for the batched form."""
+    D_ij, D_jk, D_ik = (make_transform(p.R, p.t) for p in (ij, jk, ik))
+    E = D_ij @ D_jk @ invert_transform(D_ik)
+    c = 0.5 * (ij.centroid + ik.centroid)
+    shift = np.linalg.norm(E[:3, :3] @ c + E[:3, 3] - c)
+    A_ij, A_E = se3_adjoint(D_ij), se3_adjoint(E)
+    S = ij.cov + A_ij @ jk.cov @ A_ij.T + A_E @ ik.cov @ A_E.T
+    xi = se3_log(E)
+    return shift, np.linalg.norm(so3_log(E[:3, :3])), xi @ np.linalg.solve(S, xi)
+
+
+def test_batched_closures_equal_a_loop_over_triangles(rng):
+    pairs = []
+    for q in range(12):
+        A = rng.normal(size=(6, 6))
+        pairs.append(VerifiedPair(0, 1, *(lambda D: (D[:3, :3], D[:3, 3]))(_drift(rng)), 10 + q, rng.normal(0, 3, 3),
+                                  1e-4 * (A @ A.T + np.eye(6))))
+    triangles = rng.integers(0, 12, (40, 3))
+    shift, angle, chi2 = closure_errors(pairs, triangles)
+    for n, tri in enumerate(triangles):
+        ref = _one_closure(*(pairs[q] for q in tri))
+        np.testing.assert_allclose([shift[n], angle[n], chi2[n]], ref, rtol=1e-9, atol=1e-12)
+
+
+def test_a_singular_closure_costs_only_its_own_triangle(rng):
+    good = [_pair(0, 1, _drift(rng), 10), _pair(1, 2, _drift(rng), 10), _pair(0, 2, _drift(rng), 10)]
+    flat = [_pair(0, 1, _drift(rng), 10, sigma=0.0) for _ in range(3)]
+    _, _, chi2 = closure_errors(good + flat, np.array([[0, 1, 2], [3, 4, 5]]))
+    assert np.isfinite(chi2[0]) and chi2[0] > 0 and chi2[1] == np.inf
 
 
 def test_closure_chi2_sums_the_three_fit_covariances():
