@@ -268,14 +268,28 @@ class PlanResult:
 
 
 def _neighbour_views(inputs: PlannerInputs, config: PlannerConfig, t: np.ndarray) -> list[NeighbourViews]:
-    """Each neighbour's camera poses at the candidates' pose times ``t (n, k)`` (held after its end)."""
-    views = []
-    for nb in inputs.neighbours:
-        cam = nb.camera or config.camera
-        T_W_C = camera_poses(nb.trajectory, (t - nb.start_rel_s).reshape(1, -1), nb.yaw_policy, nb.yaw_rad, cam.T_B_C,
-                             config.min_yaw_speed_mps)
-        views.append(NeighbourViews(T_W_C.reshape(*t.shape, 4, 4), cam))
-    return views
+    """Each neighbour's camera poses at the candidates' pose times ``t (n, k)`` (held after its end).
+
+    Neighbours that share a yaw policy and a camera mount are evaluated as one batch (one
+    trajectory per neighbour, each at its own times ``t - start_rel_s``): with seven
+    neighbours, one call per neighbour cost a fifth of a planning step. Every operation is
+    per element, so the poses are those of one call per neighbour.
+    """
+    nbs = inputs.neighbours
+    cams = [nb.camera or config.camera for nb in nbs]
+    groups: dict[tuple, list[int]] = {}
+    for q, (nb, cam) in enumerate(zip(nbs, cams, strict=True)):
+        groups.setdefault((nb.yaw_policy, cam.T_B_C.tobytes()), []).append(q)
+    T_W_C: list[np.ndarray | None] = [None] * len(nbs)
+    flat = t.reshape(1, -1)
+    for (policy, _), members in groups.items():
+        trajs = MinJerkTrajectory.concatenate([nbs[q].trajectory for q in members])
+        times = flat - np.array([nbs[q].start_rel_s for q in members])[:, None]
+        yaw = np.array([nbs[q].yaw_rad for q in members], dtype=float)
+        poses = camera_poses(trajs, times, policy, yaw, cams[members[0]].T_B_C, config.min_yaw_speed_mps)
+        for row, q in enumerate(members):
+            T_W_C[q] = poses[row].reshape(*t.shape, 4, 4)
+    return [NeighbourViews(T, cam) for T, cam in zip(T_W_C, cams, strict=True)]
 
 
 def score_trajectories(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig,

@@ -442,3 +442,33 @@ def test_obstacle_clearance_grows_with_the_tracking_error_beyond_the_depth_margi
     assert bool(check_trajectories(path, replace(base, tracking_error_m=0.3), CFG)["static"][0])  # not added
     with pytest.raises(InputError, match="tracking_error_m"):
         replace(base, tracking_error_m=-0.1)
+
+
+def test_neighbour_views_in_batches_equal_one_call_per_neighbour(rng):
+    from agent.attitude import camera_poses
+    from agent.camera import CameraConfig
+    from agent.planner import _neighbour_views
+
+    cfg = PlannerConfig()
+    tilted = replace(cfg.camera, pitch_down_rad=0.3, mount_position_B_m=(0.1, 0.0, 0.05))
+    assert isinstance(tilted, CameraConfig)
+    nbs = []
+    for q in range(7):
+        p0 = rng.uniform(-5, 5, 3)
+        # Moving, hovering (held yaw at low speed) and ended (start far in the past) neighbours.
+        pf = p0 if q == 3 else p0 + rng.uniform(-3, 3, 3)
+        traj = MinJerkTrajectory.from_boundary(p0, rng.normal(0, 0.5, 3), [0, 0, 0], [pf], rng.uniform(1, 3))
+        nbs.append(Neighbour(f"n{q}", traj, -5.0 if q == 5 else rng.uniform(-0.5, 0.0),
+                             (YawPolicy.HOLD, YawPolicy.VELOCITY)[q % 2], rng.uniform(-3, 3),
+                             camera=tilted if q in (2, 6) else None))
+    inputs = PlannerInputs([0, 0, 1.5], [0, 0, 0], [0, 0, 0], 0.0, np.eye(4), [5, 0, 1.5], rng.uniform(-5, 5, (50, 3)),
+                           None, tuple(nbs))
+    t = np.sort(rng.uniform(0, 3, (20, 10)), axis=1)
+    views = _neighbour_views(inputs, cfg, t)
+    assert len(views) == 7
+    for nb, view in zip(nbs, views, strict=True):
+        cam = nb.camera or cfg.camera
+        one = camera_poses(nb.trajectory, (t - nb.start_rel_s).reshape(1, -1), nb.yaw_policy, nb.yaw_rad, cam.T_B_C,
+                           cfg.min_yaw_speed_mps)
+        np.testing.assert_array_equal(view.T_W_C, one.reshape(20, 10, 4, 4))
+        assert view.camera is cam
