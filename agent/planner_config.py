@@ -68,8 +68,11 @@ class SafetyConfig:
     ``tracking_margin_max_m``: the clearance to depth returns and remembered surfaces grows by the
     vehicle's current tracking error (``PlannerInputs.tracking_error_m``: how far the measured
     position is from the reference state a plan starts from), up to this much: the path is
-    checked where it is planned, the vehicle flies it offset by that error (0, the default: never;
-    docs/planner.md has the trade-off measured so far).
+    checked where it is planned, the vehicle flies it offset by that error. The default, 0.15 m,
+    with the 0.15 m depth margin covers every error up to the agent's
+    ``tracking_error_threshold_m`` (0.3 m), beyond which a replan starts from the measured state
+    anyway (docs/planner.md has the measurements: most obstacle collisions of Table III were
+    such offsets after a hard brake).
     """
 
     vehicle_radius_m: float = 0.25
@@ -81,7 +84,7 @@ class SafetyConfig:
     separation_margin_min_m: float = 0.1
     collision_spacing_m: float = 0.1
     half_spaces: tuple[HalfSpace, ...] = (HalfSpace(),)
-    tracking_margin_max_m: float = 0.0
+    tracking_margin_max_m: float = 0.15
 
     def __post_init__(self) -> None:
         require(self.vehicle_radius_m >= 0.0, "vehicle_radius_m", "must be >= 0")

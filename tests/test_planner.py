@@ -434,14 +434,23 @@ def test_obstacle_clearance_grows_with_the_tracking_error_beyond_the_depth_margi
     path = MinJerkTrajectory.from_boundary([0.0, 0.0, 1.5], [1.0, 0, 0], [0, 0, 0], [[4.5, 0.0, 1.5]], 3.0,
                                            vf=[[1.0, 0, 0]], af=[[0, 0, 0]])
     base = _inputs([0, 0, 1.5], 0.0, [20, 0, 1.5], pts, beside, v0=[1.0, 0, 0])
-    on = replace(CFG, safety=replace(CFG.safety, tracking_margin_max_m=0.15))
-    verdict = {err: bool(check_trajectories(path, replace(base, tracking_error_m=err), on)["static"][0])
+    assert CFG.safety.tracking_margin_max_m == 0.15  # on by default (see docs/planner.md)
+    verdict = {err: bool(check_trajectories(path, replace(base, tracking_error_m=err), CFG)["static"][0])
                for err in (0.0, 0.1, 0.3, 5.0)}
     assert verdict == {0.0: True, 0.1: True, 0.3: False, 5.0: False}
-    assert CFG.safety.tracking_margin_max_m == 0.0  # off by default (see docs/planner.md)
-    assert bool(check_trajectories(path, replace(base, tracking_error_m=0.3), CFG)["static"][0])  # not added
+    off = replace(CFG, safety=replace(CFG.safety, tracking_margin_max_m=0.0))
+    assert bool(check_trajectories(path, replace(base, tracking_error_m=0.3), off)["static"][0])  # not added
     with pytest.raises(InputError, match="tracking_error_m"):
         replace(base, tracking_error_m=-0.1)
+
+
+def test_the_default_clearance_covers_every_error_a_plan_starts_from_the_reference_with():
+    # Beyond the threshold a replan starts from the measured state (no offset to cover).
+    from agent.agent_config import AgentConfig
+
+    cfg = AgentConfig()
+    s = cfg.planner.safety
+    assert s.depth_margin_m + s.tracking_margin_max_m == pytest.approx(cfg.behaviour.tracking_error_threshold_m)
 
 
 def test_neighbour_views_in_batches_equal_one_call_per_neighbour(rng):
