@@ -399,10 +399,14 @@ class QuadrotorFleet:
         tilt_W = axis_W * (angle / np.maximum(sin_a, 1e-12))[:, None]
         yaw_now = np.arctan2(self.R[:, 1, 0], self.R[:, 0, 0])
         yaw_err = (self.yaw_sp - yaw_now + math.pi) % (2 * math.pi) - math.pi
-        # Heading is measured about the world z; its body-frame axis is R^T e_z (third row of R).
+        # The heading error is corrected about the body z, the thrust axis, so that turning does
+        # not swing the tilt (and the thrust's horizontal part) around the world z; only the yaw
+        # rate feed-forward is applied about the world z, whose body-frame axis is R^T e_z (the
+        # third row of R), as PX4 does.
         e_z_B = self.R[:, 2, :]
         w_cmd = self._katt_rp * np.einsum("nji,nj->ni", self.R, tilt_W)
-        w_cmd += (self._katt_yaw * yaw_err + cmd.rate)[:, None] * e_z_B
+        w_cmd += cmd.rate[:, None] * e_z_B
+        w_cmd[:, 2] += self._katt_yaw * yaw_err
         np.clip(w_cmd, -self._rate_max, self._rate_max, out=w_cmd)
         return f_cmd, w_cmd
 

@@ -120,11 +120,14 @@ def _substep(i, j, par, gains, cmd_f, cmd_b, noise, p, v, R, w, f, a, gust, thru
     tl0, tl1, tl2 = ax0 * sc, ax1 * sc, ax2 * sc
     yaw_now = math.atan2(R[i, 1, 0], R[i, 0, 0])
     yaw_err = (yaw_sp[i] - yaw_now + math.pi) % (2 * math.pi) - math.pi
-    yaw_term = par[KATT_YAW] * yaw_err + cmd_f[i, 10]
+    yaw_fb = par[KATT_YAW] * yaw_err  # about the body z (the thrust axis), as PX4 mixes it
+    yaw_ff = cmd_f[i, 10]  # the rate feed-forward about the world z, as PX4 applies it
     armed = cmd_b[i, 11] != 0
     for k in range(3):
         wc = par[KATT_RP] * (R[i, 0, k] * tl0 + R[i, 1, k] * tl1 + R[i, 2, k] * tl2)
-        wc += yaw_term * R[i, 2, k]
+        wc += yaw_ff * R[i, 2, k]
+        if k == 2:
+            wc += yaw_fb
         wc = _clip(wc, -gains[4, k], gains[4, k])
         if not armed:
             wc = 0.0

@@ -234,3 +234,22 @@ def test_bad_setpoints_and_params_are_rejected():
         QuadrotorParams(physics_rate_hz=100.0)
     with pytest.raises(ConfigError, match="thrust_max_mps2"):
         QuadrotorParams(thrust_max_mps2=9.0)
+
+
+def test_a_yaw_step_in_steady_wind_does_not_move_the_vehicle():
+    # Hovering against a wind needs a tilt. PX4 corrects a heading error about the thrust axis
+    # (its reduced attitude keeps the tilt first), so turning on the spot does not swing the tilt
+    # around the world z and push the vehicle off its hold; only the rate feed-forward is applied
+    # about the world z. Correcting about the world z instead moved it 8.5 cm more here.
+    params = QuadrotorParams(wind_mean_mps=(3.0, 0.0, 0.0))
+    p0 = np.array([0.0, 0.0, 1.5])
+    q = hovering(p0, params=params)
+    for _ in range(1500):
+        s = q.step(0.02, Setpoint.hold(p0, 0.0), True)
+    settled = float(np.linalg.norm(s.p_W - p0))
+    worst = 0.0
+    for _ in range(200):
+        s = q.step(0.02, Setpoint.hold(p0, math.pi - 1e-3), True)
+        worst = max(worst, float(np.linalg.norm(s.p_W - p0)))
+    assert abs(s.yaw_rad - (math.pi - 1e-3)) < 0.02
+    assert worst < settled + 0.01
