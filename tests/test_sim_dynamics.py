@@ -253,3 +253,23 @@ def test_a_yaw_step_in_steady_wind_does_not_move_the_vehicle():
         worst = max(worst, float(np.linalg.norm(s.p_W - p0)))
     assert abs(s.yaw_rad - (math.pi - 1e-3)) < 0.02
     assert worst < settled + 0.01
+
+
+def test_turning_while_braking_does_not_push_the_vehicle_sideways():
+    # A brake tilts the vehicle back; a heading correction about the world z would swing that
+    # tilt sideways (0.24 m of lateral error from 1.8 m/s with a 180-degree turn, measured).
+    from agent.brake import stop_trajectories
+
+    v0 = 1.8
+    stop = stop_trajectories([0.0, 0.0, 1.5], [v0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.6])
+    q = hovering([-3.0 * v0, 0.0, 1.5])
+    for k in range(150):  # cruise into the brake's start state
+        t = k * 0.02
+        s = q.step(0.02, Setpoint(p_W=np.array([v0 * (t - 3.0), 0.0, 1.5]), v_W=np.array([v0, 0.0, 0.0]),
+                                  a_W=np.zeros(3), yaw_rad=0.0), True)
+    lateral = 0.0
+    for k in range(150):
+        p, v, a = (x[0] for x in stop.sample_clamped(k * 0.02))
+        s = q.step(0.02, Setpoint(p_W=p, v_W=v, a_W=a, yaw_rad=math.pi - 1e-3), True)
+        lateral = max(lateral, abs(float(s.p_W[1])))
+    assert lateral < 0.05
