@@ -10,8 +10,9 @@ inner rate loop). Around it runs the cascade of PX4's multicopter position contr
 3. thrust vector ``a_sp + g e_z`` with the tilt limited to ``tilt_max_rad`` and the horizontal
    part cut first when the thrust saturates (vertical priority), plus the yaw setpoint;
 4. attitude P, tilt first as in PX4 (the shortest arc from body z to the desired z, plus the
-   heading error about world z), giving a body-rate setpoint (with yaw-rate feed-forward)
-   clipped to the rate limits;
+   heading error corrected about the body z, the thrust axis, so that turning does not swing
+   the tilt around), giving a body-rate setpoint (with the yaw-rate feed-forward about the
+   world z, as PX4 applies it) clipped to the rate limits;
 5. first-order rate response and first-order thrust response, within ``[f_min, f_max]``.
 
 One design choice differs from PX4 on purpose: the attitude setpoint tilts along the full
