@@ -38,7 +38,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from agent.alignment_cycles import VerifiedPair, contradicted_pairs
+from agent.alignment_cycles import VerifiedPair, contradicted_pairs, mahalanobis_sq
 from agent.alignment_inputs import CheckedAgent, check_input, order_inputs
 from agent.alignment_jit import Backend, use_kernels
 from agent.alignment_kernel_ops import warm_up_solver
@@ -100,22 +100,12 @@ def _gate(pending: list, valid: list[CheckedAgent], cfg: AlignmentConfig) -> lis
     moved = np.einsum("pij,pj->pi", T[:, :3, :3], centroid) + T[:, :3, 3] - centroid
     shift = np.sqrt(np.sum(moved * moved, axis=1))
     angle = np.sqrt(np.sum(delta[:, 3:] * delta[:, 3:], axis=1))
-    try:
-        chi2 = np.einsum("pi,pi->p", delta, np.linalg.solve(C, delta[..., None])[..., 0])
-    except np.linalg.LinAlgError:  # one singular sum: the pairs one by one
-        chi2 = np.array([_chi2_or_inf(C[q], delta[q]) for q in range(P)])
+    chi2 = mahalanobis_sq(C, delta)
     g = cfg.gate
     ok = (shift <= g.max_correction_m) & (angle <= g.max_correction_rad)
     if g.chi2_threshold is not None:
         ok &= chi2 <= g.chi2_threshold
     return [(bool(ok[q]), float(shift[q]), float(angle[q]), float(chi2[q])) for q in range(P)]
-
-
-def _chi2_or_inf(C: np.ndarray, delta: np.ndarray) -> float:
-    try:
-        return float(delta @ np.linalg.solve(C, delta))
-    except np.linalg.LinAlgError:
-        return float("inf")
 
 
 def _match_and_verify(a: CheckedAgent, b: CheckedAgent, cfg: AlignmentConfig):

@@ -90,17 +90,27 @@ def closure_errors(pairs: list[VerifiedPair], triangles: np.ndarray) -> tuple[np
     A_ij, A_E = se3_adjoint(D[q_ij]), se3_adjoint(E)
     S = cov[q_ij] + A_ij @ cov[q_jk] @ np.swapaxes(A_ij, 1, 2) + A_E @ cov[q_ik] @ np.swapaxes(A_E, 1, 2)
     xi = se3_log(E)
-    try:
-        chi2 = np.einsum("ni,ni->n", xi, np.linalg.solve(S, xi[..., None])[..., 0])
-    except np.linalg.LinAlgError:  # one singular S: one by one, so that it costs only its own triangle
-        chi2 = np.full(len(triangles), np.inf)
-        for n in range(len(triangles)):
-            try:
-                chi2[n] = xi[n] @ np.linalg.solve(S[n], xi[n])
-            except np.linalg.LinAlgError:
-                pass
+    chi2 = mahalanobis_sq(S, xi)
     chi2[~np.isfinite(chi2)] = np.inf
     return shift, angle, chi2
+
+
+def mahalanobis_sq(C: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``x_n^T C_n^-1 x_n`` for ``C (n, d, d)`` and ``x (n, d)``, ``(n,)``; ``inf`` where ``C_n`` is singular.
+
+    One batched solve; only if some ``C_n`` is singular, one by one, so that it costs only its
+    own entry (shared by the pair gate of :mod:`agent.alignment` and the cycle closures).
+    """
+    try:
+        return np.einsum("ni,ni->n", x, np.linalg.solve(C, x[..., None])[..., 0])
+    except np.linalg.LinAlgError:
+        out = np.full(len(x), np.inf)
+        for n in range(len(x)):
+            try:
+                out[n] = x[n] @ np.linalg.solve(C[n], x[n])
+            except np.linalg.LinAlgError:
+                pass
+        return out
 
 
 def contradicted_pairs(pairs: list[VerifiedPair], max_error_m: float, max_error_rad: float,
