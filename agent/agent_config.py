@@ -42,8 +42,10 @@ class LoopConfig:
 
     ``comm_rate_hz``: publish the own map and align (10 Hz, as the paper's communication
     step). ``plan_period_s``: receding horizon (0.1 s: execute 0.1 s, then replan).
-    ``plan_budget_s``: a planning step that takes longer is discarded and logged, and the
-    previous trajectory continues. ``setpoint_rate_hz``: MAVLink setpoint stream.
+    ``plan_budget_s``: a planning step that takes longer is logged and discarded, and the
+    previous trajectory continues, unless the step found that trajectory unsafe (a brake, or a
+    new plan replacing a trajectory that failed its checks: adopted late, see
+    :meth:`agent.core.AgentCore.commit_late`). ``setpoint_rate_hz``: MAVLink setpoint stream.
     ``status_rate_hz``: AgentStatus messages. ``align_cpu_share``: the map is shared at
     ``comm_rate_hz``, and aligned at that rate too unless an alignment takes more than this
     share of the time: then alignments are spaced to ``duration / share`` (a swarm of many

@@ -579,12 +579,15 @@ class AgentCore:
             record["decision"] = Decision.KEEP.value  # still braking
             return PlanProposal(now_ns, Decision.KEEP, None, record, result), (p, yaw)
         if active is None or active.kind is PlanKind.PLANNED or float(np.linalg.norm(v)) > 0.05:
-            new = ActivePlan(brake_trajectory(p, v, a, self.config.planner.limits), now_ns, YawPolicy.HOLD, yaw,
-                             self._next_seq("plan"), PlanKind.BRAKE)
+            new = self._brake_plan(now_ns, p, v, a, yaw)
             record["decision"] = Decision.BRAKE.value
             self.counters[counter] += 1
             return PlanProposal(now_ns, Decision.BRAKE, new, record, result), (p, yaw)
         return None, (p, yaw)
+
+    def _brake_plan(self, now_ns: int, p, v, a, yaw: float) -> ActivePlan:
+        return ActivePlan(brake_trajectory(p, v, a, self.config.planner.limits), now_ns, YawPolicy.HOLD, yaw,
+                          self._next_seq("plan"), PlanKind.BRAKE)
 
     def _face_goal(self, now_ns: int, est, record: dict, result: PlanResult) -> PlanProposal:
         """Brake to rest, then turn in place towards the goal (see :meth:`_should_face_goal`)."""
@@ -635,6 +638,43 @@ class AgentCore:
         self.counters["plan_overrun"] += 1
         self._set_health(HealthFlags.PLAN_OVERRUN, True)
         return None if self.active is None else self.active.to_message(self.id)
+
+    def commit_late(self, proposal: PlanProposal, now_ns: int) -> TrajectoryPlan | None:
+        """A proposal that came after the step's budget, at ``now_ns``.
+
+        Normally it is discarded (:meth:`discard`): its start state is a reference that the
+        vehicle has since flown past, and the previous trajectory is still valid. Two proposals
+        are adopted anyway, because the step found the previous trajectory *unsafe*, and flying
+        on along it for another step (or, under sustained overload, for many) is what brings a
+        vehicle into the obstacle it just saw:
+
+        * a **brake**: rebuilt from the current trajectory's reference at ``now_ns``, so the
+          stop starts from where the setpoints are now, not from where they were at the step's
+          start;
+        * a **new plan** that replaces a planned trajectory whose remaining part failed the
+          checks: adopted as planned (every check holds along it from its start; the vehicle's
+          setpoint jumps by the two trajectories' divergence over the overrun, a few
+          centimetres).
+
+        Returns the plan to publish, as :meth:`commit`. ``proposal.record`` gets ``late_commit``.
+        """
+        active = self.active
+        current_invalid = (active is not None and active.kind is PlanKind.PLANNED and proposal.result is not None
+                           and proposal.result.incumbent_total is None)
+        if proposal.decision is Decision.BRAKE and proposal.plan is not None:
+            p, v, a, yaw = active.reference(now_ns) if active is not None else proposal.plan.reference(now_ns)
+            late = PlanProposal(now_ns, Decision.BRAKE, self._brake_plan(now_ns, p, v, a, yaw), proposal.record,
+                                proposal.result)
+        elif proposal.decision is Decision.NEW and current_invalid:
+            late = proposal
+        else:
+            return self.discard(proposal)
+        proposal.record["late_commit"] = True
+        self.counters["plan_late_commit"] += 1
+        self._set_health(HealthFlags.PLAN_OVERRUN, True)
+        msg = self.commit(late)
+        self._set_health(HealthFlags.PLAN_OVERRUN, True)  # commit clears it; this step did overrun
+        return msg
 
     # --- execution and status -------------------------------------------------------------
 

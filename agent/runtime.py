@@ -12,7 +12,9 @@ Threads:
   planning (every 0.1 s), status (1 Hz), and before each of them ingest (the newest of each
   kind from the inbox) and the vehicle phases (take off when VIO and depth arrive, land at the
   goal, end when landed; at least at 20 Hz). A planning
-  step that overruns its budget is discarded and logged; the previous trajectory continues.
+  step that overruns its budget is logged and, as a rule, discarded: the previous trajectory
+  continues. A late brake, or a late new plan that replaces a trajectory the step found unsafe,
+  is adopted all the same (:meth:`agent.core.AgentCore.commit_late`).
 
 Times are wall-clock nanoseconds (``time.time_ns``), the clock the VIO stamps and every
 trajectory use; agents on several machines need synchronised clocks (PTP/NTP), as the paper
@@ -377,12 +379,14 @@ class AgentRuntime:
         proposal = core.propose_plan(now)
         elapsed = time.perf_counter() - t0
         overrun = elapsed > self.o.config.loops.plan_budget_s
-        msg = core.discard(proposal) if overrun else core.commit(proposal)
+        msg = core.commit_late(proposal, time.time_ns()) if overrun else core.commit(proposal)
         if msg is not None and proposal.decision.value != "skip":
             transport.publish(msg)
         if overrun:
-            log.warning("%s: planning step took %.1f ms (budget %.0f ms); the previous trajectory continues",
-                        self.o.agent, elapsed * 1e3, self.o.config.loops.plan_budget_s * 1e3)
+            what = "adopted anyway (" + proposal.decision.value + ")" if proposal.record.get("late_commit") \
+                else "the previous trajectory continues"
+            log.warning("%s: planning step took %.1f ms (budget %.0f ms); %s",
+                        self.o.agent, elapsed * 1e3, self.o.config.loops.plan_budget_s * 1e3, what)
         self.plan_deadline_misses += int(overrun)
         self.record.write("plan", duration_ms=elapsed * 1e3, overrun=overrun, late_ms=late_s * 1e3,
                           missed_slots=missed, plan_age_s=ages, **proposal.record)

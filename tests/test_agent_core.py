@@ -180,6 +180,68 @@ def test_brakes_to_rest_when_nothing_is_free():
     assert core.status(2 * S).health & 128  # NO_FEASIBLE_PLAN
 
 
+def test_a_late_brake_is_adopted_from_the_reference_at_commit_time():
+    """A step that overran its budget and found nothing safe: flying on along the trajectory it
+    just found unsafe is what took a vehicle into the room's block under CPU load (e2e, session
+    8). The brake is adopted all the same, starting from the setpoints' state when it lands."""
+    scene = WallScene()
+    core = flying_core(scene)
+    for k in range(10):
+        step(core, scene, 2 * S + k * S // 10, 1 + k)
+    flying = core.active
+    t = 3 * S
+    p, v, _, yaw = flying.reference(t)
+    assert flying.kind is PlanKind.PLANNED and np.linalg.norm(v) > 0.3  # moving: the start state matters
+    core.on_vio(scene.vio("a0", pose(*p, yaw), t, 11, v_W=v), t)
+    core.on_depth(scene.free_depth("a0", t, 11, depth_m=0.3), t)  # a wall right in front
+    prop = core.propose_plan(t)
+    assert prop.decision is Decision.BRAKE
+    late = t + 130_000_000  # the step took 130 ms
+    core.commit_late(prop, late)
+    assert core.active.kind is PlanKind.BRAKE and core.active is not prop.plan
+    p_late, v_late, a_late, _ = flying.reference(late)
+    brake = core.active.trajectory
+    np.testing.assert_allclose(brake.p0[0], p_late, atol=1e-9)
+    np.testing.assert_allclose(brake.v0[0], v_late, atol=1e-9)
+    np.testing.assert_allclose(brake.a0[0], a_late, atol=1e-9)
+    assert core.active.reference(late)[0] == pytest.approx(p_late)  # no jump in the setpoints
+    assert prop.record["late_commit"] and core.counters["plan_late_commit"] == 1
+    assert core.status(late).health & 256  # PLAN_OVERRUN
+
+
+def test_a_late_new_plan_is_discarded_while_the_current_one_is_valid_and_adopted_when_not():
+    scene = WallScene(seed=3)
+    config = AgentConfig()
+    core = flying_core(scene, goal=(4.5, 2.0, 1.5), seed=7, config=config)
+    for k in range(40):  # a step where a new plan beats a still-valid current one
+        t = 2 * S + k * S // 10
+        if core.active is not None:
+            p, v, _, yaw = core.active.reference(t)
+            core.on_vio(scene.vio("a0", pose(*p, yaw), t, k + 1, v_W=v), t)
+        core.on_depth(scene.free_depth("a0", t, k + 1), t)
+        prop = copy.deepcopy(core).propose_plan(t)
+        if prop.decision is Decision.NEW and prop.record["current_total"] is not None:
+            break
+        core.commit(core.propose_plan(t))
+    else:
+        pytest.fail("no step where a new plan beat a valid current one")
+    valid = copy.deepcopy(core)
+    prop = valid.propose_plan(t)
+    assert prop.decision is Decision.NEW and prop.record["current_total"] is not None
+    before = valid.active
+    valid.commit_late(prop, t + 130_000_000)
+    assert valid.active is before and "late_commit" not in prop.record  # the previous one continues
+    assert valid.counters["plan_overrun"] == 1
+    # The same step with the current trajectory's remaining part no longer valid (here: a tail
+    # shorter than min_remaining_s is not defended): the late plan replaces it.
+    short = copy.deepcopy(core)
+    short.config = replace(config, behaviour=replace(config.behaviour, min_remaining_s=1e3))
+    prop = short.propose_plan(t)
+    assert prop.decision is Decision.NEW and prop.record["current_total"] is None
+    short.commit_late(prop, t + 130_000_000)
+    assert short.active is prop.plan and prop.record["late_commit"]
+
+
 def test_a_neighbour_blocking_every_candidate_at_the_end_of_the_plan_makes_it_turn_not_hold():
     """Every candidate heads into a neighbour hovering ahead: once the plan is over (its tail is
     no longer defended), brake, then turn to look elsewhere rather than hold for ever."""
