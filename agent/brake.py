@@ -52,6 +52,39 @@ def stop_trajectories(p0_W, v0_W, a0_W, durations_s) -> MinJerkTrajectory:
     return MinJerkTrajectory(rep(p0), rep(v0), rep(a0), np.zeros((k, 3)), beta, gamma, T[:, 0])
 
 
+def stops_from(p0_W, v0_W, a0_W, durations_s) -> MinJerkTrajectory:
+    """Minimum-jerk stops (as :func:`stop_trajectories`) from ``n`` start states, one each.
+
+    ``p0_W, v0_W, a0_W``: ``(n, 3)`` (W); ``durations_s``: ``(n,)`` (s, > 0).
+    """
+    p0, v0, a0 = (np.asarray(x, dtype=float).reshape(-1, 3) for x in (p0_W, v0_W, a0_W))
+    T = np.asarray(durations_s, dtype=float).reshape(-1, 1)
+    if not np.all(T > 0.0):
+        raise InputError("durations_s", "every duration must be positive")
+    beta = (12.0 * v0 + 6.0 * a0 * T) / T**3
+    gamma = -(6.0 * v0 + 4.0 * a0 * T) / T**2
+    return MinJerkTrajectory(p0, v0, a0, np.zeros_like(p0), beta, gamma, T[:, 0])
+
+
+def terminal_stops(traj: MinJerkTrajectory, decel_mps2: float, overshoot_s: float) -> MinJerkTrajectory:
+    """The stop that follows each trajectory's end, as the vehicle would fly it: ``(n,)`` batch.
+
+    A minimum-jerk stop from each end state ``(p, v, a)(T)`` of duration
+    ``1.5 |v| / decel_mps2 + 2 overshoot_s``: its peak deceleration (mid-way) is at most
+    ``decel_mps2`` and it covers ``0.75 |v|^2 / decel_mps2 + overshoot_s |v|`` (from constant
+    velocity), the stop itself plus the way a lagging vehicle overshoots a commanded stop
+    (0.16 m from 1 m/s, 0.32 m from 2 m/s for the simulated PX4-like vehicle flying
+    :func:`brake_trajectory`, measured in tests/test_terminal_stop.py). A trajectory that ends
+    at rest gets a stop of ``2 overshoot_s`` that stays where it ended.
+    """
+    if not decel_mps2 > 0.0 or not overshoot_s >= 0.0:
+        raise InputError("decel_mps2", "need decel_mps2 > 0 and overshoot_s >= 0")
+    p, v, a = traj.final_state()
+    speed = np.linalg.norm(v, axis=1)
+    T = np.maximum(1.5 * speed / decel_mps2 + 2.0 * overshoot_s, 1e-3)
+    return stops_from(p, v, a, T)
+
+
 def brake_trajectory(p0_W, v0_W, a0_W, limits: DynamicLimits, *, min_duration_s: float = 0.05,
                      max_duration_s: float = 10.0, gravity_W=GRAVITY_W) -> MinJerkTrajectory:
     """The shortest input-feasible stop from ``(p0, v0, a0)`` (each ``(3,)``, W), as one trajectory.

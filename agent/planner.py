@@ -5,10 +5,11 @@
 ``k_goal R_goal + k_perc_eff R_perc`` (:mod:`agent.rewards`; ``k_perc_eff`` tapers near the
 goal, see :mod:`agent.planner_config`), and returns the highest-scoring one that is
 dynamically feasible (speed limits and the T-RO input test), position feasible (half-spaces,
-with the vehicle radius as margin), free in the depth image and clear of every neighbour by
-``d_safe`` -- exactly the candidate that Algorithm 1 would keep after seeing the same set (ties
-go to the lower index). If none passes the result says so; the runtime then brakes to hover
-(:func:`agent.brake.brake_trajectory`).
+with the vehicle radius as margin), free in the depth image, with room to stop after its end
+(``SafetyConfig.stop_check``: the stop that follows it passes the half-space and depth checks
+too), and clear of every neighbour by ``d_safe`` -- exactly the candidate that Algorithm 1
+would keep after seeing the same set (ties go to the lower index). If none passes the result
+says so; the runtime then brakes to hover (:func:`agent.brake.brake_trajectory`).
 
 Checks run lazily by default (``CheckStrategy.LAZY``): on the best candidates in descending
 reward, in chunks of ``first_check_chunk`` that double in size, each chunk as a cascade (each
@@ -36,6 +37,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.attitude import camera_poses, sample_poses
+from agent.brake import terminal_stops
 from agent.camera import CameraConfig
 from agent.candidates import goal_candidates, sample_candidates
 from agent.collision import DepthView, inter_agent_clear, peak_speed, static_free
@@ -421,10 +423,18 @@ class _Checks:
         s = self.config.safety
         # The depth margin covers tracking errors up to its size; beyond it the clearance grows.
         margin = min(max(s.depth_margin_m, self.inputs.tracking_error_m), s.depth_margin_m + s.tracking_margin_max_m)
-        ok = static_free(self.cands.take(idx), self.inputs.depth, self.inputs.p0_W, vehicle_radius_m=s.vehicle_radius_m,
-                         depth_margin_m=margin, start_free_radius_m=s.start_free_radius_m,
-                         spacing_m=s.collision_spacing_m, speed_bound=self.speed_bound[idx],
-                         remembered=self.remembered)
+        common = dict(vehicle_radius_m=s.vehicle_radius_m, depth_margin_m=margin,
+                      start_free_radius_m=s.start_free_radius_m, spacing_m=s.collision_spacing_m,
+                      remembered=self.remembered)
+        sub = self.cands.take(idx)
+        ok = static_free(sub, self.inputs.depth, self.inputs.p0_W, speed_bound=self.speed_bound[idx], **common)
+        if s.stop_check and ok.any():
+            # Room to stop after the end (see SafetyConfig): the same checks on the stop that follows.
+            stops = terminal_stops(sub.take(ok), s.stop_decel_mps2, s.stop_overshoot_s)
+            tail_ok = position_feasible(stops, s.half_spaces, s.vehicle_radius_m)
+            if tail_ok.any():
+                tail_ok[tail_ok] = static_free(stops.take(tail_ok), self.inputs.depth, self.inputs.p0_W, **common)
+            ok[ok] = tail_ok
         self._mark(self.static, idx, ok)
         return ok
 

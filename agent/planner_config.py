@@ -73,6 +73,15 @@ class SafetyConfig:
     ``tracking_error_threshold_m`` (0.3 m), beyond which a replan starts from the measured state
     anyway (docs/planner.md has the measurements: most obstacle collisions of Table III were
     such offsets after a hard brake).
+    ``stop_check``: every trajectory must also leave room to stop after its end: the stop that
+    would follow it (:func:`agent.brake.terminal_stops`: peak deceleration ``stop_decel_mps2``,
+    plus ``stop_overshoot_s`` times the end speed for the vehicle's lag) passes the same depth,
+    memory and half-space checks. Candidates end at full speed (free end velocity), so without it
+    a candidate may end 0.4 m short of a wall at 2 m/s: collision-free over its duration, but a
+    state from which no later plan can stop in time, and a planning step that runs late (a busy
+    CPU) then brakes into the wall (seen in the room world, session 8). The defaults cover what
+    the simulated PX4-like vehicle needs to stop from the agent's own brake, measured in
+    tests/test_terminal_stop.py.
     """
 
     vehicle_radius_m: float = 0.25
@@ -85,6 +94,9 @@ class SafetyConfig:
     collision_spacing_m: float = 0.1
     half_spaces: tuple[HalfSpace, ...] = (HalfSpace(),)
     tracking_margin_max_m: float = 0.15
+    stop_check: bool = True
+    stop_decel_mps2: float = 8.0
+    stop_overshoot_s: float = 0.2
 
     def __post_init__(self) -> None:
         require(self.vehicle_radius_m >= 0.0, "vehicle_radius_m", "must be >= 0")
@@ -97,6 +109,8 @@ class SafetyConfig:
                 "must be in [0, separation_margin_max_m]")
         require(self.collision_spacing_m > 0.0, "collision_spacing_m", "must be positive")
         require(self.tracking_margin_max_m >= 0.0, "tracking_margin_max_m", "must be >= 0")
+        require(self.stop_decel_mps2 > 0.0, "stop_decel_mps2", "must be positive")
+        require(self.stop_overshoot_s >= 0.0, "stop_overshoot_s", "must be >= 0")
 
 
 class CheckStrategy(enum.Enum):
