@@ -56,6 +56,11 @@ def _flying_since_ns(run_dir: Path, agent: str) -> int | None:
     return next((p["t_ns"] for p in _phases(run_dir, agent) if p.get("mode") == "flying"), None)
 
 
+def _aligned_with_since(run_dir: Path, agent: str, other: str, since_ns: int) -> bool:
+    """``agent`` aligned with ``other``'s map after ``since_ns`` (it receives that map again)."""
+    return any(c["t_ns"] > since_ns and other in c.get("neighbours", []) for c in _records(run_dir, agent, "comm"))
+
+
 def _truth(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     """(stamps (k,), true positions (k, n, 3)) of the world's frames, in stamp order."""
     frames = list(read_records(run_dir / "sim.jsonl", "frame"))
@@ -116,7 +121,12 @@ def test_restart_link_drop_replays_and_a_rogue_in_one_flight(tmp_path):
         if "a1" in t and "replay" not in t and now - t["a1"] > 1e9:
             replayer.active(True)
             t["replay"] = now
-        if "replay" in t and "replay_end" not in t and now - t["replay"] > 8e9:
+        if "restart" in t and "a0_back" not in t and _aligned_with_since(tmp_path, "a0", "a1", t["restart"]):
+            t["a0_back"] = now
+        # The replays run for 8 s, and for 6 s more once the restarted a0 takes a1's maps again:
+        # its counters start from zero, and on a slow machine it restarts late in the window.
+        if "replay" in t and "replay_end" not in t and now - t["replay"] > 8e9 and \
+                "a0_back" in t and now - t["a0_back"] > 6e9:
             replayer.active(False)
             t["replay_end"] = now
 
