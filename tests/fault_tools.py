@@ -92,16 +92,19 @@ def _session(swarm: str, endpoint: str) -> Transport:
 
 
 class Replayer:
-    """Captures ``victim``'s maps and plans; while :meth:`active`, right after each new one it
-    publishes on the victim's keys the newest again (a duplicate), the six before it newest-first
-    (out of order) and one captured more than five seconds earlier (stale: a plan then has ended
-    seconds ago).
+    """Captures ``victim``'s maps and plans; while :meth:`active`, right after each new one and
+    every 0.1 s it publishes on the victim's keys the newest again (a duplicate), the six before it
+    newest-first (out of order) and one captured more than five seconds earlier (stale: a plan then
+    has ended seconds ago).
 
-    Right after, not on a clock of its own: a receiver's inbox keeps the latest message per sender
-    and kind, so a burst that lands just before the victim's next genuine message is displaced
-    before the receiver reads it, and is never seen, let alone counted. On a slow machine a
-    free-running 0.1 s timer stayed in that phase for a whole flight (CI: 0 of 10+ replayed maps
-    counted). Following each capture, the replays are the latest until the next genuine one.
+    Right after a capture, not only on a clock of its own: a receiver's inbox keeps the latest
+    message per sender and kind, so a burst that lands just before the victim's next genuine
+    message is displaced before the receiver reads it, and is never seen, let alone counted. On a
+    slow machine a free-running 0.1 s timer stayed in that phase for a whole flight (CI: 0 of 10+
+    replayed maps counted). Following each capture, the replays are the latest until the next
+    genuine one. The clock stays for plans: the victim republishes a kept plan unchanged, which
+    is no new capture (it cannot be told from our own replays coming back), so new plans alone
+    can be too rare to replay.
     """
 
     def __init__(self, swarm: str, endpoint: str, victim: str):
@@ -113,7 +116,6 @@ class Replayer:
         for kind in self._captured:
             self.transport.subscribe(kind, self._capture, agent=victim)
         self.sent = collections.Counter()
-        self._fresh: set[MessageKind] = set()  # kinds captured since their last burst
         self._kick = threading.Event()
         self._active = threading.Event()
         self._stop = threading.Event()
@@ -127,7 +129,6 @@ class Replayer:
                 return
             self._seen.append(key)
             self._captured[msg.KIND].append((time.monotonic(), msg))
-            self._fresh.add(msg.KIND)
         self._kick.set()
 
     def active(self, on: bool) -> None:
@@ -135,14 +136,13 @@ class Replayer:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self._kick.wait(0.5)
+            self._kick.wait(0.1)
             self._kick.clear()
             if not self._active.is_set():
                 continue
             now = time.monotonic()
             with self._lock:
-                batches = {k: list(self._captured[k]) for k in self._fresh}
-                self._fresh.clear()
+                batches = {k: list(v) for k, v in self._captured.items()}
             for kind, items in batches.items():
                 if len(items) < 8:
                     continue
