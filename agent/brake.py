@@ -36,24 +36,9 @@ BRAKE_GRID = 24
 BRAKE_REFINE = 16
 
 
-def stop_trajectories(p0_W, v0_W, a0_W, durations_s) -> MinJerkTrajectory:
-    """Minimum-jerk stops (free end position, zero end velocity and acceleration), one per duration.
-
-    ``p0_W, v0_W, a0_W``: ``(3,)``, the shared start state; ``durations_s``: ``(k,)`` (s, > 0).
-    """
-    p0, v0, a0 = (np.asarray(x, dtype=float).reshape(1, 3) for x in (p0_W, v0_W, a0_W))
-    T = np.asarray(durations_s, dtype=float).reshape(-1, 1)
-    if not np.all(T > 0.0):
-        raise InputError("durations_s", "every duration must be positive")
-    beta = (12.0 * v0 + 6.0 * a0 * T) / T**3
-    gamma = -(6.0 * v0 + 4.0 * a0 * T) / T**2
-    k = T.shape[0]
-    rep = (lambda x: np.repeat(x, k, axis=0))  # noqa: E731
-    return MinJerkTrajectory(rep(p0), rep(v0), rep(a0), np.zeros((k, 3)), beta, gamma, T[:, 0])
-
-
 def stops_from(p0_W, v0_W, a0_W, durations_s) -> MinJerkTrajectory:
-    """Minimum-jerk stops (as :func:`stop_trajectories`) from ``n`` start states, one each.
+    """Minimum-jerk stops (free end position, zero end velocity and acceleration) from ``n``
+    start states, one duration each.
 
     ``p0_W, v0_W, a0_W``: ``(n, 3)`` (W); ``durations_s``: ``(n,)`` (s, > 0).
     """
@@ -64,6 +49,16 @@ def stops_from(p0_W, v0_W, a0_W, durations_s) -> MinJerkTrajectory:
     beta = (12.0 * v0 + 6.0 * a0 * T) / T**3
     gamma = -(6.0 * v0 + 4.0 * a0 * T) / T**2
     return MinJerkTrajectory(p0, v0, a0, np.zeros_like(p0), beta, gamma, T[:, 0])
+
+
+def stop_trajectories(p0_W, v0_W, a0_W, durations_s) -> MinJerkTrajectory:
+    """:func:`stops_from` one shared start state, one stop per duration.
+
+    ``p0_W, v0_W, a0_W``: ``(3,)``; ``durations_s``: ``(k,)`` (s, > 0).
+    """
+    T = np.asarray(durations_s, dtype=float).reshape(-1)
+    shared = [np.repeat(np.asarray(x, dtype=float).reshape(1, 3), T.size, axis=0) for x in (p0_W, v0_W, a0_W)]
+    return stops_from(*shared, T)
 
 
 def terminal_stops(traj: MinJerkTrajectory, decel_mps2: float, overshoot_s: float) -> MinJerkTrajectory:
@@ -77,8 +72,10 @@ def terminal_stops(traj: MinJerkTrajectory, decel_mps2: float, overshoot_s: floa
     :func:`brake_trajectory`, measured in tests/test_terminal_stop.py). A trajectory that ends
     at rest gets a stop of ``2 overshoot_s`` that stays where it ended.
     """
-    if not decel_mps2 > 0.0 or not overshoot_s >= 0.0:
-        raise InputError("decel_mps2", "need decel_mps2 > 0 and overshoot_s >= 0")
+    if not decel_mps2 > 0.0:
+        raise InputError("decel_mps2", "must be positive")
+    if not overshoot_s >= 0.0:
+        raise InputError("overshoot_s", "must be >= 0")
     p, v, a = traj.final_state()
     speed = np.linalg.norm(v, axis=1)
     T = np.maximum(1.5 * speed / decel_mps2 + 2.0 * overshoot_s, 1e-3)

@@ -671,7 +671,6 @@ class AgentCore:
             return self.discard(proposal)
         proposal.record["late_commit"] = True
         self.counters["plan_late_commit"] += 1
-        self._set_health(HealthFlags.PLAN_OVERRUN, True)
         msg = self.commit(late)
         self._set_health(HealthFlags.PLAN_OVERRUN, True)  # commit clears it; this step did overrun
         return msg
