@@ -8,6 +8,7 @@ Loadable from TOML (``covis agent --config FILE``; every table is optional)::
     [alignment]   see agent.alignment_types.AlignmentConfig
     [correction]  see agent.persistent_correction.CorrectionConfig
     [obstacles]   see agent.obstacle_memory.ObstacleMemoryConfig
+    [views]       see agent.view_memory.ViewMemoryConfig
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from agent.alignment_types import AlignmentConfig
 from agent.obstacle_memory import ObstacleMemoryConfig
 from agent.persistent_correction import CorrectionConfig
 from agent.planner_config import PlannerConfig
+from agent.view_memory import ViewMemoryConfig
 from protocol.config import require
 
 
@@ -146,4 +148,5 @@ class AgentConfig:
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
     obstacles: ObstacleMemoryConfig = field(default_factory=ObstacleMemoryConfig)
+    views: ViewMemoryConfig = field(default_factory=ViewMemoryConfig)
     vehicle_frame: VehicleFrame = VehicleFrame.VIO

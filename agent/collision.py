@@ -9,7 +9,10 @@ half-width ``(radius + margin) f / z`` around its projection (clipped to the ima
 without a return carry the sensor's maximum range ("at least this far"). Points outside the
 image, behind the camera, or with no depth image at all are not free. Points within
 ``start_free_radius_m`` of the vehicle's current position are free by definition: the vehicle
-occupies them (and the camera, mounted ahead of the centre, cannot see them).
+occupies them (and the camera, mounted ahead of the centre, cannot see them). A point the
+current image cannot judge (outside it, behind the camera, or with a footprint past its side)
+is free if one of the earlier views of :mod:`agent.view_memory` showed it free by the same
+rule; a point the current image shows blocked stays blocked.
 
 Window minima use a 2-D sparse table (min over power-of-two blocks, four look-ups per query).
 Images wider than ``MAX_TABLE_WIDTH_PX`` are first min-pooled, which is conservative.
@@ -27,6 +30,7 @@ Holding the candidate after its own end matches what its receivers assume
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +84,15 @@ class DepthView:
         built once per view; None when nothing is seen."""
         pts = self.surface_points_C()
         return PointGrid(pts) if len(pts) else None
+
+    def moved(self, T_W_C: np.ndarray) -> DepthView:
+        """The same image taken at ``T_W_C``, sharing the pose-free lookups already built (the
+        min table and the surface points live in the image and camera frames)."""
+        out = DepthView(self.depth_m, self.fx_px, self.fy_px, self.cx_px, self.cy_px, T_W_C, self.max_range_m)
+        for name in ("_lookup", "_surface"):
+            if name in self.__dict__:
+                out.__dict__[name] = self.__dict__[name]
+        return out
 
     @classmethod
     def from_message(cls, msg: DepthImage, T_W_B: np.ndarray) -> DepthView:
@@ -173,28 +186,68 @@ def path_samples(traj: MinJerkTrajectory, spacing_m: float, speed_bound=None) ->
 
 def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, vehicle_radius_m: float,
                 depth_margin_m: float, start_free_radius_m: float, spacing_m: float, speed_bound=None,
-                remembered=None) -> np.ndarray:
+                remembered=None, past: Sequence[DepthView] = ()) -> np.ndarray:
     """True where every sampled point of a trajectory is known free in the depth image, ``(n,)``.
 
     ``speed_bound``: optional ``(n,)`` upper bounds on the trajectories' speeds (see :func:`path_samples`).
     ``remembered``: optional :class:`agent.point_grid.PointGrid` (or ``scipy.spatial.cKDTree``) of
     surface points in W seen in recent depth images (:mod:`agent.obstacle_memory`): every point
     also keeps the clearance to them, which covers obstacles that have just left the view (a
-    corner the vehicle turns around).
+    corner the vehicle turns around). ``past``: optional earlier depth views (newest first, in W,
+    :mod:`agent.view_memory`), consulted only for points that ``depth`` cannot judge.
     """
     if depth is None:
         return np.zeros(traj.n, dtype=bool)
-    table, fx, fy, cx, cy, (h, w) = depth._lookup
     pts, owner = path_samples(traj, spacing_m, speed_bound)
     near_start = np.linalg.norm(pts - np.asarray(p_start_W, dtype=float), axis=-1) <= start_free_radius_m
-    p_C = camera_point(pts, depth.T_W_C)
+    clearance = vehicle_radius_m + depth_margin_m
+    free, blocked, p_C = _view_verdict(depth, pts, vehicle_radius_m, clearance)
+    free |= near_start
+    # The current image has the last word on what it shows; a point it cannot judge (outside
+    # it, or a footprint reaching past its side) is free if a remembered view showed it free
+    # (see agent.view_memory), keeping the clearance to that view's surfaces too.
+    ask = ~free & ~blocked
+    for view in past:
+        if not ask.any():
+            break
+        idx = np.flatnonzero(ask)
+        ok, _, q_C = _view_verdict(view, pts[idx], vehicle_radius_m, clearance)
+        surface = view._surface
+        if surface is not None and surface.n and ok.any():
+            ok[ok] = ~surface.any_within(q_C[ok], clearance)
+        free[idx[ok]] = True
+        ask[idx[ok]] = False
+    # Depth along the camera axis understates the distance to a surface seen at a grazing angle
+    # (a wall beside the path), and the start ball must not reach into a wall the vehicle is
+    # creeping towards: every point also keeps the Euclidean clearance to every observed point.
+    for tree, pts_frame in ((depth._surface, p_C), (remembered, pts)):
+        if tree is not None and tree.n and free.any():
+            if isinstance(tree, PointGrid):
+                free[np.flatnonzero(free)] = ~tree.any_within(pts_frame[free], clearance)
+            else:  # a k-d tree (cKDTree)
+                gap, _ = tree.query(pts_frame[free], k=1, distance_upper_bound=clearance)
+                free[np.flatnonzero(free)] = ~np.isfinite(gap) | (gap >= clearance)
+    return np.bincount(owner, weights=~free, minlength=traj.n) == 0
+
+
+def _view_verdict(view: DepthView, pts_W: np.ndarray, vehicle_radius_m: float,
+                  clearance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What one depth view says of points ``(M, 3)`` in W: ``(free, blocked, p_C)``.
+
+    ``free``: the point projects into the image, the body's footprint is in view (see below),
+    and it lies nearer than the least depth over the footprint less ``clearance``. ``blocked``:
+    it projects into the image and is not nearer than that (a surface in view is in the way).
+    Neither: the view cannot tell (behind the camera, outside the image, or a footprint that
+    reaches past the image's side). ``p_C``: the points in the view's camera frame.
+    """
+    table, fx, fy, cx, cy, (h, w) = view._lookup
+    p_C = camera_point(pts_W, view.T_W_C)
     z = p_C[..., 2]
     pos = z > 1e-6
     zs = np.where(pos, z, 1.0)
     u = fx * p_C[..., 0] / zs + cx
     v = fy * p_C[..., 1] / zs + cy
     inside = pos & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    clearance = vehicle_radius_m + depth_margin_m
     ru = np.where(inside, np.ceil(clearance * fx / zs), 0)
     rv = np.where(inside, np.ceil(clearance * fy / zs), 0)
     ui = np.clip(np.where(inside, u, 0).astype(int), 0, w - 1)
@@ -211,21 +264,8 @@ def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, 
     u1 = np.clip(ui + ru, 0, w - 1).astype(int)
     v0 = np.clip(vi - rv, 0, h - 1).astype(int)
     v1 = np.clip(vi + rv, 0, h - 1).astype(int)
-    dmin = table.query(u0, u1, v0, v1)
-    # In view: nearer than the depth over the footprint. Near the start (which the camera, ahead
-    # of the body, cannot see): free by definition, since the vehicle is there.
-    free = (contained & (z < dmin - clearance)) | near_start
-    # Depth along the camera axis understates the distance to a surface seen at a grazing angle
-    # (a wall beside the path), and the start ball must not reach into a wall the vehicle is
-    # creeping towards: every point also keeps the Euclidean clearance to every observed point.
-    for tree, pts_frame in ((depth._surface, p_C), (remembered, pts)):
-        if tree is not None and tree.n and free.any():
-            if isinstance(tree, PointGrid):
-                free[np.flatnonzero(free)] = ~tree.any_within(pts_frame[free], clearance)
-            else:  # a k-d tree (cKDTree)
-                gap, _ = tree.query(pts_frame[free], k=1, distance_upper_bound=clearance)
-                free[np.flatnonzero(free)] = ~np.isfinite(gap) | (gap >= clearance)
-    return np.bincount(owner, weights=~free, minlength=traj.n) == 0
+    nearer = z < table.query(u0, u1, v0, v1) - clearance
+    return contained & nearer, inside & ~nearer, p_C
 
 
 def _clamped_positions(traj: MinJerkTrajectory, owner: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -65,6 +65,7 @@ from agent.obstacle_memory import ObstacleMemory
 from agent.persistent_correction import PersistentCorrection
 from agent.planner import Incumbent, Neighbour, PlannerInputs, PlanResult, plan
 from agent.primitives import MinJerkTrajectory
+from agent.view_memory import ViewMemory
 from protocol.messages import (
     AgentMode,
     AgentStatus,
@@ -147,6 +148,7 @@ class AgentCore:
         self.neighbours = NeighbourTable(agent_id, self.config.behaviour.neighbour_timeout_s,
                                          self.config.behaviour.max_clock_skew_s)
         self.obstacles = ObstacleMemory(self.config.obstacles)
+        self.views = ViewMemory(self.config.views)
         # Per neighbour: its latest plan's (seq, start) key, trajectory and peak speed, which stay
         # the same over the planning steps that use that plan (only the time shift changes).
         self._nb_plans: dict[str, tuple[tuple[int, int], MinJerkTrajectory, float]] = {}
@@ -193,6 +195,7 @@ class AgentCore:
         T_V_B = self._pose_at(msg.stamp_ns)
         if T_V_B is not None:
             self.obstacles.add(msg, T_V_B)
+            self.views.add(msg, T_V_B)
         return True
 
     def _pose_at(self, stamp_ns: int) -> np.ndarray | None:
@@ -419,6 +422,10 @@ class AgentCore:
             return None
         return DepthView.from_message(depth, self.correction.T_W_V @ T_V_B)
 
+    def _past_views(self, now_ns: int) -> tuple[DepthView, ...]:
+        """The depth keyframes before the current image, in W (agent.view_memory)."""
+        return self.views.views_W(now_ns, self.correction.T_W_V, before_ns=self._own.depth.stamp_ns)
+
     def _goal_reached(self, p_W: np.ndarray) -> bool:
         return float(np.linalg.norm(p_W - self.goal_W)) <= self.config.behaviour.goal_tolerance_m
 
@@ -463,6 +470,7 @@ class AgentCore:
         record.update(start=start, tracking_error_m=tracking_err)
         inputs = PlannerInputs(p0_W=p0, v0_W=v0, a0_W=a0, yaw0_rad=yaw0, T_W_B=T_W_B, goal_W=self.goal_W,
                                points_W=self._map_W, depth=self._depth_view() if depth_ok else None,
+                               past_depth=self._past_views(now_ns) if depth_ok else (),
                                neighbours=self._neighbour_inputs(now_ns),
                                obstacle_points_W=self.obstacles.points_W(now_ns, self.correction.T_W_V),
                                position_sigma_m=position_sigma_m(cov_W),

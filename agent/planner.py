@@ -106,6 +106,7 @@ class PlannerInputs:
     frustum for sampling is taken there); ``goal_W``; ``points_W (m, 3)``: the fused feature map
     (``point_cov_W (m, 3, 3)`` optional, unused by the reward); ``depth``: the latest depth view or
     None (then nothing is known to be free and every candidate fails the static check);
+    ``past_depth``: earlier depth views, consulted for what ``depth`` cannot judge;
     ``neighbours``: their latest trajectories.
     """
 
@@ -122,6 +123,7 @@ class PlannerInputs:
     obstacle_points_W: np.ndarray | None = None  # (k, 3) surfaces seen recently (agent.obstacle_memory)
     position_sigma_m: float = 0.0  # std of the own position estimate in W (m): widens the neighbour separation
     tracking_error_m: float = 0.0  # measured position minus the start state (m): widens the obstacle clearance
+    past_depth: tuple[DepthView, ...] = ()  # earlier views, newest first (agent.view_memory)
 
     @functools.cached_property
     def obstacle_tree(self):
@@ -148,6 +150,7 @@ class PlannerInputs:
         _check_sigma(self.position_sigma_m, "position_sigma_m")
         _check_sigma(self.tracking_error_m, "tracking_error_m")
         object.__setattr__(self, "neighbours", tuple(self.neighbours))
+        object.__setattr__(self, "past_depth", tuple(self.past_depth))
 
 
 @dataclass(frozen=True, eq=False)
@@ -425,7 +428,7 @@ class _Checks:
         margin = min(max(s.depth_margin_m, self.inputs.tracking_error_m), s.depth_margin_m + s.tracking_margin_max_m)
         common = dict(vehicle_radius_m=s.vehicle_radius_m, depth_margin_m=margin,
                       start_free_radius_m=s.start_free_radius_m, spacing_m=s.collision_spacing_m,
-                      remembered=self.remembered)
+                      remembered=self.remembered, past=self.inputs.past_depth)
         sub = self.cands.take(idx)
         ok = static_free(sub, self.inputs.depth, self.inputs.p0_W, speed_bound=self.speed_bound[idx], **common)
         if s.stop_check and ok.any():

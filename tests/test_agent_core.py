@@ -293,6 +293,29 @@ def test_an_agent_beside_or_past_its_goal_turns_to_face_it_and_arrives():
     assert core_off.mode is not AgentMode.HOVER, decisions_off
 
 
+def test_a_goal_below_the_view_is_reached_through_the_view_seen_on_the_way_in():
+    """Above a goal 45 degrees below the horizontal (out of the camera's view from every yaw), a
+    stop at it passes the depth check only on an earlier view that saw it (agent.view_memory);
+    without the memory such agents hovered there until Table III's time limit."""
+    from agent.view_memory import ViewMemoryConfig
+
+    def first_plan(config):
+        scene = WallScene()
+        core = flying_core(scene, goal=(0.45, 0.0, 1.05), config=config, at=(-1.5, 0.0, 1.5))
+        return step(core, scene, 2 * S, 1, T_W_B=pose(0.0, 0.0, 1.5))
+
+    def ends_at_goal(prop):
+        if prop.plan is None:
+            return False
+        traj = prop.plan.trajectory
+        return bool(np.allclose(traj.position(traj.duration_s).reshape(3), [0.45, 0.0, 1.05], atol=1e-9))
+
+    prop = first_plan(AgentConfig())
+    assert prop.decision is Decision.NEW and ends_at_goal(prop), prop.record
+    off = first_plan(AgentConfig(views=ViewMemoryConfig(horizon_s=0.0)))
+    assert not ends_at_goal(off), off.record
+
+
 def test_a_retreat_from_a_far_goal_is_bounded_then_the_agent_faces_the_goal():
     """A goal far behind (beyond the approach radius, as after a recovery turn away from a blocked
     corner): every frustum candidate recedes. The agent flies the least receding ones for at most
