@@ -9,6 +9,7 @@ Loadable from TOML (``covis agent --config FILE``; every table is optional)::
     [correction]  see agent.persistent_correction.CorrectionConfig
     [obstacles]   see agent.obstacle_memory.ObstacleMemoryConfig
     [views]       see agent.view_memory.ViewMemoryConfig
+    [governor]    see agent.candidate_governor.GovernorConfig
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import enum
 from dataclasses import dataclass, field
 
 from agent.alignment_types import AlignmentConfig
+from agent.candidate_governor import GovernorConfig
 from agent.obstacle_memory import ObstacleMemoryConfig
 from agent.persistent_correction import CorrectionConfig
 from agent.planner_config import PlannerConfig
@@ -149,4 +151,5 @@ class AgentConfig:
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
     obstacles: ObstacleMemoryConfig = field(default_factory=ObstacleMemoryConfig)
     views: ViewMemoryConfig = field(default_factory=ViewMemoryConfig)
+    governor: GovernorConfig = field(default_factory=GovernorConfig)
     vehicle_frame: VehicleFrame = VehicleFrame.VIO

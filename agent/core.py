@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import collections
 import enum
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -64,6 +64,7 @@ from agent.neighbours import NeighbourTable
 from agent.obstacle_memory import ObstacleMemory
 from agent.persistent_correction import PersistentCorrection
 from agent.planner import Incumbent, Neighbour, PlannerInputs, PlanResult, plan
+from agent.planner_config import PlannerConfig
 from agent.primitives import MinJerkTrajectory
 from agent.view_memory import ViewMemory
 from protocol.messages import (
@@ -149,6 +150,7 @@ class AgentCore:
                                          self.config.behaviour.max_clock_skew_s)
         self.obstacles = ObstacleMemory(self.config.obstacles)
         self.views = ViewMemory(self.config.views)
+        self._planner_by_count: dict[int, PlannerConfig] = {}
         # Per neighbour: its latest plan's (seq, start) key, trajectory and peak speed, which stay
         # the same over the planning steps that use that plan (only the time shift changes).
         self._nb_plans: dict[str, tuple[tuple[int, int], MinJerkTrajectory, float]] = {}
@@ -429,8 +431,12 @@ class AgentCore:
     def _goal_reached(self, p_W: np.ndarray) -> bool:
         return float(np.linalg.norm(p_W - self.goal_W)) <= self.config.behaviour.goal_tolerance_m
 
-    def propose_plan(self, now_ns: int) -> PlanProposal:
-        """Run one planning step at ``now_ns``; the caller commits or discards the proposal."""
+    def propose_plan(self, now_ns: int, n_candidates: int | None = None) -> PlanProposal:
+        """Run one planning step at ``now_ns``; the caller commits or discards the proposal.
+
+        ``n_candidates``: sample this many candidates instead of the configured count (the
+        runtime's :class:`agent.candidate_governor.CandidateGovernor`).
+        """
         b = self.config.behaviour
         record: dict[str, Any] = {"t_ns": now_ns, "mode": self.mode.value}
         est = self.estimate(now_ns)
@@ -475,7 +481,9 @@ class AgentCore:
                                obstacle_points_W=self.obstacles.points_W(now_ns, self.correction.T_W_V),
                                position_sigma_m=position_sigma_m(cov_W),
                                tracking_error_m=tracking_err if start == "reference" else 0.0)
-        result = plan(inputs, self.config.planner, self.rng, self._incumbent(now_ns))
+        planner = self._planner_config(n_candidates)
+        record["n_candidates"] = planner.sampling.n_traj
+        result = plan(inputs, planner, self.rng, self._incumbent(now_ns))
         record.update(status=result.status.value, n_map=int(inputs.points_W.shape[0]),
                       n_neighbours=len(inputs.neighbours), counters=result.counters)
         current = result.incumbent_total  # the rest of the current trajectory's objective, if still valid
@@ -502,6 +510,17 @@ class AgentCore:
             record.update(decision=Decision.KEEP.value, current_total=current)
             return PlanProposal(now_ns, Decision.KEEP, None, record, result)
         return self._brake_or_hold(now_ns, record, reason=result.status.value, result=result)
+
+    def _planner_config(self, n_candidates: int | None) -> PlannerConfig:
+        """The planner's configuration with ``n_candidates`` samples (built once per count)."""
+        base = self.config.planner
+        if n_candidates is None or n_candidates == base.sampling.n_traj:
+            return base
+        cfg = self._planner_by_count.get(n_candidates)
+        if cfg is None:
+            cfg = replace(base, sampling=replace(base.sampling, n_traj=int(n_candidates)))
+            self._planner_by_count[n_candidates] = cfg
+        return cfg
 
     def _settling(self, now_ns: int, p_est: np.ndarray) -> PlanProposal | None:
         """After :meth:`resume`: a HOLD proposal while the vehicle is still away from the hold point."""

@@ -14,7 +14,9 @@ Threads:
   goal, end when landed; at least at 20 Hz). A planning
   step that overruns its budget is logged and, as a rule, discarded: the previous trajectory
   continues. A late brake, or a late new plan that replaces a trajectory the step found unsafe,
-  is adopted all the same (:meth:`agent.core.AgentCore.commit_late`).
+  is adopted all the same (:meth:`agent.core.AgentCore.commit_late`). So that steps stay within
+  the budget on a slow or shared computer, the candidate count follows the steps' durations
+  (:mod:`agent.candidate_governor`; recorded per step as ``n_candidates``).
 
 Times are wall-clock nanoseconds (``time.time_ns``), the clock the VIO stamps and every
 trajectory use; agents on several machines need synchronised clocks (PTP/NTP), as the paper
@@ -60,6 +62,7 @@ from typing import Any
 import numpy as np
 
 from agent.agent_config import AgentConfig
+from agent.candidate_governor import CandidateGovernor
 from agent.core import AgentCore
 from agent.offboard_client import OffboardClient
 from agent.offboard_types import ClientPhase, OffboardClientConfig, ReclaimPolicy, VehicleTelemetry
@@ -115,6 +118,7 @@ class AgentRuntime:
         # A planning slot is missed when it passes unserved (the loop was busy for a whole
         # period) or its step overran the budget (the result was discarded).
         self.plan_deadline_misses = 0
+        self.governor = CandidateGovernor(cfg.planner.sampling.n_traj, cfg.governor)
         self._next_align = 0.0  # perf_counter time of the next alignment
         # recovery (see the module docstring)
         self.relaunches = 0
@@ -376,9 +380,12 @@ class AgentRuntime:
         t0 = time.perf_counter()
         now = time.time_ns()
         ages = [(now - p.t_start_ns) * 1e-9 for p in core.neighbours.live_plans(now)]  # of the plans used
-        proposal = core.propose_plan(now)
+        proposal = core.propose_plan(now, self.governor.count)
         elapsed = time.perf_counter() - t0
-        overrun = elapsed > self.o.config.loops.plan_budget_s
+        budget = self.o.config.loops.plan_budget_s
+        overrun = elapsed > budget
+        if "n_candidates" in proposal.record:  # a step that planned: its time tells the next count
+            self.governor.update(elapsed, budget)
         msg = core.commit_late(proposal, time.time_ns()) if overrun else core.commit(proposal)
         if msg is not None and proposal.decision.value != "skip":
             transport.publish(msg)

@@ -4,7 +4,9 @@ Each size is a real ``covis launch``: a world server and N ``covis agent`` proce
 and MAVLink. Per agent it reports the plan-loop rate achieved (planning steps per second of
 flight), the planning-step time p50/p99, the missed deadlines (planning slots that passed
 unserved or whose step overran its 0.1 s budget, as a share of the slots) and the agent's CPU
-use (process CPU seconds per wall second). The baseline is the ideal: the configured 10 Hz
+use (process CPU seconds per wall second), and the mean candidate count of its planning steps
+(:mod:`agent.candidate_governor` lowers it while steps run long; ``--set agent.governor.enabled=false``
+keeps the configured 100). The baseline is the ideal: the configured 10 Hz
 rate, so the rate ratio is achieved / 10 Hz. Target: 8 agents at 10 Hz with < 1 % missed
 deadlines on this 2-core machine.
 
@@ -45,17 +47,20 @@ def _agent_figures(path: Path, t_from_ns: int | None, t_to_ns: int | None) -> di
     status = [r for r in recs if r["kind"] == "status" and (lo is None or r["t_ns"] >= lo)]
     if len(window) < 2:
         return {"plan_steps": len(window), "rate_hz": float("nan"), "plan_p50_ms": float("nan"),
-                "plan_p99_ms": float("nan"), "missed_deadlines_pct": float("nan"), "cpu_pct": float("nan")}
+                "plan_p99_ms": float("nan"), "missed_deadlines_pct": float("nan"), "cpu_pct": float("nan"),
+                "candidates_mean": float("nan")}
     span_s = (window[-1]["t_ns"] - window[0]["t_ns"]) * 1e-9
     durations = np.array([p["duration_ms"] for p in window])
     missed = sum(int(p.get("missed_slots", 0)) + int(bool(p.get("overrun"))) for p in window)
     slots = len(window) + sum(int(p.get("missed_slots", 0)) for p in window)
+    counts = [p["n_candidates"] for p in window if "n_candidates" in p]  # steps that planned
     cpu = float("nan")
     if len(status) >= 2:
         cpu = 100.0 * (status[-1]["cpu_s"] - status[0]["cpu_s"]) / ((status[-1]["t_ns"] - status[0]["t_ns"]) * 1e-9)
     return {"plan_steps": len(window), "rate_hz": (len(window) - 1) / span_s if span_s > 0 else float("nan"),
             "plan_p50_ms": float(np.percentile(durations, 50)), "plan_p99_ms": float(np.percentile(durations, 99)),
-            "missed_deadlines_pct": 100.0 * missed / max(slots, 1), "cpu_pct": cpu}
+            "missed_deadlines_pct": 100.0 * missed / max(slots, 1), "cpu_pct": cpu,
+            "candidates_mean": float(np.mean(counts)) if counts else float("nan")}
 
 
 def run(args: argparse.Namespace) -> BenchReport:
@@ -63,7 +68,8 @@ def run(args: argparse.Namespace) -> BenchReport:
     duration = 8.0 if args.quick else args.duration_s
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="covis-bench-swarm-"))
     table = Table("swarm: plan loop per agent (target 10 Hz, < 1 % missed deadlines)",
-                  ["agents", "agent", "rate Hz", "rate ratio", "plan p50 ms", "plan p99 ms", "missed %", "CPU %"])
+                  ["agents", "agent", "rate Hz", "rate ratio", "plan p50 ms", "plan p99 ms", "missed %", "CPU %",
+                   "candidates"])
     figures: dict = {"target_rate_hz": 10.0, "sizes": {}}
     for n in sizes:
         run_dir = base / f"swarm-{n}"
@@ -94,7 +100,7 @@ def run(args: argparse.Namespace) -> BenchReport:
             f = _agent_figures(run_dir / f"{a}.jsonl", window.get("t0"), window.get("t1"))
             per_agent[a] = f
             table.add(n, a, f["rate_hz"], f["rate_hz"] / 10.0, f["plan_p50_ms"], f["plan_p99_ms"],
-                      f["missed_deadlines_pct"], f["cpu_pct"])
+                      f["missed_deadlines_pct"], f["cpu_pct"], f["candidates_mean"])
         rates = [f["rate_hz"] for f in per_agent.values()]
         misses = [f["missed_deadlines_pct"] for f in per_agent.values()]
         measured_s = (window.get("t1", 0) - window["t0"]) * 1e-9 if "t0" in window else 0.0

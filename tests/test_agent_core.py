@@ -120,6 +120,17 @@ def test_plans_alone_and_starts_from_the_reference_when_tracking():
     assert nxt.record["tracking_error_m"] < 1e-6
 
 
+def test_a_step_samples_the_count_it_is_given():
+    scene = WallScene()
+    core = flying_core(scene, goal=(40.0, 0.0, 1.5))  # far: no stops at the goal join the candidates
+    default = step(core, scene, 2 * S, 1)
+    assert default.record["n_candidates"] == 100 and default.record["counters"]["candidates"] == 100
+    core.on_vio(scene.vio("a0", pose(0.0, 0.0, 1.5), 2 * S + S // 10, 2), 2 * S + S // 10)
+    fewer = core.propose_plan(2 * S + S // 10, n_candidates=30)
+    assert fewer.record["n_candidates"] == 30 and fewer.record["counters"]["candidates"] == 30
+    assert core.config.planner.sampling.n_traj == 100  # the configuration itself is unchanged
+
+
 def test_starts_from_the_measured_state_when_tracking_error_is_large():
     scene = WallScene()
     core = flying_core(scene)
