@@ -197,7 +197,12 @@ class AgentCore:
         T_V_B = self._pose_at(msg.stamp_ns)
         if T_V_B is not None:
             self.obstacles.add(msg, T_V_B)
-            self.views.add(msg, T_V_B)
+            if own.vio.health is VioHealth.FAILED:
+                # A failed VIO drifts fast (decimetres a second): earlier views would no longer lie
+                # where they were seen, and could free space that is not free.
+                self.views.clear()
+            else:
+                self.views.add(msg, T_V_B)
         return True
 
     def _pose_at(self, stamp_ns: int) -> np.ndarray | None:

@@ -19,6 +19,10 @@ an alignment correction moves W; they are handed out in W through the current co
 :mod:`agent.obstacle_memory` does with its points. The horizon is that memory's by default, so
 surfaces near a remembered free region are also in the obstacle memory's clearance check.
 
+While the agent's VIO reports FAILED, keyframes are neither kept nor handed out (the agent
+clears the memory): its estimate then drifts by decimetres a second, and a view placed by it
+could free space that is not free.
+
 Assumption: the scene is static over the horizon. Other vehicles are not (they are kept apart
 by the inter-agent check on their shared trajectories, not by depth).
 """
@@ -82,6 +86,10 @@ class ViewMemory:
         T = np.asarray(T_W_V, dtype=float)
         return tuple(view.moved(T @ view.T_W_C) for stamp, view in reversed(self._views)
                      if before_ns is None or stamp < before_ns)
+
+    def clear(self) -> None:
+        """Forget every keyframe (the owner's VIO failed: they can no longer be placed)."""
+        self._views.clear()
 
     def __len__(self) -> int:
         return len(self._views)

@@ -310,10 +310,12 @@ def test_a_goal_below_the_view_is_reached_through_the_view_seen_on_the_way_in():
     without the memory such agents hovered there until Table III's time limit."""
     from agent.view_memory import ViewMemoryConfig
 
-    def first_plan(config):
+    def first_plan(config, health=VioHealth.OK):
         scene = WallScene()
         core = flying_core(scene, goal=(0.45, 0.0, 1.05), config=config, at=(-1.5, 0.0, 1.5))
-        return step(core, scene, 2 * S, 1, T_W_B=pose(0.0, 0.0, 1.5))
+        core.on_vio(replace(scene.vio("a0", pose(0.0, 0.0, 1.5), 2 * S, 1), health=health), 2 * S)
+        core.on_depth(scene.free_depth("a0", 2 * S, 1), 2 * S)
+        return core.propose_plan(2 * S)
 
     def ends_at_goal(prop):
         if prop.plan is None:
@@ -325,6 +327,9 @@ def test_a_goal_below_the_view_is_reached_through_the_view_seen_on_the_way_in():
     assert prop.decision is Decision.NEW and ends_at_goal(prop), prop.record
     off = first_plan(AgentConfig(views=ViewMemoryConfig(horizon_s=0.0)))
     assert not ends_at_goal(off), off.record
+    # A failed VIO drifts too fast to place earlier views: the memory is cleared, not consulted.
+    failed = first_plan(AgentConfig(), health=VioHealth.FAILED)
+    assert not ends_at_goal(failed), failed.record
 
 
 def test_a_retreat_from_a_far_goal_is_bounded_then_the_agent_faces_the_goal():
