@@ -42,7 +42,7 @@ from agent.camera import CameraConfig
 from agent.candidates import goal_candidates, sample_candidates
 from agent.collision import DepthView, inter_agent_clear, peak_speed, static_free
 from agent.feasibility import GRAVITY_W, InputFeasibility, dynamic_feasibility, peak_speeds, position_feasible
-from agent.planner_config import CheckStrategy, PlannerConfig
+from agent.planner_config import CheckStrategy, MemoryScope, PlannerConfig
 from agent.point_grid import PointGrid
 from agent.primitives import MinJerkTrajectory
 from agent.rewards import CameraViews, NeighbourViews, goal_reward, perception_scores, pose_times
@@ -383,9 +383,13 @@ class _Checks:
     and the sample spacing of both collision checks) and each neighbour's peak speed.
     """
 
-    def __init__(self, cands: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig):
+    def __init__(self, cands: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig,
+                 may_remember: np.ndarray | None = None):
         self.cands, self.inputs, self.config = cands, inputs, config
         n = cands.n
+        # Which trajectories the depth check may judge by earlier views (SafetyConfig.memory_scope;
+        # None: all of them).
+        self.may_remember = np.ones(n, dtype=bool) if may_remember is None else np.asarray(may_remember, dtype=bool)
         self.dynamic = np.full(n, NOT_EVALUATED_DYNAMIC, dtype=np.int8)
         self.position = np.full(n, int(CheckOutcome.NOT_EVALUATED), dtype=np.int8)
         self.static = self.position.copy()
@@ -428,7 +432,17 @@ class _Checks:
         margin = min(max(s.depth_margin_m, self.inputs.tracking_error_m), s.depth_margin_m + s.tracking_margin_max_m)
         common = dict(vehicle_radius_m=s.vehicle_radius_m, depth_margin_m=margin,
                       start_free_radius_m=s.start_free_radius_m, spacing_m=s.collision_spacing_m,
-                      remembered=self.remembered, past=self.inputs.past_depth)
+                      remembered=self.remembered)
+        ok = np.zeros(idx.size, dtype=bool)
+        remember = self.may_remember[idx]
+        for part, past in ((~remember, ()), (remember, self.inputs.past_depth)):
+            if part.any():
+                ok[part] = self._static_free(idx[part], dict(common, past=past))
+        self._mark(self.static, idx, ok)
+        return ok
+
+    def _static_free(self, idx: np.ndarray, common: dict) -> np.ndarray:
+        s = self.config.safety
         sub = self.cands.take(idx)
         ok = static_free(sub, self.inputs.depth, self.inputs.p0_W, speed_bound=self.speed_bound[idx], **common)
         if s.stop_check and ok.any():
@@ -438,7 +452,6 @@ class _Checks:
             if tail_ok.any():
                 tail_ok[tail_ok] = static_free(stops.take(tail_ok), self.inputs.depth, self.inputs.p0_W, **common)
             ok[ok] = tail_ok
-        self._mark(self.static, idx, ok)
         return ok
 
     def inter_agent_on(self, idx: np.ndarray) -> np.ndarray:
@@ -469,8 +482,10 @@ class _Checks:
 
 def check_trajectories(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig) -> dict[str, np.ndarray]:
     """Every check on every trajectory: ``dynamic`` (:class:`InputFeasibility` codes, including
-    ``INFEASIBLE_SPEED``), ``position``, ``static``, ``inter_agent`` (bool), each ``(n,)``."""
-    checks = _Checks(trajs, inputs, config)
+    ``INFEASIBLE_SPEED``), ``position``, ``static``, ``inter_agent`` (bool), each ``(n,)``. The
+    depth check may use the earlier views of ``inputs`` unless ``memory_scope`` is ``NONE``."""
+    remember = config.safety.memory_scope is not MemoryScope.NONE
+    checks = _Checks(trajs, inputs, config, np.full(trajs.n, remember))
     checks.everything()
     passed = int(CheckOutcome.PASS)
     return {"dynamic": checks.dynamic.copy(), "position": checks.position == passed,
@@ -539,7 +554,8 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
     else:
         pool, scores, extra = cands, score_trajectories(cands, inputs, config, perception=perceive), None
     order = scores.ranking()
-    checks = _Checks(pool, inputs, config)
+    checks = _Checks(pool, inputs, config, _may_remember(config.safety.memory_scope, pool.n, n - (
+        0 if stops is None else stops.n)))
     if config.checks is CheckStrategy.ALL:
         passed = checks.everything()
         ranked = order[passed[order]]
@@ -576,6 +592,17 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
     }
     return PlanResult(status, cands, scores, order, dynamic, position, static, inter,
                       index, config.yaw_policy, float(inputs.yaw0_rad), counters, config.checks, incumbent_total)
+
+
+def _may_remember(scope: MemoryScope, n_pool: int, n_sampled: int) -> np.ndarray:
+    """``(n_pool,)``: which of the pool may use earlier views. The pool is the ``n_sampled``
+    frustum candidates, then the stops at the goal, then (if batched) the incumbent."""
+    if scope is MemoryScope.ALL:
+        return np.ones(n_pool, dtype=bool)
+    mask = np.zeros(n_pool, dtype=bool)
+    if scope is MemoryScope.GOAL_STOPS:
+        mask[n_sampled:] = True
+    return mask
 
 
 def _score_if_clear(incumbent: Incumbent, inputs: PlannerInputs, config: PlannerConfig) -> float | None:

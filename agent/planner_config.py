@@ -51,6 +51,14 @@ from protocol.config import require
 from protocol.messages import YawPolicy
 
 
+class MemoryScope(enum.Enum):
+    """Which trajectories the depth check may judge by earlier views (agent.view_memory)."""
+
+    GOAL_STOPS = "goal_stops"  # the stops at the goal and the trajectory being flown
+    ALL = "all"  # every candidate too
+    NONE = "none"  # the current image only (the paper's check)
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """Collision and workspace constraints.
@@ -82,6 +90,14 @@ class SafetyConfig:
     CPU) then brakes into the wall (seen in the room world, session 8). The defaults cover what
     the simulated PX4-like vehicle needs to stop from the agent's own brake, measured in
     tests/test_terminal_stop.py.
+    ``memory_scope``: which trajectories may be judged by the agent's earlier depth views where
+    the current image cannot tell (:class:`MemoryScope`). Frustum candidates end in the current
+    view by construction; a stop at the goal does not (the goal is given, not sampled), and
+    near a goal below or above the camera's vertical field of view only an earlier view can
+    show its surroundings free; the trajectory being flown was planned in an earlier view. So
+    by default those two may use the memory and frustum candidates keep the paper's check:
+    with ``ALL`` they may curve out of the current view too, which Table III's room flights
+    showed costs the perception-aware planner its gain in visible features (docs/planner.md).
     """
 
     vehicle_radius_m: float = 0.25
@@ -97,6 +113,7 @@ class SafetyConfig:
     stop_check: bool = True
     stop_decel_mps2: float = 8.0
     stop_overshoot_s: float = 0.2
+    memory_scope: MemoryScope = MemoryScope.GOAL_STOPS
 
     def __post_init__(self) -> None:
         require(self.vehicle_radius_m >= 0.0, "vehicle_radius_m", "must be >= 0")

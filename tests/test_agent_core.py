@@ -308,6 +308,7 @@ def test_a_goal_below_the_view_is_reached_through_the_view_seen_on_the_way_in():
     """Above a goal 45 degrees below the horizontal (out of the camera's view from every yaw), a
     stop at it passes the depth check only on an earlier view that saw it (agent.view_memory);
     without the memory such agents hovered there until Table III's time limit."""
+    from agent.planner_config import MemoryScope
     from agent.view_memory import ViewMemoryConfig
 
     def first_plan(config, health=VioHealth.OK):
@@ -327,6 +328,9 @@ def test_a_goal_below_the_view_is_reached_through_the_view_seen_on_the_way_in():
     assert prop.decision is Decision.NEW and ends_at_goal(prop), prop.record
     off = first_plan(AgentConfig(views=ViewMemoryConfig(horizon_s=0.0)))
     assert not ends_at_goal(off), off.record
+    safety = replace(AgentConfig().planner.safety, memory_scope=MemoryScope.NONE)
+    paper = first_plan(AgentConfig(planner=replace(AgentConfig().planner, safety=safety)))
+    assert not ends_at_goal(paper), paper.record
     # A failed VIO drifts too fast to place earlier views: the memory is cleared, not consulted.
     failed = first_plan(AgentConfig(), health=VioHealth.FAILED)
     assert not ends_at_goal(failed), failed.record

@@ -135,3 +135,13 @@ def test_moved_views_share_the_lookups_and_judge_as_a_fresh_view():
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         ViewMemoryConfig(**{field: value})
+
+
+def test_the_scope_decides_which_trajectories_of_the_pool_may_use_the_memory():
+    from agent.planner import _may_remember
+    from agent.planner_config import MemoryScope
+
+    # 5 frustum candidates, 2 stops at the goal, 1 incumbent.
+    assert _may_remember(MemoryScope.GOAL_STOPS, 8, 5).tolist() == [False] * 5 + [True] * 3
+    assert _may_remember(MemoryScope.ALL, 8, 5).all()
+    assert not _may_remember(MemoryScope.NONE, 8, 5).any()
