@@ -3,12 +3,13 @@
 Each size is a real ``covis launch``: a world server and N ``covis agent`` processes over Zenoh
 and MAVLink. Per agent it reports the plan-loop rate achieved (planning steps per second of
 flight), the planning-step time p50/p99, the missed deadlines (planning slots that passed
-unserved or whose step overran its 0.1 s budget, as a share of the slots) and the agent's CPU
-use (process CPU seconds per wall second), and the mean candidate count of its planning steps
-(:mod:`agent.candidate_governor` lowers it while steps run long; ``--set agent.governor.enabled=false``
-keeps the configured 100). The baseline is the ideal: the configured 10 Hz
-rate, so the rate ratio is achieved / 10 Hz. Target: 8 agents at 10 Hz with < 1 % missed
-deadlines on this 2-core machine.
+unserved or whose step overran its 0.1 s budget, as a share of the slots), the agent's CPU use
+(process CPU seconds per wall second), the mean candidate count of its planning steps
+(:mod:`agent.candidate_governor` lowers it while steps run long;
+``--set agent.governor.enabled=false`` keeps the configured 100) and whether its vehicle hit an
+obstacle (safety under load). The baseline is the ideal: the configured 10 Hz rate, so the rate
+ratio is achieved / 10 Hz. Target: 8 agents at 10 Hz with < 1 % missed deadlines on this 2-core
+machine.
 
 The world is ``outdoor`` by default: its start-to-goal distances keep all agents in the air
 for the whole measurement.
@@ -17,6 +18,7 @@ for the whole measurement.
 from __future__ import annotations
 
 import argparse
+import collections
 import tempfile
 from pathlib import Path
 
@@ -63,13 +65,25 @@ def _agent_figures(path: Path, t_from_ns: int | None, t_to_ns: int | None) -> di
             "candidates_mean": float(np.mean(counts)) if counts else float("nan")}
 
 
+def _collided(sim_record: Path) -> list[bool]:
+    """Per vehicle: whether it ever hit an obstacle (the world server's last frame record)."""
+    if not sim_record.exists():
+        return []
+    frames = collections.deque(read_records(sim_record, "frame"), maxlen=1)
+    return list(frames[0]["collided"]) if frames else []
+
+
+def _yes(flag: bool | None) -> str:
+    return "?" if flag is None else ("YES" if flag else "no")
+
+
 def run(args: argparse.Namespace) -> BenchReport:
     sizes = [2] if args.quick else [int(s) for s in str(args.agents).split(",") if s.strip()]
     duration = 8.0 if args.quick else args.duration_s
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="covis-bench-swarm-"))
     table = Table("swarm: plan loop per agent (target 10 Hz, < 1 % missed deadlines)",
                   ["agents", "agent", "rate Hz", "rate ratio", "plan p50 ms", "plan p99 ms", "missed %", "CPU %",
-                   "candidates"])
+                   "candidates", "collided"])
     figures: dict = {"target_rate_hz": 10.0, "sizes": {}}
     for n in sizes:
         run_dir = base / f"swarm-{n}"
@@ -96,11 +110,13 @@ def run(args: argparse.Namespace) -> BenchReport:
 
         cmd_launch.run(plan, duration + 60.0, quiet=True, on_tick=on_tick)
         per_agent = {}
-        for a in plan.agent_argv:
+        collided = _collided(run_dir / "sim.jsonl")
+        for i, a in enumerate(plan.agent_argv):
             f = _agent_figures(run_dir / f"{a}.jsonl", window.get("t0"), window.get("t1"))
+            f["collided"] = bool(collided[i]) if i < len(collided) else None
             per_agent[a] = f
             table.add(n, a, f["rate_hz"], f["rate_hz"] / 10.0, f["plan_p50_ms"], f["plan_p99_ms"],
-                      f["missed_deadlines_pct"], f["cpu_pct"], f["candidates_mean"])
+                      f["missed_deadlines_pct"], f["cpu_pct"], f["candidates_mean"], _yes(f["collided"]))
         rates = [f["rate_hz"] for f in per_agent.values()]
         misses = [f["missed_deadlines_pct"] for f in per_agent.values()]
         measured_s = (window.get("t1", 0) - window["t0"]) * 1e-9 if "t0" in window else 0.0
