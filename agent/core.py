@@ -222,11 +222,13 @@ class AgentCore:
     def on_trajectory(self, msg: TrajectoryPlan, now_ns: int) -> bool:
         return self.neighbours.ingest_plan(msg, now_ns)
 
-    def on_presence(self, agent: str, present: bool) -> None:
+    def on_presence(self, agent: str, present: bool, now_ns: int | None = None) -> None:
+        """Liveliness of ``agent`` changed (``now_ns``: when; a departed vehicle is avoided where
+        its last plan had it then, see agent.neighbours)."""
         if present:
             self.neighbours.joined(agent)
         else:
-            self.neighbours.left(agent)
+            self.neighbours.left(agent, now_ns)
 
     # --- vehicle phases (told by the runtime, which owns the vehicle link) -----------------
 
@@ -401,14 +403,17 @@ class AgentCore:
     def _neighbour_inputs(self, now_ns: int) -> tuple[Neighbour, ...]:
         maps = {m.agent: m for m in self.neighbours.live_maps(now_ns)}
         out = []
-        for msg in self.neighbours.live_plans(now_ns):
+        live = self.neighbours.live_plans(now_ns)
+        departed = self.neighbours.departed_plans(now_ns)  # avoided only: no camera, no covisibility
+        for msg in live + departed:
             m = maps.get(msg.agent)
             # Its uncertainty in W, as it shared it with its map (none known: trust the plan as is).
             sigma = 0.0 if m is None else position_sigma_m(m.pose_cov)
             try:
                 traj, speed = self._neighbour_trajectory(msg)
-                out.append(Neighbour.from_plan_message(msg, now_ns, self.config.planner.camera, sigma,
-                                                       trajectory=traj, peak_speed_mps=speed))
+                nb = Neighbour.from_plan_message(msg, now_ns, self.config.planner.camera, sigma,
+                                                 trajectory=traj, peak_speed_mps=speed)
+                out.append(nb if any(msg is p for p in live) else replace(nb, sees=False))
             except ValueError:
                 self.counters["plan_unusable"] += 1
         return tuple(out)
@@ -490,7 +495,8 @@ class AgentCore:
         record["n_candidates"] = planner.sampling.n_traj
         result = plan(inputs, planner, self.rng, self._incumbent(now_ns))
         record.update(status=result.status.value, n_map=int(inputs.points_W.shape[0]),
-                      n_neighbours=len(inputs.neighbours), counters=result.counters)
+                      n_neighbours=sum(nb.sees for nb in inputs.neighbours),
+                      n_departed=sum(not nb.sees for nb in inputs.neighbours), counters=result.counters)
         current = result.incumbent_total  # the rest of the current trajectory's objective, if still valid
         if result.ok:
             best = float(result.scores.total[result.index])

@@ -20,6 +20,13 @@ Liveness. A neighbour is live while its liveliness token exists (when presence i
 it was heard from within ``timeout_s`` (local arrival time): a process that hangs keeps its
 token but stops talking. A neighbour that leaves is forgotten entirely, so one that comes back
 starts clean. Trajectories whose end lies more than ``timeout_s`` in the past are stale.
+
+Departed vehicles. A neighbour whose process leaves or falls silent still has a vehicle: its
+autopilot holds or lands where our link to it ended. Forgetting its trajectory with its map
+let another agent fly through that vehicle (the fault test's killed agent, closest 0.35 m). So
+the table keeps, for ``DEPARTED_HOLD_S`` or until the neighbour is heard from again, a hold at
+the position its last plan had when it left (:meth:`departed_plans`): for the inter-agent
+check only, never for alignment or covisibility.
 """
 
 from __future__ import annotations
@@ -27,7 +34,11 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 
+import numpy as np
+
 from protocol.messages import FeatureMap, TrajectoryPlan
+
+DEPARTED_HOLD_S = 30.0  # how long a departed neighbour's vehicle is avoided where it was left
 
 
 @dataclass
@@ -49,6 +60,7 @@ class NeighbourTable:
         self.timeout_ns = int(timeout_s * 1e9)
         self.max_skew_ns = int(max_clock_skew_s * 1e9)
         self._table: dict[str, NeighbourState] = {}
+        self._departed: dict[str, TrajectoryPlan] = {}  # holds where departed vehicles were left
         self.counters: Counter[str] = Counter()
 
     def _state(self, agent: str) -> NeighbourState:
@@ -102,24 +114,47 @@ class NeighbourTable:
             return False
         st = self._table[msg.agent]
         st.plan, st.plan_key = msg, key
+        self._departed.pop(msg.agent, None)  # back: its own plan says where it is
         return True
 
     def joined(self, agent: str) -> None:
         if agent != self.own_id:
             self._state(agent).present = True
 
-    def left(self, agent: str) -> None:
-        """A neighbour's liveliness token went away: forget everything about it."""
-        if self._table.pop(agent, None) is not None:
+    def left(self, agent: str, now_ns: int | None = None) -> None:
+        """A neighbour's liveliness token went away: forget everything about it but where its
+        vehicle was left (``now_ns``: when; None keeps no hold)."""
+        st = self._table.pop(agent, None)
+        if st is not None:
             self.counters["left"] += 1
+            self._depart(st, now_ns)
 
     def prune(self, now_ns: int) -> list[str]:
         """Forget neighbours not heard from within the timeout; returns who was dropped."""
         gone = [a for a, st in self._table.items() if now_ns - st.last_heard_ns > self.timeout_ns]
         for a in gone:
-            del self._table[a]
+            self._depart(self._table.pop(a), now_ns)
             self.counters["timed_out"] += 1
         return gone
+
+    def _depart(self, st: NeighbourState, now_ns: int | None) -> None:
+        if st.plan is None or now_ns is None:
+            return
+        from agent.primitives import MinJerkTrajectory  # (the table itself is message-level)
+
+        p = st.plan
+        t_s = min(max((now_ns - p.t_start_ns) * 1e-9, 0.0), p.duration_s)
+        where = MinJerkTrajectory.from_plan_message(p).position(np.array([t_s])).reshape(3)
+        zero = np.zeros(3)
+        self._departed[st.agent] = TrajectoryPlan(
+            agent=st.agent, seq=p.seq, t_start_ns=now_ns, duration_s=1e-3, p0=where, v0=zero, a0=zero,
+            alpha=zero, beta=zero, gamma=zero, yaw_policy=p.yaw_policy, yaw_rad=p.yaw_rad)
+
+    def departed_plans(self, now_ns: int) -> list[TrajectoryPlan]:
+        """Holds where departed neighbours' vehicles were left, for ``DEPARTED_HOLD_S``."""
+        for a in [a for a, p in self._departed.items() if now_ns - p.t_start_ns > DEPARTED_HOLD_S * 1e9]:
+            del self._departed[a]
+        return [p for a, p in sorted(self._departed.items()) if a not in self._table or self._table[a].plan is None]
 
     def live(self, now_ns: int) -> list[NeighbourState]:
         """Neighbours heard within the timeout and not known to be absent, in id order."""

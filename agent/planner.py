@@ -74,6 +74,7 @@ class Neighbour:
     camera: CameraConfig | None = None  # None: assume the planning agent's own camera
     position_sigma_m: float = 0.0  # std of its position estimate in W (m), from its shared pose covariance
     peak_speed_mps: float | None = None  # collision.peak_speed of the trajectory if known (else computed)
+    sees: bool = True  # False: a departed vehicle (agent.neighbours), avoided but not in the covisibility
 
     def __post_init__(self) -> None:
         if self.trajectory.n != 1:
@@ -280,7 +281,7 @@ def _neighbour_views(inputs: PlannerInputs, config: PlannerConfig, t: np.ndarray
     neighbours, one call per neighbour cost a fifth of a planning step. Every operation is
     per element, so the poses are those of one call per neighbour.
     """
-    nbs = inputs.neighbours
+    nbs = [nb for nb in inputs.neighbours if nb.sees]
     cams = [nb.camera or config.camera for nb in nbs]
     groups: dict[tuple, list[int]] = {}
     for q, (nb, cam) in enumerate(zip(nbs, cams, strict=True)):

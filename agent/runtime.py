@@ -225,7 +225,7 @@ class AgentRuntime:
         core = self.core
         now = time.time_ns()
         for agent, alive in _drain(self._presence):
-            core.on_presence(agent, alive)
+            core.on_presence(agent, alive, now)
             if not alive:  # forget it everywhere: a message still in the inbox must not revive it
                 self.inbox.discard(agent)
             self.record.write("presence", agent=agent, alive=alive, t_ns=now)

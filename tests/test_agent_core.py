@@ -409,3 +409,25 @@ def test_alignment_with_a_drifted_neighbour_moves_the_correction():
     # equal priors: each agent takes half of the relative offset (agent a0 moves +0.2 m along x)
     np.testing.assert_allclose(core.correction.T_W_V[:3, 3], [0.2, 0.0, 0.0], atol=0.02)
     assert out.record["n_fused"] > 50
+
+
+def test_a_departed_neighbours_vehicle_is_still_avoided_where_it_was_left():
+    from agent.neighbours import DEPARTED_HOLD_S
+
+    table = NeighbourTable("a0", timeout_s=1.0)
+    z = np.zeros(3)
+    plan = TrajectoryPlan(agent="b", seq=3, t_start_ns=10 * S, duration_s=2.0, p0=np.array([1.0, 0.0, 1.0]),
+                          v0=np.array([1.0, 0.0, 0.0]), a0=z, alpha=z, beta=z, gamma=z, yaw_policy="hold", yaw_rad=0.0)
+    assert table.ingest_plan(plan, 10 * S)
+    table.left("b", 11 * S)  # its process died 1 s into the plan: the vehicle was at x = 2
+    assert table.live_plans(11 * S) == []
+    (hold,) = table.departed_plans(11 * S)
+    np.testing.assert_allclose(hold.p0, [2.0, 0.0, 1.0], atol=1e-12)
+    assert np.all(hold.v0 == 0) and hold.t_start_ns == 11 * S
+    table.joined("b")  # back, but no plan yet: the hold stays
+    assert len(table.departed_plans(12 * S)) == 1
+    assert table.ingest_plan(replace(plan, seq=0, t_start_ns=12 * S), 12 * S)  # its own plan replaces the hold
+    assert table.departed_plans(12 * S) == []
+    table.prune(20 * S)  # silent for longer than the timeout: the same hold, then forgotten
+    assert len(table.departed_plans(20 * S)) == 1
+    assert table.departed_plans(20 * S + int(DEPARTED_HOLD_S * 1e9) + 1) == []
