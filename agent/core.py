@@ -403,9 +403,10 @@ class AgentCore:
     def _neighbour_inputs(self, now_ns: int) -> tuple[Neighbour, ...]:
         maps = {m.agent: m for m in self.neighbours.live_maps(now_ns)}
         out = []
-        live = self.neighbours.live_plans(now_ns)
-        departed = self.neighbours.departed_plans(now_ns)  # avoided only: no camera, no covisibility
-        for msg in live + departed:
+        # Departed vehicles (agent.neighbours) are avoided only: sees=False keeps them out of covisibility.
+        plans = [(m, True) for m in self.neighbours.live_plans(now_ns)]
+        plans += [(m, False) for m in self.neighbours.departed_plans(now_ns)]
+        for msg, sees in plans:
             m = maps.get(msg.agent)
             # Its uncertainty in W, as it shared it with its map (none known: trust the plan as is).
             sigma = 0.0 if m is None else position_sigma_m(m.pose_cov)
@@ -413,7 +414,7 @@ class AgentCore:
                 traj, speed = self._neighbour_trajectory(msg)
                 nb = Neighbour.from_plan_message(msg, now_ns, self.config.planner.camera, sigma,
                                                  trajectory=traj, peak_speed_mps=speed)
-                out.append(nb if any(msg is p for p in live) else replace(nb, sees=False))
+                out.append(nb if sees else replace(nb, sees=False))
             except ValueError:
                 self.counters["plan_unusable"] += 1
         return tuple(out)

@@ -24,7 +24,7 @@ starts clean. Trajectories whose end lies more than ``timeout_s`` in the past ar
 Departed vehicles. A neighbour whose process leaves or falls silent still has a vehicle: its
 autopilot holds or lands where our link to it ended. Forgetting its trajectory with its map
 let another agent fly through that vehicle (the fault test's killed agent, closest 0.35 m). So
-the table keeps, for ``DEPARTED_HOLD_S`` or until the neighbour is heard from again, a hold at
+the table keeps, for ``DEPARTED_HOLD_S`` or until the neighbour sends a plan again, a hold at
 the position its last plan had when it left (:meth:`departed_plans`): for the inter-agent
 check only, never for alignment or covisibility.
 """
@@ -143,8 +143,8 @@ class NeighbourTable:
         from agent.primitives import MinJerkTrajectory  # (the table itself is message-level)
 
         p = st.plan
-        t_s = min(max((now_ns - p.t_start_ns) * 1e-9, 0.0), p.duration_s)
-        where = MinJerkTrajectory.from_plan_message(p).position(np.array([t_s])).reshape(3)
+        where = MinJerkTrajectory.from_plan_message(p).position_clamped(np.array([(now_ns - p.t_start_ns) * 1e-9]))
+        where = where.reshape(3)
         zero = np.zeros(3)
         self._departed[st.agent] = TrajectoryPlan(
             agent=st.agent, seq=p.seq, t_start_ns=now_ns, duration_s=1e-3, p0=where, v0=zero, a0=zero,
