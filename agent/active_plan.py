@@ -5,6 +5,10 @@ policy and kind: a plan chosen by the planner, a brake to hover, or a hold at a 
 immutable; the agent swaps the whole object when it replans, so the 50 Hz setpoint thread
 always samples a consistent plan.
 
+When the agent's estimate of W changes (a new alignment correction), the plan is carried into
+the new W (:meth:`ActivePlan.moved`), so that it stays where it was relative to the vehicle and
+to what the vehicle has seen.
+
 Setpoints are produced in the vehicle's local ENU frame L (see
 :class:`agent.agent_config.VehicleFrame`): ``p_L = T_L_W @ p_W``, velocity and acceleration
 rotated by ``R_L_W``, yaw turned by the heading of ``R_L_W``.
@@ -15,7 +19,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -92,6 +96,15 @@ class ActivePlan:
 
     def to_message(self, agent: str) -> TrajectoryPlan:
         return self.trajectory.to_plan_message(agent, self.seq, self.t_start_ns, self.yaw_policy, self.yaw_rad)
+
+    def moved(self, T_new_old: np.ndarray, seq: int) -> ActivePlan:
+        """This plan expressed in a new W, ``T_new_old`` mapping the old W into the new, as ``seq``.
+
+        What the agent does when its correction changes (:meth:`agent.core.AgentCore.communicate`):
+        the vehicle keeps flying the same motion, with the same start time, kind and yaw policy.
+        """
+        yaw = float(wrap_angle(self.yaw_rad + yaw_of(np.asarray(T_new_old)[:3, :3])))
+        return replace(self, trajectory=self.trajectory.moved(T_new_old), yaw_rad=yaw, seq=seq)
 
     def setpoint(self, now_ns: int, T_L_W: np.ndarray) -> TrackingSetpoint:
         """The setpoint at ``now_ns`` in the vehicle frame L."""

@@ -31,8 +31,12 @@ class VehicleFrame(enum.Enum):
 
     ``VIO``: the autopilot fuses this agent's VIO (PX4 with external-vision fusion, and the
     simulated vehicles): its local frame is the VIO frame V, so a setpoint ``p_W`` is sent as
-    ``T_V_W @ p_W`` through the current persistent correction, and alignment corrections move
-    the vehicle physically. ``FIXED``: the autopilot has its own estimator (e.g. PX4 SITL with
+    ``T_V_W @ p_W`` through the current persistent correction. A plan left in W would then be
+    moved in V by every correction, unchecked; the agent carries its flown plan into the
+    corrected W instead (:meth:`agent.core.AgentCore.communicate`), so the vehicle goes where
+    checked plans send it. Only the hold at a reached goal is set at the goal's corrected
+    place, which moves the vehicle by the correction (the alignment evaluation's hovering agents).
+    ``FIXED``: the autopilot has its own estimator (e.g. PX4 SITL with
     simulated GPS): its local frame is fixed in W (``local_origin_W_m``, ``local_yaw_rad``).
     """
 

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import collections
 import enum
+import threading
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -157,6 +158,9 @@ class AgentCore:
         self.mode = AgentMode.INIT
         self.active: ActivePlan | None = None
         self._own = _Own()
+        # The setpoint stream (another thread in the runtime) reads the plan and the correction
+        # together: a correction and the plan carried with it must never be seen half-applied.
+        self._frame_lock = threading.Lock()
         self._map_W = np.zeros((0, 3))
         self._last_alignment: AlignmentResult | None = None
         self._seq = collections.Counter()
@@ -317,6 +321,15 @@ class AgentCore:
         age_s = min(max((now_ns - vio.stamp_ns) * 1e-9, 0.0), self.config.behaviour.vio_timeout_s)
         return T_W_B[:3, 3] + v_W * age_s, v_W, T_W_B, cov
 
+    def __getstate__(self) -> dict:  # copies (the evaluators' probes) get a lock of their own
+        state = self.__dict__.copy()
+        del state["_frame_lock"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._frame_lock = threading.Lock()
+
     def T_L_W(self) -> np.ndarray:
         """Vehicle frame from W (see :class:`agent.agent_config.VehicleFrame`)."""
         if self.config.vehicle_frame is VehicleFrame.VIO:
@@ -362,7 +375,11 @@ class AgentCore:
             inputs = [own] + [AgentMapInput.from_feature_map(m) for m in maps]
             result = align(inputs, self.config.alignment)
             vio = self._own.vio
-            applied = self.correction.apply(result, self.id, vio_cov=vio.pose_cov, stamp_ns=vio.stamp_ns)
+            with self._frame_lock:
+                T_W_V_before = self.correction.T_W_V
+                applied = self.correction.apply(result, self.id, vio_cov=vio.pose_cov, stamp_ns=vio.stamp_ns)
+                if applied:
+                    record["plan_moved_m"] = self._carry_plan(T_W_V_before, now_ns)
             self._last_alignment = result
             self._map_W = np.ascontiguousarray(result.union.points_W)
             mine = result.agent(self.id)
@@ -384,6 +401,25 @@ class AgentCore:
         record["T_W_V_translation_m"] = T_W_V[:3, 3]
         record["T_W_V_yaw_rad"] = float(yaw_of(T_W_V[:3, :3]))
         return CommOutcome(self._feature_map_message(), result, record)
+
+    def _carry_plan(self, T_W_V_before: np.ndarray, now_ns: int) -> float:
+        """Carry the flown plan into the corrected W; returns how far its current reference moved in W (m).
+
+        Where the autopilot controls in V (:class:`VehicleFrame.VIO`), a setpoint ``p_W`` goes out
+        as ``T_V_W @ p_W``: left in W, the plan would turn a correction into motion of the vehicle,
+        a step of the setpoint that no check has passed (decimetres when an alignment first
+        succeeds after a long gap), towards whatever the plan was never checked against. Carried,
+        the plan keeps its place in V, where the depth images and both memories have it, and
+        the next planning step (which starts from it) goes towards the goal's corrected place
+        through every check. With a FIXED frame a correction moves no setpoint, so nothing moves.
+        """
+        if self.active is None or self.config.vehicle_frame is not VehicleFrame.VIO:
+            return 0.0
+        T_new_old = self.correction.T_W_V @ invert_transform(T_W_V_before)
+        before = self.active.reference(now_ns)[0]
+        self.active = self.active.moved(T_new_old, self._next_seq("plan"))
+        self.counters["plan_carried"] += 1
+        return float(np.linalg.norm(self.active.reference(now_ns)[0] - before))
 
     def _feature_map_message(self) -> FeatureMap:
         vio = self._own.vio
@@ -718,10 +754,11 @@ class AgentCore:
 
     def setpoint(self, now_ns: int) -> TrackingSetpoint | None:
         """What the vehicle should track now, in its own frame L; None before there is a plan."""
-        plan_ = self.active
+        with self._frame_lock:
+            plan_, T_L_W = self.active, self.T_L_W()
         if plan_ is None:
             return None
-        return plan_.setpoint(now_ns, self.T_L_W())
+        return plan_.setpoint(now_ns, T_L_W)
 
     def hold_setpoint(self, now_ns: int) -> TrackingSetpoint | None:
         """Hold the current estimated position (used before the first plan)."""

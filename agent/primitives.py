@@ -235,6 +235,18 @@ class MinJerkTrajectory:
         beta = self.beta + self.alpha * c
         return MinJerkTrajectory(p, v, a, self.alpha.copy(), beta, gamma, self.duration_s - t0)
 
+    def moved(self, T_new_old) -> MinJerkTrajectory:
+        """The same trajectories seen through the rigid change of frame ``T_new_old`` (4x4):
+        ``p_new(t) = R p_old(t) + t``, velocities and every higher derivative rotated by ``R``.
+
+        Exact: each of ``p0 .. alpha`` is a coefficient vector of the same polynomial in time, so
+        rotating them (and translating ``p0``) maps the whole curve. Durations are unchanged.
+        """
+        T = np.asarray(T_new_old, dtype=float)
+        R, t = T[:3, :3], T[:3, 3]
+        turn = [getattr(self, f) @ R.T for f in ("v0", "a0", "alpha", "beta", "gamma")]
+        return MinJerkTrajectory._validated(self.p0 @ R.T + t, *turn, self.duration_s.copy())
+
     # --- evaluation --------------------------------------------------------------------
 
     def _times(self, t) -> tuple[np.ndarray, bool]:

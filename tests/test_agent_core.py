@@ -411,6 +411,55 @@ def test_alignment_with_a_drifted_neighbour_moves_the_correction():
     assert out.record["n_fused"] > 50
 
 
+def _drifted_neighbour_map(scene):
+    """A neighbour 0.6 m to the side of (0, -0.3, 1.5) that believes itself 0.4 m off along x."""
+    nb_vio = scene.vio("a1", pose(0.0, 0.3, 1.5), S, 0, drift=pose(0.4, 0.0, 0.0))
+    return FeatureMap(agent="a1", seq=0, stamp_ns=S, T_W_B=nb_vio.T_V_B, pose_cov=nb_vio.pose_cov,
+                      descriptors=nb_vio.descriptors, points_B=nb_vio.points_B, point_cov_B=nb_vio.point_cov_B)
+
+
+@pytest.mark.parametrize("kind", ["planned", "hold"])
+def test_a_correction_carries_the_flown_plan_so_the_vehicles_setpoints_do_not_move(kind):
+    scene = WallScene(n=800)
+    core = flying_core(scene, at=(0.0, -0.3, 1.5))
+    if kind == "planned":
+        step(core, scene, S, 1, T_W_B=pose(0.0, -0.3, 1.5))
+    assert core.active.kind is (PlanKind.PLANNED if kind == "planned" else PlanKind.HOLD)
+    before, seq = core.active, core.active.seq
+    times = S + np.array([0, 1, 3, 7, 20]) * (S // 10)
+    setpoints = [core.setpoint(t) for t in times]
+    assert core.on_feature_map(_drifted_neighbour_map(scene), S)
+    out = core.communicate(S)
+    assert out.record["applied"] and abs(core.correction.T_W_V[0, 3] - 0.2) < 0.02
+    # the plan moved in W by the correction, as a new plan, and the vehicle is sent where it was
+    assert core.active is not before and core.active.seq > seq and core.active.kind is before.kind
+    assert out.record["plan_moved_m"] == pytest.approx(0.2, abs=0.02) and core.counters["plan_carried"] == 1
+    assert np.array_equal(before.trajectory.p0, np.array([[0.0, -0.3, 1.5]]))  # planned from V = W
+    for t in times:  # the correction maps the old W (here V) into the new: so does the carried plan
+        np.testing.assert_allclose(core.active.reference(t)[0],
+                                   transform_points(core.correction.T_W_V, before.reference(t)[0][None])[0], atol=1e-9)
+    for t, sp in zip(times, setpoints, strict=True):
+        now = core.setpoint(t)
+        np.testing.assert_allclose(now.p_W, sp.p_W, atol=1e-9)
+        np.testing.assert_allclose(now.v_W, sp.v_W, atol=1e-9)
+        np.testing.assert_allclose(now.a_W, sp.a_W, atol=1e-9)
+        # yaws add as headings; the correction's tilt (here ~1e-4 rad) bends a velocity heading at its square
+        assert now.yaw_rad == pytest.approx(sp.yaw_rad, abs=1e-6)
+    # the next replan starts from the carried reference: the vehicle's motion stays continuous
+    prop = core.propose_plan(S + S // 10)
+    assert prop.record["start"] == "reference"
+
+
+def test_with_a_fixed_vehicle_frame_a_correction_leaves_the_plan_alone():
+    scene = WallScene(n=800)
+    cfg = replace(AgentConfig(), vehicle_frame=VehicleFrame.FIXED)
+    core = flying_core(scene, at=(0.0, -0.3, 1.5), config=cfg)
+    before = core.active
+    assert core.on_feature_map(_drifted_neighbour_map(scene), S)
+    out = core.communicate(S)
+    assert out.record["applied"] and core.active is before and out.record["plan_moved_m"] == 0.0
+
+
 def test_a_departed_neighbours_vehicle_is_still_avoided_where_it_was_left():
     from agent.neighbours import DEPARTED_HOLD_S
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
+from agent.geometry import make_transform, rot_z
 from agent.primitives import MinJerkTrajectory, min_jerk_coefficients
 from protocol.errors import InputError
 from protocol.messages import TrajectoryPlan, YawPolicy
@@ -135,3 +137,27 @@ def test_invalid_inputs_raise_named_errors():
         MinJerkTrajectory.from_boundary([0, 0, 0], [0, 0, 0], [0, 0, 0], [[1, 1]], 1.0)
     with pytest.raises(InputError, match="duration_s"):
         min_jerk_coefficients(0, 0, 0, 1, 0, 0, -1.0)
+
+
+def _rigid(rng, tilt_rad=0.0):
+    """A random rigid transform: yaw anywhere, roll and pitch within ``tilt_rad``."""
+    tilt = Rotation.from_rotvec(np.r_[rng.uniform(-tilt_rad, tilt_rad, 2), 0.0]).as_matrix()
+    return make_transform(rot_z(rng.uniform(-np.pi, np.pi)) @ tilt, rng.normal(size=3) * 5)
+
+
+def test_moved_maps_every_derivative_of_the_curve_through_the_rigid_motion(rng):
+    traj = _random_batch(rng)
+    T = _rigid(rng, tilt_rad=0.3)
+    R, t = T[:3, :3], T[:3, 3]
+    moved = traj.moved(T)
+    ts = np.linspace(0.0, 1.0, 7)[None, :] * traj.duration_s[:, None]
+    for order, (a, b) in enumerate(zip(traj.derivatives(ts, 4), moved.derivatives(ts, 4), strict=True)):
+        want = a @ R.T + (t if order == 0 else 0.0)
+        np.testing.assert_allclose(b, want, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(moved.duration_s, traj.duration_s)
+    # identity, and composition: moving by A then by B is moving by B @ A
+    ident = traj.moved(np.eye(4))
+    for f in ("p0", "v0", "a0", "alpha", "beta", "gamma"):
+        np.testing.assert_array_equal(getattr(ident, f), getattr(traj, f))
+    B = _rigid(rng, tilt_rad=0.3)
+    np.testing.assert_allclose(traj.moved(T).moved(B).position(ts), traj.moved(B @ T).position(ts), atol=1e-12)
