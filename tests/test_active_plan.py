@@ -22,15 +22,18 @@ def _expected(plan: ActivePlan, now_ns: int):
     return p[0], v[0], a[0], float(psi[0, 0])
 
 
+def _trajectory(rng, k):
+    """Every third one slow (below the yaw speed, where the held heading applies), the rest fast."""
+    scale = 0.05 if k % 3 == 0 else 2.0
+    return MinJerkTrajectory.from_boundary(rng.normal(size=(1, 3)), scale * rng.normal(size=(1, 3)),
+                                           scale * rng.normal(size=(1, 3)), rng.normal(size=(1, 3)) * scale,
+                                           rng.uniform(0.5, 3.0, 1))
+
+
 @pytest.mark.parametrize("policy", list(YawPolicy))
 def test_reference_equals_sample_clamped_and_yaw_along(rng, policy):
     for k in range(40):
-        # slow ones (below the yaw speed, where the held heading applies) and fast ones
-        scale = 0.05 if k % 3 == 0 else 2.0
-        traj = MinJerkTrajectory.from_boundary(rng.normal(size=(1, 3)), scale * rng.normal(size=(1, 3)),
-                                               scale * rng.normal(size=(1, 3)), rng.normal(size=(1, 3)) * scale,
-                                               rng.uniform(0.5, 3.0, 1))
-        plan = ActivePlan(traj, 5 * S, policy, float(rng.uniform(-np.pi, np.pi)), 1, PlanKind.PLANNED)
+        plan = ActivePlan(_trajectory(rng, k), 5 * S, policy, float(rng.uniform(-np.pi, np.pi)), 1, PlanKind.PLANNED)
         T_ns = round(plan.duration_s * S)
         for now in (5 * S - S // 10, 5 * S, 5 * S + T_ns // 3, 5 * S + T_ns, 5 * S + T_ns + S // 2,
                     5 * S + int(rng.integers(0, T_ns))):
@@ -45,11 +48,7 @@ def test_a_moved_plan_gives_the_same_setpoints_in_the_vehicle_frame(rng, policy)
     """Carrying a plan into a new W (``T_new_old``) while the vehicle frame's map from W changes
     by the same motion leaves every setpoint in L as it was: position, velocity, acceleration, yaw."""
     for k in range(20):
-        scale = 0.05 if k % 3 == 0 else 2.0
-        traj = MinJerkTrajectory.from_boundary(rng.normal(size=(1, 3)), scale * rng.normal(size=(1, 3)),
-                                               scale * rng.normal(size=(1, 3)), rng.normal(size=(1, 3)) * scale,
-                                               rng.uniform(0.5, 3.0, 1))
-        plan = ActivePlan(traj, 5 * S, policy, float(rng.uniform(-np.pi, np.pi)), 3, PlanKind.BRAKE)
+        plan = ActivePlan(_trajectory(rng, k), 5 * S, policy, float(rng.uniform(-np.pi, np.pi)), 3, PlanKind.BRAKE)
         T_new_old = make_transform(rot_z(rng.uniform(-0.5, 0.5)), rng.normal(size=3))
         T_L_W_old = make_transform(rot_z(rng.uniform(-np.pi, np.pi)), rng.normal(size=3))
         T_L_W_new = T_L_W_old @ invert_transform(T_new_old)
