@@ -8,8 +8,15 @@ vehicle radius and a margin, conservatively over the vehicle's footprint: the mi
 half-width ``(radius + margin) f / z`` around its projection (clipped to the image). Pixels
 without a return carry the sensor's maximum range ("at least this far"). Points outside the
 image, behind the camera, or with no depth image at all are not free. Points within
-``start_free_radius_m`` of the vehicle's current position are free by definition: the vehicle
-occupies them (and the camera, mounted ahead of the centre, cannot see them). A point the
+``start_free_radius_m`` of the vehicle's current position and in the camera's horizontal view
+(their bearing from the vehicle's centre inside the image's horizontal angle) are free by
+definition: the camera looks that way but cannot see so near (it is mounted ahead of the
+centre, and has a minimum depth). Beside and behind the camera the start ball frees only the
+points within ``start_self_radius_m``: there the camera has never looked, and a path that
+turns back or sideways (a candidate starting from a hard deceleration dips 0.2 m backwards)
+would otherwise enter the unseen space beside the vehicle on no evidence (Table III, room,
+agnostic, seed 13 at ``7d92e46``: the central block, 0.41 m to the rear left and never in
+view, hit that way). A point the
 current image cannot judge (outside it, behind the camera, or with a footprint past its side)
 is free if one of the earlier views of :mod:`agent.view_memory` showed it free by the same
 rule; a point the current image shows blocked stays blocked.
@@ -186,8 +193,11 @@ def path_samples(traj: MinJerkTrajectory, spacing_m: float, speed_bound=None) ->
 
 def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, vehicle_radius_m: float,
                 depth_margin_m: float, start_free_radius_m: float, spacing_m: float, speed_bound=None,
-                remembered=None, past: Sequence[DepthView] = ()) -> np.ndarray:
+                remembered=None, past: Sequence[DepthView] = (), start_self_radius_m: float = 0.0) -> np.ndarray:
     """True where every sampled point of a trajectory is known free in the depth image, ``(n,)``.
+
+    ``start_free_radius_m`` and ``start_self_radius_m``: the start ball in view and all round
+    (module docstring).
 
     ``speed_bound``: optional ``(n,)`` upper bounds on the trajectories' speeds (see :func:`path_samples`).
     ``remembered``: optional :class:`agent.point_grid.PointGrid` (or ``scipy.spatial.cKDTree``) of
@@ -199,7 +209,7 @@ def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, 
     if depth is None:
         return np.zeros(traj.n, dtype=bool)
     pts, owner = path_samples(traj, spacing_m, speed_bound)
-    near_start = np.linalg.norm(pts - np.asarray(p_start_W, dtype=float), axis=-1) <= start_free_radius_m
+    near_start = start_ball(depth, pts, p_start_W, start_free_radius_m, start_self_radius_m)
     clearance = vehicle_radius_m + depth_margin_m
     free, blocked, p_C = _view_verdict(depth, pts, vehicle_radius_m, clearance)
     free |= near_start
@@ -228,6 +238,21 @@ def static_free(traj: MinJerkTrajectory, depth: DepthView | None, p_start_W, *, 
                 gap, _ = tree.query(pts_frame[free], k=1, distance_upper_bound=clearance)
                 free[np.flatnonzero(free)] = ~np.isfinite(gap) | (gap >= clearance)
     return np.bincount(owner, weights=~free, minlength=traj.n) == 0
+
+
+def start_ball(view: DepthView, pts_W: np.ndarray, p_start_W, radius_m: float, self_radius_m: float) -> np.ndarray:
+    """Which points ``(M, 3)`` in W the start ball frees, ``(M,)`` bool: within ``self_radius_m``
+    of ``p_start_W``, or within ``radius_m`` and in the horizontal view of ``view``'s camera as
+    seen from ``p_start_W`` (the image's columns, at any height: above and below, the floor and
+    ceiling half-spaces and the depth check bound the path, as for the body's footprint)."""
+    d = pts_W - np.asarray(p_start_W, dtype=float)
+    dist = np.linalg.norm(d, axis=-1)
+    _, fx, _, cx, _, (_, w) = view._lookup
+    d_C = d @ view.T_W_C[:3, :3]  # directions in C (x right, z forward)
+    x, z = d_C[..., 0], d_C[..., 2]
+    level = np.hypot(x, z) <= 1e-9  # straight up or down: no bearing
+    in_view = level | ((z > 0.0) & (x >= -cx / fx * z) & (x <= (w - cx) / fx * z))
+    return (dist <= self_radius_m) | ((dist <= radius_m) & in_view)
 
 
 def _view_verdict(view: DepthView, pts_W: np.ndarray, vehicle_radius_m: float,

@@ -432,7 +432,8 @@ class _Checks:
         # The depth margin covers tracking errors up to its size; beyond it the clearance grows.
         margin = min(max(s.depth_margin_m, self.inputs.tracking_error_m), s.depth_margin_m + s.tracking_margin_max_m)
         common = dict(vehicle_radius_m=s.vehicle_radius_m, depth_margin_m=margin,
-                      start_free_radius_m=s.start_free_radius_m, spacing_m=s.collision_spacing_m,
+                      start_free_radius_m=s.start_free_radius_m, start_self_radius_m=s.start_self_radius_m,
+                      spacing_m=s.collision_spacing_m,
                       remembered=self.remembered)
         ok = np.zeros(idx.size, dtype=bool)
         remember = self.may_remember[idx]

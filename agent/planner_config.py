@@ -65,7 +65,9 @@ class SafetyConfig:
 
     ``vehicle_radius_m``: the vehicle's bounding radius (also the margin to every half-space).
     ``depth_margin_m``: extra clearance to depth returns. ``start_free_radius_m``: the ball around
-    the current position that is free by definition (the camera cannot see it). ``d_safe_m``:
+    the current position that is free by definition in the camera's horizontal view (the camera
+    looks there but cannot see so near); ``start_self_radius_m``: the part of it that is free
+    all round, beside and behind the camera too (:mod:`agent.collision`). ``d_safe_m``:
     minimum centre distance to any neighbour, between the true positions: the check keeps
     ``d_safe_m + clip(separation_sigma_k * sigma, separation_margin_min_m, separation_margin_max_m)``
     between the estimates,
@@ -103,6 +105,7 @@ class SafetyConfig:
     vehicle_radius_m: float = 0.25
     depth_margin_m: float = 0.15
     start_free_radius_m: float = 0.4
+    start_self_radius_m: float = 0.1
     d_safe_m: float = 0.6
     separation_sigma_k: float = 3.0
     separation_margin_max_m: float = 0.4
@@ -119,6 +122,8 @@ class SafetyConfig:
         require(self.vehicle_radius_m >= 0.0, "vehicle_radius_m", "must be >= 0")
         require(self.depth_margin_m >= 0.0, "depth_margin_m", "must be >= 0")
         require(self.start_free_radius_m >= 0.0, "start_free_radius_m", "must be >= 0")
+        require(0.0 <= self.start_self_radius_m <= self.start_free_radius_m, "start_self_radius_m",
+                "must be between 0 and start_free_radius_m")
         require(self.d_safe_m >= 0.0, "d_safe_m", "must be >= 0")
         require(self.separation_sigma_k >= 0.0, "separation_sigma_k", "must be >= 0")
         require(self.separation_margin_max_m >= 0.0, "separation_margin_max_m", "must be >= 0")

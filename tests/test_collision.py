@@ -13,6 +13,7 @@ from agent.collision import (
     neighbour_separation,
     path_samples,
     peak_speed,
+    start_ball,
     static_free,
 )
 from agent.geometry import make_transform, rot_z
@@ -57,9 +58,34 @@ def test_no_depth_outside_image_and_start_ball():
     assert not static_free(traj, None, P0, **KW)[0]
     behind = _line_to([[-3.0, 0.0, 1.5]])  # leaves the image at once
     assert not static_free(behind, _view(), P0, **KW)[0]
-    tiny = _line_to([[-0.2, 0.0, 1.5]])  # stays inside the start ball, behind the camera
-    assert static_free(tiny, _view(), P0, **KW)[0]
+    tiny = _line_to([[-0.2, 0.0, 1.5]])  # stays inside the start ball, but behind the camera
+    assert not static_free(tiny, _view(), P0, **KW)[0]
+    assert static_free(tiny, _view(), P0, **{**KW, "start_self_radius_m": 0.25})[0]
     assert not static_free(tiny, _view(), P0, **{**KW, "start_free_radius_m": 0.0})[0]
+
+
+def _view_facing(yaw):
+    T_W_B = make_transform(rot_z(yaw), P0)
+    return render_depth([((0, 0, 0), (0, 0, 1))], [], T_W_B @ CAM.T_B_C, CAM)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, -2.5])
+def test_the_start_ball_frees_only_what_the_camera_looks_at_beyond_the_vehicle_itself(yaw):
+    """Bearing from the vehicle's centre, relative to the camera's heading (half-angle 45 deg):
+    ``(bearing, distance, free with start_self_radius_m = 0.1)``; every path stays in the ball."""
+    view = _view_facing(yaw)
+    cases = [(0.0, 0.35, True), (0.6, 0.35, True), (-0.75, 0.35, True),  # in view, nearer than it sees
+             (0.9, 0.35, False), (-1.6, 0.3, False), (np.pi, 0.2, False),  # beside, behind: never looked
+             (np.pi, 0.08, True), (2.0, 0.09, True)]  # within the vehicle's own 0.1 m: any way
+    for bearing, dist, want in cases:
+        a = yaw + bearing
+        end = P0 + dist * np.array([np.cos(a), np.sin(a), 0.0])
+        got = static_free(_line_to([end]), view, P0, **{**KW, "start_self_radius_m": 0.1})[0]
+        assert got == want, (bearing, dist)
+        # the point itself, through the ball alone: the same verdict, and up and down have no bearing
+        assert start_ball(view, end[None], P0, 0.4, 0.1)[0] == want
+    assert start_ball(view, (P0 + np.array([0, 0, 0.3]))[None], P0, 0.4, 0.1)[0]
+    assert not start_ball(view, (P0 + np.array([0, 0, 0.45]))[None], P0, 0.4, 0.1)[0]
 
 
 def test_depth_view_from_message_and_pooling():
