@@ -762,10 +762,11 @@ class AgentCore:
 
     def hold_setpoint(self, now_ns: int) -> TrackingSetpoint | None:
         """Hold the current estimated position (used before the first plan)."""
-        est = self.estimate(now_ns)
+        with self._frame_lock:  # the estimate in W and the map to L from one correction
+            est, T_L_W = self.estimate(now_ns), self.T_L_W()
         if est is None:
             return None
-        return to_vehicle_frame(est[0], np.zeros(3), np.zeros(3), float(yaw_of(est[2][:3, :3])), self.T_L_W())
+        return to_vehicle_frame(est[0], np.zeros(3), np.zeros(3), float(yaw_of(est[2][:3, :3])), T_L_W)
 
     def _set_health(self, flag: HealthFlags, on: bool) -> None:
         self.health = (self.health | flag) if on else (self.health & ~flag)
