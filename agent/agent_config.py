@@ -9,6 +9,7 @@ Loadable from TOML (``covis agent --config FILE``; every table is optional)::
     [correction]  see agent.persistent_correction.CorrectionConfig
     [obstacles]   see agent.obstacle_memory.ObstacleMemoryConfig
     [views]       see agent.view_memory.ViewMemoryConfig
+    [landmarks]   see agent.landmark_memory.LandmarkMemoryConfig
     [governor]    see agent.candidate_governor.GovernorConfig
 """
 
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 
 from agent.alignment_types import AlignmentConfig
 from agent.candidate_governor import GovernorConfig
+from agent.landmark_memory import LandmarkMemoryConfig
 from agent.obstacle_memory import ObstacleMemoryConfig
 from agent.persistent_correction import CorrectionConfig
 from agent.planner_config import PlannerConfig
@@ -107,7 +109,8 @@ class BehaviourConfig:
     vehicle that came down before the mission ended (a fail-safe after a lost link, a restarted
     simulator) is taken up again (see :mod:`agent.runtime`). ``hover_view_yaws``: at the goal,
     hover facing the best of this many headings for the VIO (the most information from the known
-    map, :mod:`agent.hover_view`; 0: keep the arrival heading).
+    map: the current map and the landmark memory, :mod:`agent.hover_view`,
+    :mod:`agent.landmark_memory`; 0: keep the arrival heading).
     """
 
     goal_tolerance_m: float = 0.25
@@ -155,5 +158,6 @@ class AgentConfig:
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
     obstacles: ObstacleMemoryConfig = field(default_factory=ObstacleMemoryConfig)
     views: ViewMemoryConfig = field(default_factory=ViewMemoryConfig)
+    landmarks: LandmarkMemoryConfig = field(default_factory=LandmarkMemoryConfig)
     governor: GovernorConfig = field(default_factory=GovernorConfig)
     vehicle_frame: VehicleFrame = VehicleFrame.VIO

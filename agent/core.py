@@ -60,6 +60,7 @@ from agent.brake import brake_trajectory
 from agent.collision import DepthView, peak_speed
 from agent.geometry import invert_transform, transform_points, wrap_angle, yaw_of
 from agent.hover_view import best_hover_yaw
+from agent.landmark_memory import LandmarkMemory, add_new_places
 from agent.mavlink_frames import TrackingSetpoint
 from agent.neighbours import NeighbourTable
 from agent.obstacle_memory import ObstacleMemory
@@ -151,6 +152,7 @@ class AgentCore:
                                          self.config.behaviour.max_clock_skew_s)
         self.obstacles = ObstacleMemory(self.config.obstacles)
         self.views = ViewMemory(self.config.views)
+        self.landmarks = LandmarkMemory(self.config.landmarks)
         self._planner_by_count: dict[int, PlannerConfig] = {}
         # Per neighbour: its latest plan's (seq, start) key, trajectory and peak speed, which stay
         # the same over the planning steps that use that plan (only the time shift changes).
@@ -187,6 +189,8 @@ class AgentCore:
         own.poses[msg.stamp_ns] = msg.T_V_B
         while len(own.poses) > _VIO_HISTORY:
             own.poses.popitem(last=False)
+        if msg.health is not VioHealth.FAILED:  # a failed VIO's pose would misplace its features
+            self.landmarks.add(msg.points_B, msg.T_V_B, msg.stamp_ns)
         return True
 
     def on_depth(self, msg: DepthImage, now_ns: int) -> bool:
@@ -691,8 +695,13 @@ class AgentCore:
             # a blank wall); the hold plan then carries that yaw.
             self._hover_view_for = self._hover_since_ns
             p = self.config.planner
-            yaw, record["hover_view"] = best_hover_yaw(self.goal_W, yaw, self._map_W, p.camera, p.perception,
+            # The current map, and where the own VIO found features before (behind the vehicle,
+            # which the current map has forgotten): agent.landmark_memory.
+            known = add_new_places(self._map_W, self.landmarks.points_W(now_ns, self.correction.T_W_V),
+                                   self.config.landmarks.voxel_m)
+            yaw, record["hover_view"] = best_hover_yaw(self.goal_W, yaw, known, p.camera, p.perception,
                                                        n_yaws=b.hover_view_yaws)
+            record["hover_view"]["n_known"] = int(known.shape[0])
         new = hold_plan(self.goal_W, yaw, now_ns, self._next_seq("plan"), b.hover_plan_duration_s)
         record.update(decision=Decision.HOLD.value, mode=self.mode.value)
         return PlanProposal(now_ns, Decision.HOLD, new, record)

@@ -7,7 +7,10 @@ evaluation ended this way). The planner's own perception reward answers the ques
 hover as well as for a trajectory: at the hover point, level, at rest, the view of the known map
 from each yaw on a grid gets ``log det (Lambda + eps I)`` (eq. 9-12 without motion blur), and the
 vehicle turns to the best one unless its current yaw is within ``margin_nats`` of it (no turn
-for nothing; ties keep the current heading).
+for nothing; ties keep the current heading). The known map is the planner's (the VIO's recent
+features and the neighbours') with the places of :mod:`agent.landmark_memory` added: the
+features the own VIO tracked over the last half minute, which include those behind the vehicle
+that the recent map has already forgotten (:meth:`agent.core.AgentCore.propose_plan`).
 
 Pure: numpy in, numpy out.
 """
