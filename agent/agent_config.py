@@ -104,6 +104,8 @@ class BehaviourConfig:
     plans normally whatever the candidates' progress.
     ``max_clock_skew_s``: neighbours' messages stamped further ahead of this agent's clock are
     dropped (clocks are synchronised; a future stamp would shadow the sender's genuine messages).
+    ``departed_hold_s``: a neighbour that leaves (or falls silent) mid-plan is avoided where its
+    vehicle was left for this long, or until it plans again (:mod:`agent.neighbours`).
     ``resume_settle_timeout_s``: after the vehicle is back under control, hold at most this long
     for it to return to the hold point before planning again. ``max_relaunches``: how often a
     vehicle that came down before the mission ended (a fail-safe after a lost link, a restarted
@@ -130,6 +132,7 @@ class BehaviourConfig:
     max_retreat_s: float = 3.0
     facing_tolerance_rad: float = 0.3
     max_clock_skew_s: float = 0.5
+    departed_hold_s: float = 30.0
     resume_settle_timeout_s: float = 10.0
     max_relaunches: int = 3
     hover_view_yaws: int = 24
@@ -140,7 +143,7 @@ class BehaviourConfig:
             require(getattr(self, name) > 0.0, name, "must be positive")
         for name in ("hover_before_land_s", "switch_margin", "min_remaining_s", "recovery_turn_rad",
                      "resume_settle_timeout_s", "goal_approach_radius_m", "facing_tolerance_rad",
-                     "max_retreat_s"):
+                     "max_retreat_s", "departed_hold_s"):
             require(getattr(self, name) >= 0.0, name, "must be non-negative")
         require(self.max_shared_features >= 1, "max_shared_features", "must be at least 1")
         require(self.max_relaunches >= 0, "max_relaunches", "must be non-negative")

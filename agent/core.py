@@ -149,7 +149,7 @@ class AgentCore:
         self.correction = PersistentCorrection(self.config.correction, T_W_V0)
         self._T_W_L_fixed = np.eye(4) if T_W_L is None else np.array(T_W_L, dtype=float)
         self.neighbours = NeighbourTable(agent_id, self.config.behaviour.neighbour_timeout_s,
-                                         self.config.behaviour.max_clock_skew_s)
+                                         self.config.behaviour.max_clock_skew_s, self.config.behaviour.departed_hold_s)
         self.obstacles = ObstacleMemory(self.config.obstacles)
         self.views = ViewMemory(self.config.views)
         self.landmarks = LandmarkMemory(self.config.landmarks)

@@ -24,7 +24,8 @@ starts clean. Trajectories whose end lies more than ``timeout_s`` in the past ar
 Departed vehicles. A neighbour whose process leaves or falls silent still has a vehicle: its
 autopilot holds or lands where our link to it ended. Forgetting its trajectory with its map
 let another agent fly through that vehicle (the fault test's killed agent, closest 0.35 m). So
-the table keeps, for ``DEPARTED_HOLD_S`` or until the neighbour sends a plan again, a hold at
+the table keeps, for ``departed_hold_s`` (``BehaviourConfig``, 30 s) or until the neighbour sends a
+plan again, a hold at
 the position its last plan had when it left (:meth:`departed_plans`): for the inter-agent
 check only, never for alignment or covisibility.
 """
@@ -37,8 +38,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.messages import FeatureMap, TrajectoryPlan
-
-DEPARTED_HOLD_S = 30.0  # how long a departed neighbour's vehicle is avoided where it was left
 
 
 @dataclass
@@ -55,9 +54,10 @@ class NeighbourState:
 class NeighbourTable:
     """Latest map and plan per neighbour, with ordering, duplicates and liveness (see module doc)."""
 
-    def __init__(self, own_id: str, timeout_s: float, max_clock_skew_s: float = 0.5):
+    def __init__(self, own_id: str, timeout_s: float, max_clock_skew_s: float = 0.5, departed_hold_s: float = 30.0):
         self.own_id = own_id
         self.timeout_ns = int(timeout_s * 1e9)
+        self.departed_hold_ns = int(departed_hold_s * 1e9)
         self.max_skew_ns = int(max_clock_skew_s * 1e9)
         self._table: dict[str, NeighbourState] = {}
         self._departed: dict[str, TrajectoryPlan] = {}  # holds where departed vehicles were left
@@ -151,8 +151,8 @@ class NeighbourTable:
             alpha=zero, beta=zero, gamma=zero, yaw_policy=p.yaw_policy, yaw_rad=p.yaw_rad)
 
     def departed_plans(self, now_ns: int) -> list[TrajectoryPlan]:
-        """Holds where departed neighbours' vehicles were left, for ``DEPARTED_HOLD_S``."""
-        for a in [a for a, p in self._departed.items() if now_ns - p.t_start_ns > DEPARTED_HOLD_S * 1e9]:
+        """Holds where departed neighbours' vehicles were left, for ``departed_hold_s``."""
+        for a in [a for a, p in self._departed.items() if now_ns - p.t_start_ns > self.departed_hold_ns]:
             del self._departed[a]
         return [p for a, p in sorted(self._departed.items()) if a not in self._table or self._table[a].plan is None]
 

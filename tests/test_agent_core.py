@@ -461,9 +461,7 @@ def test_with_a_fixed_vehicle_frame_a_correction_leaves_the_plan_alone():
 
 
 def test_a_departed_neighbours_vehicle_is_still_avoided_where_it_was_left():
-    from agent.neighbours import DEPARTED_HOLD_S
-
-    table = NeighbourTable("a0", timeout_s=1.0)
+    table = NeighbourTable("a0", timeout_s=1.0, departed_hold_s=25.0)
     z = np.zeros(3)
     plan = TrajectoryPlan(agent="b", seq=3, t_start_ns=10 * S, duration_s=2.0, p0=np.array([1.0, 0.0, 1.0]),
                           v0=np.array([1.0, 0.0, 0.0]), a0=z, alpha=z, beta=z, gamma=z, yaw_policy="hold", yaw_rad=0.0)
@@ -479,4 +477,5 @@ def test_a_departed_neighbours_vehicle_is_still_avoided_where_it_was_left():
     assert table.departed_plans(12 * S) == []
     table.prune(20 * S)  # silent for longer than the timeout: the same hold, then forgotten
     assert len(table.departed_plans(20 * S)) == 1
-    assert table.departed_plans(20 * S + int(DEPARTED_HOLD_S * 1e9) + 1) == []
+    assert len(table.departed_plans(20 * S + 25 * S)) == 1  # held since 20 s (its last hold), for 25 s
+    assert table.departed_plans(20 * S + 25 * S + 1) == []
