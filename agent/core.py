@@ -740,6 +740,13 @@ class AgentCore:
           setpoint jumps by the two trajectories' divergence over the overrun, a few
           centimetres).
 
+        And the stationary ones, whose start state does not age: a **turn** in place (proposed
+        only at rest, a hold at the reference with a new heading) and a **hold** at the goal.
+        Discarding them cost the turn's whole purpose: on a computer where every step overran
+        (8 agents on 2 cores, ``covis bench soak``), an agent that found nothing feasible ahead
+        proposed 2,084 turns in 590 s, had every one discarded, and never turned away from its
+        blocked view.
+
         Returns the plan to publish, as :meth:`commit`. ``proposal.record`` gets ``late_commit``.
         """
         active = self.active
@@ -750,6 +757,8 @@ class AgentCore:
             late = PlanProposal(now_ns, Decision.BRAKE, self._brake_plan(now_ns, p, v, a, yaw), proposal.record,
                                 proposal.result)
         elif proposal.decision is Decision.NEW and current_invalid:
+            late = proposal
+        elif proposal.decision in (Decision.TURN, Decision.HOLD) and proposal.plan is not None:
             late = proposal
         else:
             return self.discard(proposal)

@@ -13,8 +13,9 @@ Threads:
   kind from the inbox) and the vehicle phases (take off when VIO and depth arrive, land at the
   goal, end when landed; at least at 20 Hz). A planning
   step that overruns its budget is logged and, as a rule, discarded: the previous trajectory
-  continues. A late brake, or a late new plan that replaces a trajectory the step found unsafe,
-  is adopted all the same (:meth:`agent.core.AgentCore.commit_late`). So that steps stay within
+  continues. A late brake, a late new plan that replaces a trajectory the step found unsafe, and
+  the stationary proposals (a turn in place at rest, the hold at the goal) are adopted all the
+  same (:meth:`agent.core.AgentCore.commit_late`). So that steps stay within
   the budget on a slow or shared computer, the candidate count follows the steps' durations
   (:mod:`agent.candidate_governor`; recorded per step as ``n_candidates``).
 

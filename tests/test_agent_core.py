@@ -220,6 +220,31 @@ def test_a_late_brake_is_adopted_from_the_reference_at_commit_time():
     assert core.status(late).health & 256  # PLAN_OVERRUN
 
 
+def test_late_stationary_proposals_a_turn_at_rest_and_the_hold_at_the_goal_are_adopted():
+    """Under sustained overload every step overruns. A turn in place was discarded like a late
+    new plan, so an agent blocked ahead proposed turn after turn and never turned (an 8-agent
+    soak: 2,084 turns in 590 s, all discarded). Neither a turn at rest nor the hold at the goal
+    has a start state that ages, and both are adopted late."""
+    scene = WallScene()
+    core = flying_core(scene)  # at rest, holding
+    t = 2 * S
+    core.on_vio(scene.vio("a0", pose(0, 0, 1.5), t, 1), t)
+    core.on_depth(scene.free_depth("a0", t, 1, depth_m=0.3), t)  # a wall right in front
+    prop = core.propose_plan(t)
+    assert prop.decision is Decision.TURN
+    core.commit_late(prop, t + 130_000_000)
+    assert core.active is prop.plan and prop.record["late_commit"]
+    assert abs(core.active.reference(t + 200_000_000)[3]) == pytest.approx(core.config.behaviour.recovery_turn_rad)
+    at_goal = flying_core(scene, goal=(0.1, 0.0, 1.5))
+    at_goal.on_vio(scene.vio("a0", pose(0.05, 0, 1.5), 2 * S, 1), 2 * S)
+    at_goal.on_depth(scene.free_depth("a0", 2 * S, 1), 2 * S)
+    hold = at_goal.propose_plan(2 * S)
+    assert hold.decision is Decision.HOLD
+    at_goal.commit_late(hold, 2 * S + 130_000_000)
+    assert at_goal.active is hold.plan
+    np.testing.assert_allclose(at_goal.active.trajectory.p0[0], [0.1, 0, 1.5])
+
+
 def test_a_late_new_plan_is_discarded_while_the_current_one_is_valid_and_adopted_when_not():
     scene = WallScene(seed=3)
     config = AgentConfig()
