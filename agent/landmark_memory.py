@@ -33,11 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.obstacle_memory import newest_per_key, voxel_keys  # the same voxels, one key scheme
 from protocol.config import require
-
-_KEY_BITS = 21  # per axis: voxel indices within +-2**20 (262 km at 0.25 m voxels)
-_KEY_OFFSET = 1 << (_KEY_BITS - 1)
-_KEY_MASK = (1 << _KEY_BITS) - 1
 
 
 @dataclass(frozen=True)
@@ -57,29 +54,6 @@ class LandmarkMemoryConfig:
         require(self.voxel_m > 0.0, "voxel_m", "must be positive")
         require(self.max_points >= 1, "max_points", "must be at least 1")
         require(self.period_s >= 0.0, "period_s", "must be non-negative")
-
-
-def voxel_keys(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """``(n,)`` int64 key of the voxel of each point ``(n, 3)``; equal keys, equal voxel.
-
-    Points beyond the key range (about +-2**20 voxels from the origin) share the border voxels
-    of their axis; a memory that large never arises from one flight.
-    """
-    idx = np.floor(np.asarray(points, dtype=float) / voxel_m)
-    idx = np.clip(idx, -_KEY_OFFSET, _KEY_OFFSET - 1).astype(np.int64) + _KEY_OFFSET
-    return (idx[:, 0] << (2 * _KEY_BITS)) | (idx[:, 1] << _KEY_BITS) | idx[:, 2]
-
-
-def newest_per_voxel(keys: np.ndarray, stamps: np.ndarray) -> np.ndarray:
-    """Indices of the newest entry (largest stamp; the later index on a tie) per distinct key,
-    in ascending key order."""
-    n = keys.shape[0]
-    # Sort by key, then stamp, then position: the last entry of each key run is the newest.
-    order = np.lexsort((np.arange(n), stamps, keys))
-    k = keys[order]
-    last = np.ones(n, dtype=bool)
-    last[:-1] = k[1:] != k[:-1]
-    return order[last]
 
 
 def add_new_places(base: np.ndarray, extra: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -120,7 +94,7 @@ class LandmarkMemory:
             p_V = pts @ T[:3, :3].T + T[:3, 3]
             self._p_V = np.concatenate([self._p_V, p_V])
             self._stamps = np.concatenate([self._stamps, np.full(p_V.shape[0], stamp_ns, dtype=np.int64)])
-            keep = newest_per_voxel(voxel_keys(self._p_V, cfg.voxel_m), self._stamps)
+            keep = newest_per_key(voxel_keys(self._p_V, cfg.voxel_m), self._stamps)
             self._p_V, self._stamps = self._p_V[keep], self._stamps[keep]
         self._forget(stamp_ns)
         return True

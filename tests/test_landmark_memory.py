@@ -1,4 +1,4 @@
-"""The landmark memory: voxel keys, newest per voxel, horizon, cap, frames, and the hover it feeds."""
+"""The landmark memory: newest per voxel, period, horizon, cap, frames, and the hover it feeds."""
 
 from __future__ import annotations
 
@@ -8,40 +8,10 @@ import pytest
 from agent.agent_config import AgentConfig, BehaviourConfig
 from agent.core import AgentCore
 from agent.geometry import make_transform, rot_z
-from agent.landmark_memory import (
-    LandmarkMemory,
-    LandmarkMemoryConfig,
-    add_new_places,
-    newest_per_voxel,
-    voxel_keys,
-)
+from agent.landmark_memory import LandmarkMemory, LandmarkMemoryConfig, add_new_places
 from protocol.errors import ConfigError
 from protocol.messages import AgentMode, VioHealth
 from tests.test_agent_core import S, WallScene, pose
-
-RNG = np.random.default_rng(3)
-
-
-def test_voxel_keys_are_equal_exactly_for_points_in_the_same_voxel():
-    pts = RNG.uniform(-3.0, 3.0, (400, 3))
-    pts[200:] = pts[:200] + RNG.uniform(-0.2, 0.2, (200, 3))  # many pairs in the same or a nearby voxel
-    keys = voxel_keys(pts, 0.5)
-    cells = [tuple(np.floor(p / 0.5).astype(int)) for p in pts]
-    for i in range(0, 400, 7):
-        for j in range(400):
-            assert (keys[i] == keys[j]) == (cells[i] == cells[j])
-
-
-def test_newest_per_voxel_equals_a_plain_loop():
-    keys = RNG.integers(0, 30, 200)
-    stamps = RNG.integers(0, 10, 200)
-    newest: dict[int, int] = {}
-    for i, (k, s) in enumerate(zip(keys, stamps, strict=True)):
-        if k not in newest or s >= stamps[newest[k]]:
-            newest[k] = i
-    got = newest_per_voxel(keys, stamps)
-    assert sorted(got.tolist()) == sorted(newest.values())
-    assert np.all(np.diff(keys[got]) > 0)  # one per key, in key order
 
 
 def test_points_are_placed_in_v_by_the_map_pose_and_handed_out_in_w():

@@ -12,6 +12,7 @@ from protocol.messages import DepthImage
 
 CAM = CameraConfig()
 S = 1_000_000_000
+_RNG = np.random.default_rng(3)
 
 
 def _wall_image(distance_m: float, stamp_ns: int) -> DepthImage:
@@ -27,6 +28,28 @@ def test_voxel_keys_and_newest_entry_per_key():
     assert k[0] == k[1] and len(set(k.tolist())) == 3
     keep = newest_per_key(k, np.array([5, 7, 1, 1]))
     assert sorted(keep.tolist()) == [1, 2, 3]
+
+
+def test_voxel_keys_are_equal_exactly_for_points_in_the_same_voxel():
+    pts = _RNG.uniform(-3.0, 3.0, (400, 3))
+    pts[200:] = pts[:200] + _RNG.uniform(-0.2, 0.2, (200, 3))  # many pairs in the same or a nearby voxel
+    keys = voxel_keys(pts, 0.5)
+    cells = [tuple(np.floor(p / 0.5).astype(int)) for p in pts]
+    for i in range(0, 400, 7):
+        for j in range(400):
+            assert (keys[i] == keys[j]) == (cells[i] == cells[j])
+
+
+def test_newest_per_voxel_equals_a_plain_loop():
+    keys = _RNG.integers(0, 30, 200)
+    stamps = _RNG.integers(0, 10, 200)
+    newest: dict[int, int] = {}
+    for i, (k, s) in enumerate(zip(keys, stamps, strict=True)):
+        if k not in newest or s >= stamps[newest[k]]:
+            newest[k] = i
+    got = newest_per_key(keys, stamps)
+    assert sorted(got.tolist()) == sorted(newest.values())
+    assert np.all(np.diff(keys[got]) > 0)  # one per key, in key order
 
 
 def test_memory_keeps_near_surfaces_in_v_and_forgets_them_after_the_horizon():
