@@ -65,6 +65,7 @@ import numpy as np
 from agent.agent_config import AgentConfig
 from agent.candidate_governor import CandidateGovernor
 from agent.core import AgentCore
+from agent.heap import settle_heap
 from agent.offboard_client import OffboardClient
 from agent.offboard_types import ClientPhase, OffboardClientConfig, ReclaimPolicy, VehicleTelemetry
 from agent.run_record import RunRecord
@@ -158,7 +159,9 @@ class AgentRuntime:
         rec.write("start", agent=o.agent, swarm=o.swarm, goal_W=list(o.goal_W), seed=o.seed,
                   T_W_V0=o.T_W_V0, mavlink_url=o.mavlink.url, config=config_to_dict(cfg), t_ns=time.time_ns())
         code = 1
-        rec.write("warm_up", duration_s=warm_up(cfg))  # compile kernels before flying, not in step one
+        warm_s = warm_up(cfg)  # compile kernels before flying, not in step one
+        # Then keep the start-up heap out of every later collection (a full one stops all threads).
+        rec.write("warm_up", duration_s=warm_s, **settle_heap().as_record())
         with Transport(o.swarm, o.transport, clock=time.time_ns) as transport:
             for kind in (MessageKind.VIO, MessageKind.DEPTH):
                 transport.subscribe(kind, self.inbox.put, agent=o.agent)

@@ -37,6 +37,7 @@ from typing import Protocol
 
 import numpy as np
 
+from agent.heap import settle_heap
 from protocol.config import require
 from sim_world import dynamics_kernel
 from sim_world.dynamics import QuadrotorState, Setpoint
@@ -213,6 +214,7 @@ class WorldServer:
         stop = stop or threading.Event()
         w, st = self.world, self.stats
         dynamics_kernel.warm_up()  # compile or load the kernels now, not in the first ticks
+        settle_heap()  # and keep the start-up heap out of later collections (agent.heap)
         t0 = self._clock()
         w.epoch_ns = time.time_ns() - w.t_ns
         sim_start = w.t_s
