@@ -47,6 +47,10 @@ LANE_SPACING_M = 2.5
 LANE_LENGTH_M = 20.0
 FLIGHT_HEIGHT_M = 1.5
 TARGET_RATE_HZ = 10.0
+# The measurement starts when every agent flies, after the warm-up: in a tree whose numba cache
+# is empty, eight agents compiling at once on two cores took 250 s to take off. Every time limit
+# of the launch leaves this much room for it, so the patrol is measured for its full duration.
+WARM_UP_ALLOWANCE_S = 900.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -207,8 +211,10 @@ def run(args: argparse.Namespace) -> BenchReport:
     world_path = run_dir / "soak_world.toml"
     world_path.write_text(soak_world(n))
     # The bench ends the patrol (SIGTERM: land) after ``duration`` of measurement; the agents' own
-    # --duration-s, a minute later, lands them should the bench itself be stopped.
-    ns = argparse.Namespace(world=str(world_path), agents=n, swarm=None, duration_s=duration + 60.0, seed=args.seed,
+    # --duration-s, a minute and the warm-up's allowance later, lands them should the bench
+    # itself be stopped.
+    limit = duration + 60.0 + (0.0 if args.quick else WARM_UP_ALLOWANCE_S)
+    ns = argparse.Namespace(world=str(world_path), agents=n, swarm=None, duration_s=limit, seed=args.seed,
                             px4=False, run_dir=str(run_dir), config=None, set=[], quiet=True)
     plan = cmd_launch.make_plan(ns)
     from sim_world.world import SimConfig, World
@@ -248,15 +254,23 @@ def run(args: argparse.Namespace) -> BenchReport:
             for a in plan.agent_argv:
                 group.signal(a, 15)  # SIGTERM: land and exit
 
-    cmd_launch.run(plan, duration + 60.0, quiet=True, on_tick=on_tick)
+    cmd_launch.run(plan, limit, quiet=True, on_tick=on_tick)
     return _report(args, plan, run_dir, samples, marks, n, duration)
 
 
 def _report(args, plan, run_dir: Path, samples: dict, marks: dict, n: int, duration: float) -> BenchReport:
     memory = Table("soak: resident memory per process (start = all agents flying)",
                    ["process", "start MB", "end MB", "growth MB", "slope MB/h", "max MB", "samples", "flat"])
-    figures: dict = {"agents": n, "duration_s": duration, "measured_s": (marks.get("t1", 0) - marks.get("t0", 0))
-                     if "t0" in marks else 0.0, "target_rate_hz": TARGET_RATE_HZ, "run_dir": str(run_dir),
+    # Complete: every agent flew and the patrol lasted ``duration``; otherwise the figures cover
+    # what was measured (until the last sample), and the report says so.
+    complete = "t1" in marks
+    if complete:
+        measured = marks["t1"] - marks["t0"]
+    else:
+        last = [s[-1][0] for s in samples.values() if s]
+        measured = max(last, default=0.0)
+    figures: dict = {"agents": n, "duration_s": duration, "measured_s": measured, "complete": complete,
+                     "target_rate_hz": TARGET_RATE_HZ, "run_dir": str(run_dir),
                      "load_average_start": marks.get("load_start"), "load_average_end": marks.get("load_end"),
                      "flat_bound": f"growth <= max({FLAT_MB} MB, {FLAT_SHARE:.0%} of start)", "processes": {},
                      "per_agent": {}}
@@ -289,6 +303,9 @@ def _report(args, plan, run_dir: Path, samples: dict, marks: dict, n: int, durat
     figures["max_missed_deadlines_pct"] = max((f["missed_deadlines_pct"] for f in agents), default=float("nan"))
     figures["memory_flat"] = all(p["flat"] for p in figures["processes"].values() if p["samples"])
     report = BenchReport("soak", [memory, messages, deadlines, flight], figures)
+    if not complete:
+        report.notes.append(f"INCOMPLETE: {'the patrol ended' if 't0' in marks else 'not every agent flew'} "
+                            f"after {measured:.0f} s of the {duration:.0f} s asked for")
     report.notes.append(f"{n} agents patrolling parallel {LANE_LENGTH_M:.0f} m lanes for {duration:.0f} s; "
                         f"flat = {figures['flat_bound']}; load average {marks.get('load_start')} at the start, "
                         f"{marks.get('load_end')} at the end; run folder {run_dir}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -48,7 +49,7 @@ def test_quick_soak_reports_memory_messages_deadlines_and_flight(tmp_path, capsy
     report = bench_soak.run(parser.parse_args(["--quick", "--out", str(tmp_path)]))
     emit(report, as_json=True)
     f = json.loads(capsys.readouterr().out)
-    assert f["bench"] == "soak" and f["agents"] == 2 and f["measured_s"] >= 12.0
+    assert f["bench"] == "soak" and f["agents"] == 2 and f["complete"] and 12.0 <= f["measured_s"] < 20.0
     assert set(f["processes"]) == {"sim", "a0", "a1"}
     for name, p in f["processes"].items():
         assert p["samples"] >= 4 and 50.0 < p["start_mb"] < 2000.0 and p["cpu_pct"] > 0.0, name
@@ -63,3 +64,18 @@ def test_quick_soak_reports_memory_messages_deadlines_and_flight(tmp_path, capsy
     text = capsys.readouterr().out
     for title in ("resident memory", "messages per agent", "planning and CPU", "flight per agent"):
         assert title in text
+
+
+def test_a_patrol_cut_short_is_reported_as_incomplete(tmp_path):
+    """A launch that ends before the patrol's duration (seen: a 250 s warm-up ate into a fixed
+    time limit, and the figures were reported for 600 s with a negative measured time)."""
+    plan = SimpleNamespace(agent_argv={})
+    samples = {"sim": [(0.0, 100.0, 0.0), (30.0, 100.0, 10.0), (405.0, 101.0, 150.0)]}
+    marks = {"t0": 1000.0, "t0_ns": 1, "load_start": (1.0, 1.0, 1.0)}
+    report = bench_soak._report(SimpleNamespace(), plan, tmp_path, samples, marks, 8, 600.0)
+    f = report.figures
+    assert not f["complete"] and f["measured_s"] == 405.0
+    assert any(n.startswith("INCOMPLETE: the patrol ended after 405 s of the 600 s") for n in report.notes)
+    marks["t1"] = 1600.5
+    done = bench_soak._report(SimpleNamespace(), plan, tmp_path, samples, marks, 8, 600.0).figures
+    assert done["complete"] and done["measured_s"] == 600.5
