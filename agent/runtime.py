@@ -66,6 +66,7 @@ from agent.agent_config import AgentConfig
 from agent.candidate_governor import CandidateGovernor
 from agent.core import AgentCore
 from agent.heap import settle_heap
+from agent.jit import HAVE_NUMBA
 from agent.offboard_client import OffboardClient
 from agent.offboard_types import ClientPhase, OffboardClientConfig, ReclaimPolicy, VehicleTelemetry
 from agent.run_record import RunRecord
@@ -160,8 +161,13 @@ class AgentRuntime:
                   T_W_V0=o.T_W_V0, mavlink_url=o.mavlink.url, config=config_to_dict(cfg), t_ns=time.time_ns())
         code = 1
         warm_s = warm_up(cfg)  # compile kernels before flying, not in step one
+        if not HAVE_NUMBA:
+            # Every kernel then runs its numpy twin: the same answers, 20 times slower (a lockstep
+            # room flight took 158 s of CPU instead of 7.3 s). Seen when a local file shadowed a
+            # standard module that numba imports.
+            log.warning("%s: numba is not importable: the planner runs its slow numpy path", o.agent)
         # Then keep the start-up heap out of every later collection (a full one stops all threads).
-        rec.write("warm_up", duration_s=warm_s, **settle_heap().as_record())
+        rec.write("warm_up", duration_s=warm_s, compiled_kernels=HAVE_NUMBA, **settle_heap().as_record())
         with Transport(o.swarm, o.transport, clock=time.time_ns) as transport:
             for kind in (MessageKind.VIO, MessageKind.DEPTH):
                 transport.subscribe(kind, self.inbox.put, agent=o.agent)

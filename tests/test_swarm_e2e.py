@@ -42,7 +42,8 @@ def test_two_agents_fly_the_room_exchange_maps_and_keep_apart(tmp_path):
         plans = [p for p in _records(tmp_path, name, "plan") if p.get("n_neighbours")]
         assert plans, f"{name} never planned with {other}'s trajectory"
         (warm,) = _records(tmp_path, name, "warm_up")
-        assert warm["gc_frozen"] > 10_000, warm  # the start-up heap left out of later collections (agent.heap)
+        # Compiled kernels, and the start-up heap left out of later collections (agent.heap).
+        assert warm["compiled_kernels"] and warm["gc_frozen"] > 10_000, warm
     assert summary["min_separation_m"] >= D_SAFE_M
     assert all(code is not None for code in summary["exit_codes"].values())  # nothing left running
     assert summary["topview_png"] and (tmp_path / "topview.png").stat().st_size > 10_000
