@@ -443,9 +443,11 @@ class AgentCore:
     def _neighbour_inputs(self, now_ns: int) -> tuple[Neighbour, ...]:
         maps = {m.agent: m for m in self.neighbours.live_maps(now_ns)}
         out = []
-        # Departed vehicles (agent.neighbours) are avoided only: sees=False keeps them out of covisibility.
+        # Departed vehicles, and live ones whose plan ended long ago, are held where they were left
+        # (agent.neighbours) and avoided only: sees=False keeps them out of covisibility.
         plans = [(m, True) for m in self.neighbours.live_plans(now_ns)]
         plans += [(m, False) for m in self.neighbours.departed_plans(now_ns)]
+        plans += [(m, False) for m in self.neighbours.stale_holds(now_ns)]
         for msg, sees in plans:
             m = maps.get(msg.agent)
             # Its uncertainty in W, as it shared it with its map (none known: trust the plan as is).

@@ -28,6 +28,16 @@ the table keeps, for ``departed_hold_s`` (``BehaviourConfig``, 30 s) or until th
 plan again, a hold at
 the position its last plan had when it left (:meth:`departed_plans`): for the inter-agent
 check only, never for alignment or covisibility.
+
+Live vehicles whose plan is stale. A neighbour that is still talking (its maps arrive) can go
+on sending a plan that ended long ago: an overloaded agent whose planning steps overrun keeps
+flying, and publishing, its previous trajectory past its end, and its vehicle holds the end
+state. Leaving that vehicle out of the inter-agent check, as a stale plan was, made it
+invisible: in an 8-agent soak on 2 cores (91-94 % of planning slots missed) the planners saw 3
+to 6 of their 7 live neighbours' plans, and two vehicles whose VIO was fine and whose estimates
+were 0.2 m accurate came within 0.25 m (0.13 m by their own estimates, ``d_safe`` 0.6 m). So
+such a neighbour is held where its plan ended (:meth:`stale_holds`), for the inter-agent check
+only, like a departed one.
 """
 
 from __future__ import annotations
@@ -140,21 +150,23 @@ class NeighbourTable:
     def _depart(self, st: NeighbourState, now_ns: int | None) -> None:
         if st.plan is None or now_ns is None:
             return
-        from agent.primitives import MinJerkTrajectory  # (the table itself is message-level)
-
-        p = st.plan
-        where = MinJerkTrajectory.from_plan_message(p).position_clamped(np.array([(now_ns - p.t_start_ns) * 1e-9]))
-        where = where.reshape(3)
-        zero = np.zeros(3)
-        self._departed[st.agent] = TrajectoryPlan(
-            agent=st.agent, seq=p.seq, t_start_ns=now_ns, duration_s=1e-3, p0=where, v0=zero, a0=zero,
-            alpha=zero, beta=zero, gamma=zero, yaw_policy=p.yaw_policy, yaw_rad=p.yaw_rad)
+        self._departed[st.agent] = _hold(st.plan, now_ns)
 
     def departed_plans(self, now_ns: int) -> list[TrajectoryPlan]:
         """Holds where departed neighbours' vehicles were left, for ``departed_hold_s``."""
         for a in [a for a, p in self._departed.items() if now_ns - p.t_start_ns > self.departed_hold_ns]:
             del self._departed[a]
         return [p for a, p in sorted(self._departed.items()) if a not in self._table or self._table[a].plan is None]
+
+    def stale_holds(self, now_ns: int) -> list[TrajectoryPlan]:
+        """Holds where live neighbours' plans ended, for those that ended more than the timeout
+        ago (see the module docstring), in id order; each starts at its plan's end."""
+        out = []
+        for st in self.live(now_ns):
+            p = st.plan
+            if p is not None and now_ns - (end_ns := p.t_start_ns + int(p.duration_s * 1e9)) > self.timeout_ns:
+                out.append(_hold(p, end_ns))
+        return out
 
     def live(self, now_ns: int) -> list[NeighbourState]:
         """Neighbours heard within the timeout and not known to be absent, in id order."""
@@ -185,3 +197,13 @@ class NeighbourTable:
 
     def ids(self) -> list[str]:
         return sorted(self._table)
+
+
+def _hold(p: TrajectoryPlan, t_ns: int) -> TrajectoryPlan:
+    """A stationary plan from ``t_ns`` at the position ``p`` has then (held at its end after it)."""
+    from agent.primitives import MinJerkTrajectory  # (the table itself is message-level)
+
+    where = MinJerkTrajectory.from_plan_message(p).position_clamped(np.array([(t_ns - p.t_start_ns) * 1e-9]))
+    zero = np.zeros(3)
+    return TrajectoryPlan(agent=p.agent, seq=p.seq, t_start_ns=t_ns, duration_s=1e-3, p0=where.reshape(3), v0=zero,
+                          a0=zero, alpha=zero, beta=zero, gamma=zero, yaw_policy=p.yaw_policy, yaw_rad=p.yaw_rad)

@@ -485,6 +485,52 @@ def test_with_a_fixed_vehicle_frame_a_correction_leaves_the_plan_alone():
     assert out.record["applied"] and core.active is before and out.record["plan_moved_m"] == 0.0
 
 
+def _empty_map(agent, stamp_ns):
+    return FeatureMap(agent=agent, seq=stamp_ns // S, stamp_ns=stamp_ns, T_W_B=np.eye(4), pose_cov=np.eye(6) * 1e-6,
+                      descriptors=np.zeros((0, 32), np.uint8), points_B=np.zeros((0, 3)),
+                      point_cov_B=np.zeros((0, 3, 3)))
+
+
+def test_a_live_neighbour_whose_plan_ended_long_ago_is_held_where_it_ended():
+    """Seen in an 8-agent soak: an overloaded agent keeps flying (and sending) a plan past its
+    end; its vehicle holds the end state. Dropping the stale plan made that vehicle invisible."""
+    table = NeighbourTable("a0", timeout_s=1.0)
+    z = np.zeros(3)
+    plan = TrajectoryPlan(agent="b", seq=3, t_start_ns=10 * S, duration_s=2.0, p0=np.array([1.0, 0.0, 1.0]),
+                          v0=np.array([1.0, 0.0, 0.0]), a0=z, alpha=z, beta=z, gamma=z, yaw_policy="hold", yaw_rad=0.0)
+    assert table.ingest_plan(plan, 10 * S)
+    assert table.stale_holds(13 * S) == []  # ended 1 s ago: within the timeout, the plan itself is used
+    for t in (13, 14, 15):
+        assert table.ingest_map(_empty_map("b", t * S), t * S)  # still talking
+    assert table.live_plans(15 * S) == []  # stale: no prediction, no covisibility
+    (hold,) = table.stale_holds(15 * S)
+    np.testing.assert_allclose(hold.p0, [3.0, 0.0, 1.0], atol=1e-12)  # where the plan ended (x = 1 + 1 m/s * 2 s)
+    assert np.all(hold.v0 == 0) and hold.t_start_ns == 12 * S and hold.agent == "b"
+    assert table.ingest_plan(replace(plan, seq=4, t_start_ns=15 * S), 15 * S)  # a fresh plan replaces the hold
+    assert table.stale_holds(15 * S) == [] and len(table.live_plans(15 * S)) == 1
+    table.prune(30 * S)  # silent: a departed hold instead (not both)
+    assert table.stale_holds(30 * S) == [] and len(table.departed_plans(30 * S)) == 1
+
+
+def test_the_planner_avoids_a_live_neighbour_holding_past_its_plan():
+    scene = WallScene()
+    core = flying_core(scene, goal=(30.0, 0.0, 1.5))
+    assert step(core, scene, 2 * S, 1).decision is Decision.NEW
+    p, _, _, yaw = core.active.reference(2 * S)
+    z = np.zeros(3)
+    ahead = p + 1.2 * np.array([np.cos(yaw), np.sin(yaw), 0.0])  # in the way of every candidate
+    old = TrajectoryPlan(agent="a1", seq=0, t_start_ns=S // 2, duration_s=0.2, p0=ahead, v0=z, a0=z, alpha=z,
+                         beta=z, gamma=z, yaw_policy="hold", yaw_rad=0.0)
+    core.neighbours.ingest_plan(old, S // 2)
+    t = 2 * S + S // 10
+    assert core.on_feature_map(_empty_map("a1", t), t)  # live, but its plan ended 1.4 s ago
+    (nb,) = core._neighbour_inputs(t)
+    assert not nb.sees and np.allclose(nb.trajectory.position_clamped(np.array([0.0]))[0], ahead)
+    prop = step(core, scene, t, 2)
+    assert prop.record["n_neighbours"] == 0 and prop.record["n_departed"] == 1  # avoided, not seen with
+    assert prop.record["counters"]["agents_clear"] < prop.record["counters"]["static_free"]  # it was checked
+
+
 def test_a_departed_neighbours_vehicle_is_still_avoided_where_it_was_left():
     table = NeighbourTable("a0", timeout_s=1.0, departed_hold_s=25.0)
     z = np.zeros(3)
