@@ -21,7 +21,11 @@ and CPU time from ``/proc``. It reports:
 * per agent: planning steps, the plan-loop rate, missed deadlines (slots that passed unserved
   or whose step overran its budget, as a share of the slots) and CPU use (process CPU seconds
   per wall second); baseline: the configured 10 Hz rate (ratio achieved / 10 Hz);
-* per agent: time in the air, waypoints reached, relaunches; the machine's load average.
+* per agent: time in the air, waypoints reached, relaunches; the machine's load average;
+* safety, from the world's truth (``sim.jsonl``): the least true separation of two vehicles,
+  the frames with a pair closer than ``d_safe``, and the error of the agents' corrected
+  estimates of each other's position (a long run under load is where a gap in the
+  inter-agent check shows: see :mod:`agent.neighbours`).
 
 ``--quick`` flies 2 agents for 12 s with samples every 3 s (a test of the bench itself).
 """
@@ -150,6 +154,39 @@ def memory_figures(samples: list[tuple[float, float]]) -> dict:
 
 
 # --- records ---------------------------------------------------------------------------------------
+
+
+def safety_figures(run_dir: Path, t_from_ns: int | None, t_to_ns: int | None, d_safe_m: float) -> dict:
+    """Separation and estimate consistency over the measurement window, from the world's truth.
+
+    ``min_separation_m``: the least true distance between two vehicles in the world's frames;
+    ``frames_below_d_safe``: how many frames had a pair closer than ``d_safe_m``, and
+    ``closest_pair``. ``relative_error_p50_m``/``p95``: the error of the agents' corrected
+    estimates of each other's relative position (:func:`launch_scripts.eval_latency.alignment_error`,
+    over the time all agents fly).
+    """
+    from launch_scripts.eval_latency import alignment_error
+
+    path = run_dir / "sim.jsonl"
+    records = list(read_records(path)) if path.exists() else []
+    frames = [r for r in records if r["kind"] == "frame"]
+    names = next((r["agents"] for r in records if r["kind"] == "world"), None)
+    lo = t_from_ns if t_from_ns is not None else 0
+    hi = t_to_ns if t_to_ns is not None else 2**63
+    frames = [f for f in frames if lo <= f["stamp_ns"] <= hi]
+    out = {"d_safe_m": d_safe_m, "frames": len(frames), "min_separation_m": float("inf"), "frames_below_d_safe": 0,
+           "closest_pair": None}
+    if frames and len(frames[0]["p_true"]) >= 2:
+        p = np.array([f["p_true"] for f in frames])  # (frames, n, 3)
+        d = np.linalg.norm(p[:, :, None] - p[:, None], axis=3)
+        d[:, np.arange(p.shape[1]), np.arange(p.shape[1])] = np.inf
+        k, i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        out.update(min_separation_m=float(d[k, i, j]), frames_below_d_safe=int((d.min(axis=(1, 2)) < d_safe_m).sum()),
+                   closest_pair=[names[min(i, j)], names[max(i, j)]] if names else [int(min(i, j)), int(max(i, j))],
+                   closest_t_s=float(frames[k]["t_s"]))
+    rel = alignment_error(run_dir)
+    out.update(relative_error_p50_m=rel["rel_p50_m"], relative_error_p95_m=rel["rel_p95_m"])
+    return out
 
 
 def agent_figures(path: Path, t_from_ns: int | None, t_to_ns: int | None) -> dict:
@@ -297,12 +334,22 @@ def _report(args, plan, run_dir: Path, samples: dict, marks: dict, n: int, durat
         deadlines.add(a, f["plan_steps"], f["rate_hz"], f["rate_hz"] / TARGET_RATE_HZ, f["plan_p50_ms"],
                       f["plan_p99_ms"], f["missed_deadlines_pct"], f["overruns"], f["cpu_pct"])
         flight.add(a, f["flight_s"], f["waypoints_reached"], f["relaunches"], f["exit_code"])
+    from agent.planner_config import PlannerConfig
+
+    safety = safety_figures(run_dir, marks.get("t0_ns"), marks.get("t1_ns"), PlannerConfig().safety.d_safe_m)
+    figures["safety"] = safety
+    safe = Table("soak: separation (true) and estimate consistency",
+                 ["min separation m", "d_safe m", "frames below d_safe", "of frames", "closest pair",
+                  "relative error p50 m", "relative error p95 m"])
+    safe.add(safety["min_separation_m"], safety["d_safe_m"], safety["frames_below_d_safe"], safety["frames"],
+             "-".join(map(str, safety["closest_pair"] or [])), safety["relative_error_p50_m"],
+             safety["relative_error_p95_m"])
     agents = figures["per_agent"].values()
     figures["total_decode_errors"] = sum(f["decode_errors"] for f in agents)
     figures["total_messages_received"] = sum(f["messages_received"] for f in agents)
     figures["max_missed_deadlines_pct"] = max((f["missed_deadlines_pct"] for f in agents), default=float("nan"))
     figures["memory_flat"] = all(p["flat"] for p in figures["processes"].values() if p["samples"])
-    report = BenchReport("soak", [memory, messages, deadlines, flight], figures)
+    report = BenchReport("soak", [memory, messages, deadlines, flight, safe], figures)
     if not complete:
         report.notes.append(f"INCOMPLETE: {'the patrol ended' if 't0' in marks else 'not every agent flew'} "
                             f"after {measured:.0f} s of the {duration:.0f} s asked for")

@@ -55,6 +55,7 @@ def test_quick_soak_reports_memory_messages_deadlines_and_flight(tmp_path, capsy
         assert p["samples"] >= 4 and 50.0 < p["start_mb"] < 2000.0 and p["cpu_pct"] > 0.0, name
         assert {"end_mb", "growth_mb", "slope_mb_per_h", "flat"} <= set(p)
     assert f["total_decode_errors"] == 0
+    assert f["safety"]["frames"] > 100 and f["safety"]["min_separation_m"] >= f["safety"]["d_safe_m"]
     for name, a in f["per_agent"].items():
         assert a["exit_code"] == 0 and a["flight_s"] >= 12.0, (name, a)
         assert a["plan_steps"] > 50 and a["rate_hz"] > 5.0 and 0.0 <= a["missed_deadlines_pct"] <= 100.0
@@ -79,3 +80,17 @@ def test_a_patrol_cut_short_is_reported_as_incomplete(tmp_path):
     marks["t1"] = 1600.5
     done = bench_soak._report(SimpleNamespace(), plan, tmp_path, samples, marks, 8, 600.0).figures
     assert done["complete"] and done["measured_s"] == 600.5
+
+
+def test_safety_figures_from_the_worlds_frames(tmp_path):
+    """Known answers: the closest pair, its distance and the frames below d_safe."""
+    rows = [{"kind": "world", "agents": ["x", "y", "z"], "T_W_V": []}]
+    for k, gap in enumerate([3.0, 0.5, 0.3, 0.8]):  # x and z close in on each other, then part
+        p_true = [[0, 0, 1], [0, 5, 1], [gap, 0, 1]]
+        rows.append({"kind": "frame", "t_s": 0.1 * k, "stamp_ns": 100 + k, "p_true": p_true, "p_est": p_true})
+    (tmp_path / "sim.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    f = bench_soak.safety_figures(tmp_path, None, None, 0.6)
+    assert f["frames"] == 4 and f["min_separation_m"] == pytest.approx(0.3) and f["closest_pair"] == ["x", "z"]
+    assert f["frames_below_d_safe"] == 2 and f["closest_t_s"] == pytest.approx(0.2)
+    late = bench_soak.safety_figures(tmp_path, 103, None, 0.6)  # the window: the last frame only
+    assert late["frames"] == 1 and late["min_separation_m"] == pytest.approx(0.8) and late["frames_below_d_safe"] == 0
