@@ -32,12 +32,14 @@ check only, never for alignment or covisibility.
 Live vehicles whose plan is stale. A neighbour that is still talking (its maps arrive) can go
 on sending a plan that ended long ago: an overloaded agent whose planning steps overrun keeps
 flying, and publishing, its previous trajectory past its end, and its vehicle holds the end
-state. Leaving that vehicle out of the inter-agent check, as a stale plan was, made it
-invisible: in an 8-agent soak on 2 cores (91-94 % of planning slots missed) the planners saw 3
-to 6 of their 7 live neighbours' plans, and two vehicles whose VIO was fine and whose estimates
-were 0.2 m accurate came within 0.25 m (0.13 m by their own estimates, ``d_safe`` 0.6 m). So
-such a neighbour is held where its plan ended (:meth:`stale_holds`), for the inter-agent check
-only, like a departed one.
+state (its own planning steps overrun, are discarded, and the previous trajectory continues).
+Leaving that vehicle out of the inter-agent check, as a stale plan was, made it invisible. In
+an 8-agent soak on 2 cores (600 s, 91-94 % of planning slots missed) a planning step saw 5.4-5.7
+of its 7 live neighbours on average (all 7 in 15-29 % of the steps), and two vehicles whose VIO
+was fine came within 0.25 m (0.13 m by their own corrected estimates; 224 frames with a pair
+below ``d_safe`` 0.6 m). So such a neighbour is held where its plan ended (:meth:`stale_holds`),
+for the inter-agent check only, like a departed one. The same soak with the holds: all 7 in
+every step, closest approach 0.67 m, no frame below ``d_safe`` (one run each).
 """
 
 from __future__ import annotations
