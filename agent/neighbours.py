@@ -30,10 +30,9 @@ the position its last plan had when it left (:meth:`departed_plans`): for the in
 check only, never for alignment or covisibility.
 
 Live vehicles whose plan is stale. A neighbour that is still talking (its maps arrive) can go
-on sending a plan that ended long ago: an overloaded agent whose planning steps overrun keeps
-flying, and publishing, its previous trajectory past its end, and its vehicle holds the end
-state (its own planning steps overrun, are discarded, and the previous trajectory continues).
-Leaving that vehicle out of the inter-agent check, as a stale plan was, made it invisible. In
+on sending a plan that ended long ago: an overloaded agent's late steps are discarded, its
+previous trajectory continues past its end (its vehicle holds the end state), and that is the
+plan it publishes. Leaving that vehicle out of the inter-agent check, as a stale plan was, made it invisible. In
 an 8-agent soak on 2 cores (600 s, 91-94 % of planning slots missed) a planning step saw 5.4-5.7
 of its 7 live neighbours on average (all 7 in 15-29 % of the steps), and two vehicles whose VIO
 was fine came within 0.25 m (0.13 m by their own corrected estimates; 224 frames with a pair
