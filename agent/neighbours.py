@@ -32,13 +32,14 @@ check only, never for alignment or covisibility.
 Live vehicles whose plan is stale. A neighbour that is still talking (its maps arrive) can go
 on sending a plan that ended long ago: an overloaded agent's late steps are discarded, its
 previous trajectory continues past its end (its vehicle holds the end state), and that is the
-plan it publishes. Leaving that vehicle out of the inter-agent check, as a stale plan was, made it invisible. In
-an 8-agent soak on 2 cores (600 s, 91-94 % of planning slots missed) a planning step saw 5.4-5.7
-of its 7 live neighbours on average (all 7 in 15-29 % of the steps), and two vehicles whose VIO
-was fine came within 0.25 m (0.13 m by their own corrected estimates; 224 frames with a pair
-below ``d_safe`` 0.6 m). So such a neighbour is held where its plan ended (:meth:`stale_holds`),
-for the inter-agent check only, like a departed one. The same soak with the holds: all 7 in
-every step, closest approach 0.67 m, no frame below ``d_safe`` (one run each).
+plan it publishes. Leaving that vehicle out of the inter-agent check, as a stale plan was,
+made it invisible. In an 8-agent soak on 2 cores (600 s, 91-94 % of planning slots missed) a
+planning step saw 5.4-5.7 of its 7 live neighbours on average (all 7 in 15-29 % of the steps),
+and two vehicles whose VIO was fine came within 0.25 m (0.13 m by their own corrected
+estimates; 224 frames with a pair below ``d_safe`` 0.6 m). So such a neighbour is held where
+its plan ended (:meth:`stale_holds`), for the inter-agent check only, like a departed one. The
+same soak with the holds: all 7 in every step, closest approach 0.67 m, no frame below
+``d_safe`` (one run each).
 """
 
 from __future__ import annotations
@@ -121,7 +122,7 @@ class NeighbourTable:
         """Store a neighbour's trajectory; False if it was dropped."""
         old = self._table[msg.agent].plan_key if msg.agent in self._table else (-1, -1)
         key = (msg.t_start_ns, msg.seq)
-        if not self._admit(msg.agent, old, key, "plan", now_ns, msg.t_start_ns + int(msg.duration_s * 1e9)):
+        if not self._admit(msg.agent, old, key, "plan", now_ns, _end_ns(msg)):
             return False
         st = self._table[msg.agent]
         st.plan, st.plan_key = msg, key
@@ -162,12 +163,12 @@ class NeighbourTable:
     def stale_holds(self, now_ns: int) -> list[TrajectoryPlan]:
         """Holds where live neighbours' plans ended, for those that ended more than the timeout
         ago (see the module docstring), in id order; each starts at its plan's end."""
-        out = []
-        for st in self.live(now_ns):
-            p = st.plan
-            if p is not None and now_ns - (end_ns := p.t_start_ns + int(p.duration_s * 1e9)) > self.timeout_ns:
-                out.append(_hold(p, end_ns))
-        return out
+        return [_hold(st.plan, _end_ns(st.plan)) for st in self.live(now_ns)
+                if st.plan is not None and self._ended_long_ago(st.plan, now_ns)]
+
+    def _ended_long_ago(self, p: TrajectoryPlan, now_ns: int) -> bool:
+        """The plan ended more than the timeout before ``now_ns``: stale."""
+        return now_ns - _end_ns(p) > self.timeout_ns
 
     def live(self, now_ns: int) -> list[NeighbourState]:
         """Neighbours heard within the timeout and not known to be absent, in id order."""
@@ -186,8 +187,7 @@ class NeighbourTable:
             p = st.plan
             if p is None:
                 continue
-            end_ns = p.t_start_ns + int(p.duration_s * 1e9)
-            if now_ns - end_ns > self.timeout_ns:
+            if self._ended_long_ago(p, now_ns):
                 self.counters["plan_stale"] += 1
                 continue
             out.append(p)
@@ -198,6 +198,11 @@ class NeighbourTable:
 
     def ids(self) -> list[str]:
         return sorted(self._table)
+
+
+def _end_ns(p: TrajectoryPlan) -> int:
+    """When the plan's trajectory ends (ns, the sender's clock)."""
+    return p.t_start_ns + int(p.duration_s * 1e9)
 
 
 def _hold(p: TrajectoryPlan, t_ns: int) -> TrajectoryPlan:
