@@ -1,7 +1,9 @@
 """What an agent knows about its neighbours: their latest maps and plans, and whether they live.
 
 Ordering. Each sender stamps its messages on its own clock; a message older than the newest
-one accepted from the same sender and kind (by ``(stamp, seq)``) is out of order and dropped.
+one accepted from the same sender and kind (by ``Message.order_key``: stamp, then seq) is out
+of order and dropped. (In an agent process the inbox already drops most of these, by the same
+key, so that they cannot displace newer ones before the loops read them: protocol.inbox.)
 A repeat of the newest (same stamp and seq) is a duplicate: it proves the sender is alive but
 changes nothing. Ordering is by stamp first so that a neighbour that restarted (its ``seq``
 starts again at 0, its clock does not go back) is accepted at once.
@@ -110,7 +112,7 @@ class NeighbourTable:
         ``sensor_clock_ns``: the receiver's own latest sensor stamp, against which the map's age is
         judged when it is earlier than ``now_ns`` (see the module docstring)."""
         old = self._table[msg.agent].map_key if msg.agent in self._table else (-1, -1)
-        key = (msg.stamp_ns, msg.seq)
+        key = msg.order_key
         lag_ns = 0 if sensor_clock_ns is None else max(0, now_ns - sensor_clock_ns)
         if not self._admit(msg.agent, old, key, "map", now_ns, msg.stamp_ns + lag_ns):
             return False
@@ -121,7 +123,7 @@ class NeighbourTable:
     def ingest_plan(self, msg: TrajectoryPlan, now_ns: int) -> bool:
         """Store a neighbour's trajectory; False if it was dropped."""
         old = self._table[msg.agent].plan_key if msg.agent in self._table else (-1, -1)
-        key = (msg.t_start_ns, msg.seq)
+        key = msg.order_key
         if not self._admit(msg.agent, old, key, "plan", now_ns, _end_ns(msg)):
             return False
         st = self._table[msg.agent]

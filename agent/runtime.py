@@ -112,7 +112,10 @@ class AgentRuntime:
         goals = np.array([options.goal_W, *options.waypoints_W], dtype=float)
         self.core = AgentCore(options.agent, goals, cfg, rng=np.random.default_rng(options.seed),
                               T_W_V0=options.T_W_V0, T_W_L=options.T_W_L, cycle_goals=options.patrol)
-        self.inbox = LatestInbox(clock=time.time_ns)
+        # Newest by the senders' stamps, not last to arrive: replayed traffic cannot displace a
+        # neighbour's genuine messages before the loops read them (protocol.inbox).
+        self.inbox = LatestInbox(clock=time.time_ns, keep_newest=True,
+                                 max_future_ns=int(cfg.behaviour.max_clock_skew_s * 1e9))
         self._presence: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
         self.stop = threading.Event()
         self._land_requested = False
@@ -412,6 +415,7 @@ class AgentRuntime:
         out = {k: int(v) for k, v in self.core.counters.items()}
         out.update({f"neighbours_{k}": int(v) for k, v in self.core.neighbours.counters.items()})
         out.update({f"transport_{k}": v for k, v in transport.counters().items()})
+        out.update({f"inbox_{k}": v for k, v in self.inbox.counts().items()})
         out.update({f"mavlink_{k}": v for k, v in client.counters.as_dict().items()})
         out["relaunches"] = self.relaunches
         out["plan_deadline_misses"] = self.plan_deadline_misses

@@ -10,6 +10,18 @@ the consumer through a :class:`threading.Event` and, if an asyncio loop is bound
 ``loop.call_soon_threadsafe``. The agent's loops read the slots when they run
 (``latest``, ``snapshot``, ``take_new``) on their own clock.
 
+Newest, not last. With ``keep_newest`` a slot keeps the newest message by the sender's own
+order (:attr:`protocol.messages.Message.order_key`: stamp, then seq), not the last to arrive:
+a message older than the one held is dropped and counted (``<kind>_out_of_order``); an equal
+one (a duplicate) replaces it, as it proves the sender alive. Why: a receiver reads the slots
+only at its loops' deadlines, so with "last arrival wins" anyone who replays a neighbour's
+captured traffic right after each genuine message owns the slot nearly all the time. The
+fault test's replayer does exactly that, and in one CI run the restarted agent read only
+replays (dropped downstream as stale) for the whole flight and never realigned with the
+replayed neighbour. A held message stamped more than ``max_future_ns`` ahead of the inbox
+clock never blocks a later one: a sender whose clock jumped ahead is not locked out (its
+future message is dropped downstream, as before).
+
 Arrival times come from an injected clock (``time.monotonic_ns`` by default), so a consumer
 can judge staleness ("no map from this neighbour for 1 s") on its local clock, independent
 of the sender's.
@@ -20,6 +32,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -50,8 +63,15 @@ def slot_agent(msg: Message) -> str:
 class LatestInbox:
     """Latest message per ``(kind, agent)``; safe to fill from any thread, read from another."""
 
-    def __init__(self, clock: Callable[[], int] = time.monotonic_ns):
+    def __init__(self, clock: Callable[[], int] = time.monotonic_ns, keep_newest: bool = False,
+                 max_future_ns: int = 0):
+        """``keep_newest``: order each slot by the messages' ``order_key`` (see the module
+        docstring); then ``clock`` must be the clock of the stamps (``time.time_ns`` in an agent)
+        and ``max_future_ns`` the tolerated lead of a sender's clock."""
         self._clock = clock
+        self._keep_newest = keep_newest
+        self._max_future_ns = int(max_future_ns)
+        self.counters: Counter[str] = Counter()  # messages dropped here, by kind and reason
         self._lock = threading.Lock()
         self._slots: dict[tuple[MessageKind, str], InboxEntry] = {}
         self._unseen: set[tuple[MessageKind, str]] = set()
@@ -67,6 +87,9 @@ class LatestInbox:
         now = self._clock()
         with self._lock:
             old = self._slots.get(slot)
+            if old is not None and self._keep_newest and self._older_than_held(msg, old.message, now):
+                self.counters[f"{msg.KIND.value}_out_of_order"] += 1
+                return
             received = 1 if old is None else old.received + 1
             superseded = 0 if old is None else old.superseded + (slot in self._unseen)
             self._slots[slot] = InboxEntry(msg, now, received, superseded)
@@ -78,6 +101,10 @@ class LatestInbox:
                 loop.call_soon_threadsafe(async_event.set)
             except RuntimeError:  # the loop was closed: nobody is waiting any more
                 pass
+
+    def _older_than_held(self, msg: Message, held: Message, now_ns: int) -> bool:
+        held_key = held.order_key
+        return msg.order_key < held_key and held_key[0] <= now_ns + self._max_future_ns
 
     __call__ = put  # an inbox can be passed directly as a subscription callback
 
@@ -99,6 +126,11 @@ class LatestInbox:
             fresh = {agent: self._slots[(k, agent)] for (k, agent) in self._unseen if k is kind}
             self._unseen.difference_update((kind, agent) for agent in fresh)
             return fresh
+
+    def counts(self) -> dict[str, int]:
+        """A copy of :attr:`counters` (taken under the lock: ``put`` runs on other threads)."""
+        with self._lock:
+            return dict(self.counters)
 
     def discard(self, agent: str) -> None:
         """Forget every slot of ``agent`` (for a neighbour that left)."""

@@ -149,6 +149,15 @@ class Message:
     __hash__ = None  # type: ignore[assignment]
 
     @property
+    def order_key(self) -> tuple[int, int]:
+        """``(stamp, seq)``: how a receiver orders one sender's messages of this kind (later is larger).
+
+        By stamp first: a sender that restarted counts ``seq`` from 0 again, its clock does not
+        go back. A trajectory is stamped by its start time.
+        """
+        return self.stamp_ns, self.seq
+
+    @property
     def feature_count(self) -> int:
         """Number of features (``m``) for map messages, else 0."""
         d = getattr(self, "descriptors", None)
@@ -225,6 +234,10 @@ class TrajectoryPlan(Message):
     gamma: np.ndarray = array(np.float64, (3,))
     yaw_policy: YawPolicy = choice(YawPolicy)
     yaw_rad: float = real()
+
+    @property
+    def order_key(self) -> tuple[int, int]:
+        return self.t_start_ns, self.seq
 
 
 @dataclass(frozen=True, eq=False)

@@ -97,14 +97,13 @@ class Replayer:
     newest-first (out of order) and one captured more than five seconds earlier (stale: a plan then
     has ended seconds ago).
 
-    Right after a capture, not only on a clock of its own: a receiver's inbox keeps the latest
-    message per sender and kind, so a burst that lands just before the victim's next genuine
-    message is displaced before the receiver reads it, and is never seen, let alone counted. On a
-    slow machine a free-running 0.1 s timer stayed in that phase for a whole flight (CI: 0 of 10+
-    replayed maps counted). Following each capture, the replays are the latest until the next
-    genuine one. The clock stays for plans: the victim republishes a kept plan unchanged, which
-    is no new capture (it cannot be told from our own replays coming back), so new plans alone
-    can be too rare to replay.
+    Right after a capture, not only on a clock of its own: the replays then arrive last, until
+    the victim's next genuine message, which is the worst case for a receiver whose inbox kept
+    the last arrival per sender and kind (it read almost only replays; in one CI run the
+    restarted a0 never took a genuine map of a1 again). An agent's inbox now keeps the newest by
+    stamp and counts the older arrivals (protocol.inbox). The clock stays for plans: the victim
+    republishes a kept plan unchanged, which is no new capture (it cannot be told from our own
+    replays coming back), so new plans alone can be too rare to replay.
     """
 
     def __init__(self, swarm: str, endpoint: str, victim: str):

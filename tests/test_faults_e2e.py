@@ -183,18 +183,21 @@ def _check_link_drop(run_dir: Path, t: dict, relay: UdpRelay) -> None:
 def _check_replays(run_dir: Path, replayer: Replayer) -> None:
     """a0 and a2 dropped and counted every kind of replay of a1's messages.
 
-    The inbox keeps the latest message per sender and kind and the agent reads it at its loops'
-    deadlines, so of a burst of replays only the last one before each read reaches the
-    neighbour table: which of the three reasons (duplicate, out of order, stale) a replay is
-    dropped for depends on what it displaced, so the test counts them together. (a1's plans are
-    republished unchanged while kept, so its replayed plans are also duplicates.)
+    The inbox keeps the newest message per sender and kind (by stamp and seq) and drops the
+    older ones (the reordered and the stale replays) as ``inbox_<kind>_out_of_order``; a
+    duplicate of the newest passes to the neighbour table, which drops it as a duplicate (or
+    as stale, once its stamp is old). The test counts these together, per agent and kind.
+    (a1's plans are republished unchanged while kept, so its replayed plans are also
+    duplicates.)
     """
     assert min(replayer.sent.values()) >= 10, replayer.sent
     for name in ("a0", "a2"):
-        c = {k.removeprefix("neighbours_"): v for k, v in _end_counters(run_dir, name).items()}
-        for kind in ("map", "plan"):
-            dropped = sum(c.get(f"{kind}_{why}", 0) for why in ("duplicate", "out_of_order", "stale"))
+        c = _end_counters(run_dir, name)
+        for kind, wire in (("map", "features"), ("plan", "trajectory")):
+            dropped = c.get(f"inbox_{wire}_out_of_order", 0) + sum(
+                c.get(f"neighbours_{kind}_{why}", 0) for why in ("duplicate", "out_of_order", "stale"))
             assert dropped >= 5, (name, kind, c)
+            assert c.get(f"inbox_{wire}_out_of_order", 0) >= 1, (name, kind, c)  # the replays are older
 
 
 def _check_rogue(run_dir: Path, rogue: Rogue) -> None:

@@ -182,6 +182,55 @@ def test_take_new_returns_each_update_once(rng):
     assert inbox.take_new(MessageKind.TRUTH)[TRUTH_SLOT].message == truth
 
 
+def _stamped(msg, stamp_ns, seq):
+    field = "t_start_ns" if msg.KIND is MessageKind.TRAJECTORY else "stamp_ns"
+    return dataclasses.replace(msg, **{field: stamp_ns, "seq": seq})
+
+
+@pytest.mark.parametrize("kind", [MessageKind.FEATURES, MessageKind.TRAJECTORY, MessageKind.VIO])
+def test_a_newest_first_inbox_keeps_the_newest_against_replays(rng, kind):
+    """A replay burst after each genuine message (the fault test's replayer) must not own the slot."""
+    clock = FakeClock()
+    clock.now = 10_000
+    inbox = LatestInbox(clock, keep_newest=True, max_future_ns=500)
+    base = random_message(kind, rng, agent="a")
+    genuine = [_stamped(base, 1000 * k, k) for k in range(1, 6)]
+    for k, msg in enumerate(genuine):
+        inbox.put(msg)
+        inbox.put(msg)  # a duplicate replaces it (same key): it proves the sender alive
+        for old in genuine[:k][::-1]:  # the older ones, newest first: out of order
+            inbox.put(old)
+        entry = inbox.take_new(kind)["a"]
+        assert entry.message.order_key == msg.order_key
+    assert inbox.counts() == {f"{kind.value}_out_of_order": 10}  # 0 + 1 + 2 + 3 + 4
+    assert inbox.latest(kind, "a").received == 10  # the 5 genuine and their 5 duplicates
+    # A restarted sender counts seq from 0 again on a later clock: newer, accepted.
+    inbox.put(_stamped(base, 6000, 0))
+    assert inbox.latest(kind, "a").message.order_key == (6000, 0)
+
+
+def test_a_held_message_from_the_future_does_not_lock_a_sender_out(rng):
+    clock = FakeClock()
+    clock.now = 10_000
+    inbox = LatestInbox(clock, keep_newest=True, max_future_ns=500)
+    base = random_message(MessageKind.FEATURES, rng, agent="a")
+    inbox.put(_stamped(base, 10_400, 1))  # within the tolerated lead: it holds the slot
+    inbox.put(_stamped(base, 10_300, 2))
+    assert inbox.latest(MessageKind.FEATURES, "a").message.seq == 1
+    inbox.put(_stamped(base, 90_000, 3))  # a clock far ahead: stored (dropped downstream) ...
+    inbox.put(_stamped(base, 10_500, 4))  # ... but it does not block the next genuine one
+    assert inbox.latest(MessageKind.FEATURES, "a").message.seq == 4
+    assert inbox.counts() == {"features_out_of_order": 1}
+
+
+def test_a_last_arrival_inbox_takes_older_messages_too(rng):
+    inbox = LatestInbox()
+    base = random_message(MessageKind.FEATURES, rng, agent="a")
+    inbox.put(_stamped(base, 2000, 2))
+    inbox.put(_stamped(base, 1000, 1))
+    assert inbox.latest(MessageKind.FEATURES, "a").message.seq == 1 and inbox.counts() == {}
+
+
 def test_discard_forgets_a_departed_agent(rng):
     inbox = LatestInbox()
     inbox.put(_maps(rng, "a", 1)[0])
