@@ -15,11 +15,13 @@ Loadable from TOML (``covis agent --config FILE``; every table is optional)::
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass, field
 
 from agent.alignment_types import AlignmentConfig
 from agent.candidate_governor import GovernorConfig
+from agent.feasibility import box_half_spaces
 from agent.landmark_memory import LandmarkMemoryConfig
 from agent.obstacle_memory import ObstacleMemoryConfig
 from agent.persistent_correction import CorrectionConfig
@@ -164,3 +166,17 @@ class AgentConfig:
     landmarks: LandmarkMemoryConfig = field(default_factory=LandmarkMemoryConfig)
     governor: GovernorConfig = field(default_factory=GovernorConfig)
     vehicle_frame: VehicleFrame = VehicleFrame.VIO
+
+
+def with_geofence(config: AgentConfig, lo_W, hi_W) -> AgentConfig:
+    """``config`` with the box ``lo_W < p < hi_W`` (W, m) added to the planner's half-spaces.
+
+    A geofence: every trajectory the planner chooses, and the stop after it, keeps the vehicle
+    (its centre, plus ``vehicle_radius_m``) inside the box, as a real operator's flight area
+    demands and PX4's own fence would otherwise enforce by aborting the mission. Without one, in
+    an 8-agent soak, agents climbed over their lanes' 3 m walls to 6.7 m, out of the 4 m-high
+    world. ``covis launch`` and the lockstep evaluator fence each agent to its world's bounds.
+    """
+    safety = config.planner.safety
+    fenced = dataclasses.replace(safety, half_spaces=(*safety.half_spaces, *box_half_spaces(lo_W, hi_W)))
+    return dataclasses.replace(config, planner=dataclasses.replace(config.planner, safety=fenced))

@@ -333,6 +333,21 @@ class HalfSpace:
         require(float(np.linalg.norm(self.normal)) > 1e-9, "normal", "must be a non-zero vector")
 
 
+def box_half_spaces(lo_W, hi_W) -> tuple[HalfSpace, ...]:
+    """The six half-spaces whose intersection is the box ``lo_W < p < hi_W`` (W, m): a geofence."""
+    lo, hi = (tuple(float(x) for x in v) for v in (lo_W, hi_W))
+    require(len(lo) == 3 and len(hi) == 3 and all(a < b for a, b in zip(lo, hi, strict=True)), "geofence",
+            "needs three lower bounds each below its upper bound")
+    out = []
+    for axis in range(3):
+        n = [0.0, 0.0, 0.0]
+        n[axis] = 1.0
+        out.append(HalfSpace(lo, tuple(n)))
+        n[axis] = -1.0
+        out.append(HalfSpace(hi, tuple(n)))
+    return tuple(out)
+
+
 def _real_roots_clipped(coeffs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Real parts of all roots of polynomials ``coeffs (k, d+1)`` (ascending powers), clipped to [lo, hi].
 

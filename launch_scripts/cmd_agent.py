@@ -67,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="vio: the autopilot fuses this VIO (default); fixed: its own estimator")
     parser.add_argument("--local-origin", default="0,0,0,0", metavar="X,Y,Z,YAW",
                         help="the autopilot's local origin in W, for --vehicle-frame fixed")
+    parser.add_argument("--geofence-m", default=None, metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
+                        help="keep every planned trajectory inside this box of W, m (covis launch: the world's "
+                             "bounds); write --geofence-m=-6,... when it starts with a minus")
     parser.add_argument("--takeoff-altitude-m", type=float, default=None, help="climb this high above the start")
     parser.add_argument("--run-dir", default="runs/agent", help="folder for the run record (default runs/agent)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the agent's random generator")
@@ -97,7 +100,7 @@ def parse_waypoints(text: str | None) -> tuple[tuple[float, float, float], ...]:
 
 def options(args: argparse.Namespace):
     """The :class:`agent.runtime.AgentOptions` the flags and files describe."""
-    from agent.agent_config import AgentConfig, VehicleFrame
+    from agent.agent_config import AgentConfig, VehicleFrame, with_geofence
     from agent.offboard_types import OffboardClientConfig
     from agent.runtime import AgentOptions
 
@@ -107,6 +110,11 @@ def options(args: argparse.Namespace):
     config = load_config(AgentConfig, args.config, section="agent", overrides=sets["agent"])
     if args.vehicle_frame is not None:
         config = dataclasses.replace(config, vehicle_frame=VehicleFrame(args.vehicle_frame))
+    if args.geofence_m is not None:
+        box = parse_floats(args.geofence_m, 6, "--geofence-m")
+        if not all(a < b for a, b in zip(box[:3], box[3:], strict=True)):
+            raise ConfigError("--geofence-m", "each minimum must be below its maximum (XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX)")
+        config = with_geofence(config, box[:3], box[3:])
     mav = load_config(OffboardClientConfig, args.config, section="mavlink", overrides=sets["mavlink"])
     changes = {}
     if args.mavlink is not None:

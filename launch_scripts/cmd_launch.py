@@ -145,6 +145,8 @@ def make_plan(args: argparse.Namespace) -> Plan:
     for k, v in sets["mavlink"].items():
         sim_argv += ["--set", f"mavlink.{k}={v}"]
     agent_argv = {}
+    # Every agent is fenced to the world's bounds (agent.agent_config.with_geofence).
+    fence = ",".join(f"{v:.4f}" for v in (*world.env.spec.bounds_min_m, *world.env.spec.bounds_max_m))
     for i, a in enumerate(world.agents):
         T = world.initial_T_W_V(i)
         yaw = float(np.arctan2(T[1, 0], T[0, 0]))
@@ -156,7 +158,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
                     f"--vio-origin={T[0, 3]:.4f},{T[1, 3]:.4f},{T[2, 3]:.4f},{yaw:.6f}",
                     "--takeoff-altitude-m", f"{max(start_z - T[2, 3], 0.5):.3f}",
                     "--run-dir", str(run_dir), "--seed", str(args.seed * 1000 + i),
-                    "--duration-s", str(args.duration_s))
+                    "--duration-s", str(args.duration_s), f"--geofence-m={fence}")
         if args.px4:
             argv += ["--vehicle-frame", "fixed", f"--local-origin={T[0, 3]:.4f},{T[1, 3]:.4f},{T[2, 3]:.4f},0"]
         if args.config:

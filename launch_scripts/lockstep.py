@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.agent_config import AgentConfig
+from agent.agent_config import AgentConfig, with_geofence
 from agent.core import AgentCore
 from protocol.config import require
 from protocol.messages import AgentMode, FeatureMap, TrajectoryPlan
@@ -153,7 +153,9 @@ def run_lockstep(config: LockstepConfig, *, agent_configs: list[AgentConfig] | N
     n = config.n_agents
     world = world or World(config.world, n, config.seed, config.sim, starts=starts, goals=goals)
     goals_W = world.goals
-    cfgs = agent_configs or [config.agent] * n
+    # Fenced to the world's bounds, as covis launch fences the agent processes.
+    spec = world.env.spec
+    cfgs = [with_geofence(c, spec.bounds_min_m, spec.bounds_max_m) for c in (agent_configs or [config.agent] * n)]
     cores = [AgentCore(a, goals_W[i], cfgs[i], rng=np.random.default_rng([config.seed, i, 7919]),
                        T_W_V0=world.initial_T_W_V(i)) for i, a in enumerate(world.agents)]
     mail = _Mailbox(round(config.latency_s * 1e9))

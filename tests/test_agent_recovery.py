@@ -18,7 +18,7 @@ from agent.core import Decision
 from agent.neighbours import NeighbourTable
 from agent.offboard_types import ClientCounters, ClientPhase, OffboardClientConfig, ReclaimPolicy, VehicleTelemetry
 from agent.runtime import AgentOptions, AgentRuntime
-from launch_scripts import cmd_agent
+from launch_scripts import cmd_agent, cmd_launch
 from protocol.errors import ConfigError
 from protocol.messages import AgentMode, FeatureMap, MessageKind, TrajectoryPlan
 from sim_world import snapshot as snapshots
@@ -306,6 +306,32 @@ def test_waypoint_flags():
     assert opts.waypoints_W == ((2.0, 0.0, 1.0),) and opts.patrol
     rt = AgentRuntime(opts)
     assert rt.core.goals_W.shape == (2, 3) and rt.core.cycle_goals
+
+
+def test_the_geofence_flag_fences_the_planner_and_a_bad_box_names_the_flag():
+    parser = argparse.ArgumentParser()
+    cmd_agent.add_arguments(parser)
+    base = ["--id", "a0", "--goal", "1,0,1"]
+    plain = cmd_agent.options(parser.parse_args(base)).config.planner.safety.half_spaces
+    fenced = cmd_agent.options(parser.parse_args([*base, "--geofence-m=-6,-5,0,6,5,3"])).config
+    extra = fenced.planner.safety.half_spaces[len(plain):]
+    assert fenced.planner.safety.half_spaces[:len(plain)] == plain and len(extra) == 6
+    ceiling = [h for h in extra if h.normal == (0.0, 0.0, -1.0)]
+    assert len(ceiling) == 1 and ceiling[0].point_W[2] == 3.0
+    for bad in ("1,2,3", "0,0,0,1,1,0", "0,0,x,1,1,1"):
+        with pytest.raises(ConfigError) as err:
+            cmd_agent.options(parser.parse_args([*base, f"--geofence-m={bad}"]))
+        assert err.value.field == "--geofence-m"
+
+
+def test_launch_fences_every_agent_to_the_world_bounds(tmp_path):
+    args = argparse.Namespace(world="room", agents=2, swarm=None, duration_s=10.0, seed=0, px4=False,
+                              run_dir=str(tmp_path), config=None, set=[], quiet=True)
+    plan = cmd_launch.make_plan(args)
+    for argv in plan.agent_argv.values():
+        flag = next(a for a in argv if a.startswith("--geofence-m="))
+        box = [float(v) for v in flag.split("=", 1)[1].split(",")]
+        assert box == [-6.0, -5.0, 0.0, 6.0, 5.0, 3.0]  # sim_world/worlds/room.toml
 
 
 # --- world checkpoints -----------------------------------------------------------------------

@@ -46,3 +46,13 @@ def test_metrics_of_a_short_flight(short_run):
     assert tr["p_W"].shape[1:] == (2, 3) and len(tr["seen_by"]) == len(tr["landmarks_W"])
     seen_now = r.frames_truth[-1].visible
     assert np.all((tr["seen_by"][seen_now[0]] & 1) == 1) and np.all(tr["coseen"][seen_now[0] & seen_now[1]])
+
+
+def test_lockstep_agents_are_fenced_to_the_world_bounds_as_launched_ones_are():
+    from agent.feasibility import box_half_spaces
+
+    seen = []
+    run_lockstep(LockstepConfig(world="room", n_agents=2, seed=3, duration_s=0.2),
+                 on_tick=lambda world, cores, t: seen.append([c.config.planner.safety.half_spaces for c in cores]))
+    fence = box_half_spaces([-6.0, -5.0, 0.0], [6.0, 5.0, 3.0])  # sim_world/worlds/room.toml
+    assert seen and all(hs[-6:] == fence for hs in seen[-1])

@@ -10,6 +10,7 @@ from agent.feasibility import (
     DynamicLimits,
     HalfSpace,
     InputFeasibility,
+    box_half_spaces,
     dynamic_feasibility,
     input_feasibility,
     max_speed,
@@ -139,6 +140,28 @@ def test_plane_distance_against_dense_sampling(rng):
         pos = traj.take(k).position(tt)[0]
         dense = ((pos[:, None, :] - P[None]) * Nn[None]).sum(-1).min(axis=0)
         assert np.all(got[k] <= dense + 1e-12) and np.all(got[k] >= dense - 1e-6)
+
+
+def test_a_box_geofence_holds_a_trajectory_to_its_bounding_box(rng):
+    """The six planes of a box: feasible iff the trajectory's exact bounding box over [0, T]
+    (from dense sampling) lies inside the box shrunk by the margin."""
+    lo, hi, margin = np.array([-2.0, -1.0, 0.0]), np.array([3.0, 2.0, 3.0]), 0.25
+    box = box_half_spaces(lo, hi)
+    assert len(box) == 6
+    n = 60
+    traj = MinJerkTrajectory.from_boundary(rng.uniform(lo + 0.5, hi - 0.5, size=(n, 3)), rng.normal(size=(n, 3)) * 2,
+                                           np.zeros((n, 3)), rng.uniform(lo - 0.5, hi + 0.5, size=(n, 3)),
+                                           rng.uniform(0.5, 3, n))
+    got = position_feasible(traj, box, margin_m=margin)
+    for k in range(n):
+        pos = traj.take(k).position(np.linspace(0, traj.duration_s[k], 20001))[0]
+        inside = np.all(pos.min(axis=0) > lo + margin) and np.all(pos.max(axis=0) < hi - margin)
+        gap = min((pos.min(axis=0) - lo - margin).min(), (hi - margin - pos.max(axis=0)).min())
+        if abs(gap) > 1e-6:  # not on the boundary, where sampling cannot decide
+            assert got[k] == inside, k
+    assert 0 < got.sum() < n  # both outcomes occur
+    with pytest.raises(ConfigError, match="geofence"):
+        box_half_spaces([0, 0, 0], [1, 1, 0])
 
 
 def test_half_space_validation():
