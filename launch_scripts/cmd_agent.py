@@ -112,9 +112,10 @@ def options(args: argparse.Namespace):
         config = dataclasses.replace(config, vehicle_frame=VehicleFrame(args.vehicle_frame))
     if args.geofence_m is not None:
         box = parse_floats(args.geofence_m, 6, "--geofence-m")
-        if not all(a < b for a, b in zip(box[:3], box[3:], strict=True)):
-            raise ConfigError("--geofence-m", "each minimum must be below its maximum (XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX)")
-        config = with_geofence(config, box[:3], box[3:])
+        try:  # box_half_spaces checks the bounds; the error names the flag
+            config = with_geofence(config, box[:3], box[3:])
+        except ConfigError as err:
+            raise ConfigError("--geofence-m", f"{err.problem} (XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX)") from None
     mav = load_config(OffboardClientConfig, args.config, section="mavlink", overrides=sets["mavlink"])
     changes = {}
     if args.mavlink is not None:

@@ -71,7 +71,7 @@ class LatestInbox:
         self._clock = clock
         self._keep_newest = keep_newest
         self._max_future_ns = int(max_future_ns)
-        self.counters: Counter[str] = Counter()  # messages dropped here, by kind and reason
+        self._counters: Counter[str] = Counter()  # messages dropped here, by kind and reason
         self._lock = threading.Lock()
         self._slots: dict[tuple[MessageKind, str], InboxEntry] = {}
         self._unseen: set[tuple[MessageKind, str]] = set()
@@ -88,7 +88,7 @@ class LatestInbox:
         with self._lock:
             old = self._slots.get(slot)
             if old is not None and self._keep_newest and self._older_than_held(msg, old.message, now):
-                self.counters[f"{msg.KIND.value}_out_of_order"] += 1
+                self._counters[f"{msg.KIND.value}_out_of_order"] += 1
                 return
             received = 1 if old is None else old.received + 1
             superseded = 0 if old is None else old.superseded + (slot in self._unseen)
@@ -128,9 +128,10 @@ class LatestInbox:
             return fresh
 
     def counts(self) -> dict[str, int]:
-        """A copy of :attr:`counters` (taken under the lock: ``put`` runs on other threads)."""
+        """Messages dropped here, by ``<kind>_<reason>`` (a copy taken under the lock: ``put`` runs
+        on other threads)."""
         with self._lock:
-            return dict(self.counters)
+            return dict(self._counters)
 
     def discard(self, agent: str) -> None:
         """Forget every slot of ``agent`` (for a neighbour that left)."""
