@@ -94,8 +94,10 @@ class ActivePlan:
             return None
         return self.trajectory.tail(t)
 
-    def to_message(self, agent: str) -> TrajectoryPlan:
-        return self.trajectory.to_plan_message(agent, self.seq, self.t_start_ns, self.yaw_policy, self.yaw_rad)
+    def to_message(self, agent: str, tracking_peak_m: float = 0.0) -> TrajectoryPlan:
+        """The plan as published; ``tracking_peak_m``: see :class:`protocol.messages.TrajectoryPlan`."""
+        return self.trajectory.to_plan_message(agent, self.seq, self.t_start_ns, self.yaw_policy, self.yaw_rad,
+                                               tracking_peak_m)
 
     def moved(self, T_new_old: np.ndarray, seq: int) -> ActivePlan:
         """This plan expressed in a new W, ``T_new_old`` mapping the old W into the new, as ``seq``.

@@ -114,7 +114,10 @@ class BehaviourConfig:
     simulator) is taken up again (see :mod:`agent.runtime`). ``hover_view_yaws``: at the goal,
     hover facing the best of this many headings for the VIO (the most information from the known
     map: the current map and the landmark memory, :mod:`agent.hover_view`,
-    :mod:`agent.landmark_memory`; 0: keep the arrival heading).
+    :mod:`agent.landmark_memory`; 0: keep the arrival heading). ``tracking_window_s``: the
+    tracking error that every published plan carries, and that widens the separation to
+    neighbours, is the peak of the errors measured at the planning steps of this long
+    (:mod:`agent.tracking_peak`).
     """
 
     goal_tolerance_m: float = 0.25
@@ -138,10 +141,12 @@ class BehaviourConfig:
     resume_settle_timeout_s: float = 10.0
     max_relaunches: int = 3
     hover_view_yaws: int = 24
+    tracking_window_s: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("goal_tolerance_m", "tracking_error_threshold_m", "neighbour_timeout_s", "vio_timeout_s",
-                     "depth_timeout_s", "takeoff_altitude_m", "hover_plan_duration_s", "max_clock_skew_s"):
+                     "depth_timeout_s", "takeoff_altitude_m", "hover_plan_duration_s", "max_clock_skew_s",
+                     "tracking_window_s"):
             require(getattr(self, name) > 0.0, name, "must be positive")
         for name in ("hover_before_land_s", "switch_margin", "min_remaining_s", "recovery_turn_rad",
                      "resume_settle_timeout_s", "goal_approach_radius_m", "facing_tolerance_rad",

@@ -68,6 +68,7 @@ from agent.persistent_correction import PersistentCorrection
 from agent.planner import Incumbent, Neighbour, PlannerInputs, PlanResult, plan
 from agent.planner_config import PlannerConfig
 from agent.primitives import MinJerkTrajectory
+from agent.tracking_peak import TrackingPeak
 from agent.view_memory import ViewMemory
 from protocol.messages import (
     AgentMode,
@@ -174,6 +175,8 @@ class AgentCore:
         self.counters: collections.Counter[str] = collections.Counter()
         self._suspended: str | None = None  # why the vehicle is not following our setpoints
         self._settle_since_ns: int | None = None  # resumed: holding until the vehicle is back
+        self.tracking = TrackingPeak(self.config.behaviour.tracking_window_s)  # shared in every plan
+        self._tracking_peak_m = 0.0  # its value at the latest planning step
 
     # --- inputs ----------------------------------------------------------------------------
 
@@ -493,6 +496,12 @@ class AgentCore:
         b = self.config.behaviour
         record: dict[str, Any] = {"t_ns": now_ns, "mode": self.mode.value}
         est = self.estimate(now_ns)
+        reference = None if self.active is None else self.active.reference(now_ns)
+        tracking_err = float("nan")
+        if est is not None and reference is not None and self.mode is not AgentMode.INIT:
+            tracking_err = float(np.linalg.norm(est[0] - reference[0]))
+            self.tracking.add(now_ns, tracking_err)
+        self._tracking_peak_m = self.tracking.peak(now_ns)
         if self.mode in (AgentMode.HOVER, AgentMode.LANDING):
             return self._hover_proposal(now_ns, record)
         if self.mode is not AgentMode.FLYING or est is None:
@@ -519,21 +528,19 @@ class AgentCore:
         if not vio_ok:  # flying blind: stop where the current plan would be now
             return self._brake_or_hold(now_ns, record, reason="vio_stale")
         # Start state: the reference of the current trajectory, or the measurement if far off.
-        start, tracking_err = "measured", float("nan")
+        start = "measured"
         p0, v0, a0, yaw0 = p_est, v_est, np.zeros(3), float(yaw_of(T_W_B[:3, :3]))
-        if self.active is not None:
-            rp, rv, ra, ryaw = self.active.reference(now_ns)
-            tracking_err = float(np.linalg.norm(p_est - rp))
-            if tracking_err <= b.tracking_error_threshold_m:
-                start, p0, v0, a0, yaw0 = "reference", rp, rv, ra, ryaw
-        record.update(start=start, tracking_error_m=tracking_err)
+        if reference is not None and tracking_err <= b.tracking_error_threshold_m:
+            start, (p0, v0, a0, yaw0) = "reference", reference
+        record.update(start=start, tracking_error_m=tracking_err, tracking_peak_m=self._tracking_peak_m)
         inputs = PlannerInputs(p0_W=p0, v0_W=v0, a0_W=a0, yaw0_rad=yaw0, T_W_B=T_W_B, goal_W=self.goal_W,
                                points_W=self._map_W, depth=self._depth_view() if depth_ok else None,
                                past_depth=self._past_views(now_ns) if depth_ok else (),
                                neighbours=self._neighbour_inputs(now_ns),
                                obstacle_points_W=self.obstacles.points_W(now_ns, self.correction.T_W_V),
                                position_sigma_m=position_sigma_m(cov_W),
-                               tracking_error_m=tracking_err if start == "reference" else 0.0)
+                               tracking_error_m=tracking_err if start == "reference" else 0.0,
+                               tracking_peak_m=self._tracking_peak_m)
         planner = self._planner_config(n_candidates)
         record["n_candidates"] = planner.sampling.n_traj
         result = plan(inputs, planner, self.rng, self._incumbent(now_ns))
@@ -717,13 +724,19 @@ class AgentCore:
                 self._turn_sign = 0.0
         self.counters[f"plan_{proposal.decision.value}"] += 1
         self._set_health(HealthFlags.PLAN_OVERRUN, False)
-        return None if self.active is None else self.active.to_message(self.id)
+        return self._plan_message()
 
     def discard(self, proposal: PlanProposal) -> TrajectoryPlan | None:
         """A proposal that came too late: the previous trajectory continues."""
         self.counters["plan_overrun"] += 1
         self._set_health(HealthFlags.PLAN_OVERRUN, True)
-        return None if self.active is None else self.active.to_message(self.id)
+        return self._plan_message()
+
+    def _plan_message(self) -> TrajectoryPlan | None:
+        """The flown plan as published, with the vehicle's recent peak tracking error."""
+        if self.active is None:
+            return None
+        return self.active.to_message(self.id, self._tracking_peak_m)
 
     def commit_late(self, proposal: PlanProposal, now_ns: int) -> TrajectoryPlan | None:
         """A proposal that came after the step's budget, at ``now_ns``.

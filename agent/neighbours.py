@@ -214,4 +214,5 @@ def _hold(p: TrajectoryPlan, t_ns: int) -> TrajectoryPlan:
     where = MinJerkTrajectory.from_plan_message(p).position_clamped(np.array([(t_ns - p.t_start_ns) * 1e-9]))
     zero = np.zeros(3)
     return TrajectoryPlan(agent=p.agent, seq=p.seq, t_start_ns=t_ns, duration_s=1e-3, p0=where.reshape(3), v0=zero,
-                          a0=zero, alpha=zero, beta=zero, gamma=zero, yaw_policy=p.yaw_policy, yaw_rad=p.yaw_rad)
+                          a0=zero, alpha=zero, beta=zero, gamma=zero, yaw_policy=p.yaw_policy, yaw_rad=p.yaw_rad,
+                          tracking_peak_m=p.tracking_peak_m)

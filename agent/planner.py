@@ -75,6 +75,7 @@ class Neighbour:
     position_sigma_m: float = 0.0  # std of its position estimate in W (m), from its shared pose covariance
     peak_speed_mps: float | None = None  # collision.peak_speed of the trajectory if known (else computed)
     sees: bool = True  # False: a departed vehicle (agent.neighbours), avoided but not in the covisibility
+    tracking_peak_m: float = 0.0  # how far its vehicle flies off its plans (m), as it shared it (agent.tracking_peak)
 
     def __post_init__(self) -> None:
         if self.trajectory.n != 1:
@@ -82,6 +83,7 @@ class Neighbour:
         if not np.isfinite(self.start_rel_s):
             raise InputError("neighbours.start_rel_s", "must be finite")
         _check_sigma(self.position_sigma_m, "neighbours.position_sigma_m")
+        _check_sigma(self.tracking_peak_m, "neighbours.tracking_peak_m")
         if self.peak_speed_mps is not None and not (np.isfinite(self.peak_speed_mps) and self.peak_speed_mps >= 0.0):
             raise InputError("neighbours.peak_speed_mps", "must be finite and non-negative")
 
@@ -95,7 +97,7 @@ class Neighbour:
         (a plan is used over several planning steps)."""
         traj = MinJerkTrajectory.from_plan_message(msg) if trajectory is None else trajectory
         return cls(msg.agent, traj, (msg.t_start_ns - now_ns) * 1e-9, msg.yaw_policy, msg.yaw_rad, camera,
-                   position_sigma_m, peak_speed_mps)
+                   position_sigma_m, peak_speed_mps, tracking_peak_m=msg.tracking_peak_m)
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,6 +126,7 @@ class PlannerInputs:
     obstacle_points_W: np.ndarray | None = None  # (k, 3) surfaces seen recently (agent.obstacle_memory)
     position_sigma_m: float = 0.0  # std of the own position estimate in W (m): widens the neighbour separation
     tracking_error_m: float = 0.0  # measured position minus the start state (m): widens the obstacle clearance
+    tracking_peak_m: float = 0.0  # the own recent peak tracking error (m, agent.tracking_peak): widens the separation
     past_depth: tuple[DepthView, ...] = ()  # earlier views, newest first (agent.view_memory)
 
     @functools.cached_property
@@ -150,6 +153,7 @@ class PlannerInputs:
             raise InputError("yaw0_rad", "must be finite")
         _check_sigma(self.position_sigma_m, "position_sigma_m")
         _check_sigma(self.tracking_error_m, "tracking_error_m")
+        _check_sigma(self.tracking_peak_m, "tracking_peak_m")
         object.__setattr__(self, "neighbours", tuple(self.neighbours))
         object.__setattr__(self, "past_depth", tuple(self.past_depth))
 
@@ -346,17 +350,27 @@ def _with_perception_of(scores: TrajectoryScores, index: int, trajs: MinJerkTraj
     return replace(scores, r_perc=r_perc, visible=visible, covisible=covisible)
 
 
-def required_separation(safety, sigma_self_m: float, sigma_neighbour_m: float) -> float:
-    """The separation (m) the estimates must keep so that the true positions keep ``d_safe_m``.
+def required_separation(safety, sigma_self_m: float, sigma_neighbour_m: float, tracking_self_m: float = 0.0,
+                        tracking_neighbour_m: float = 0.0) -> float:
+    """The separation (m) two plans must keep so that the true positions keep ``d_safe_m``.
 
-    ``d_safe_m`` plus ``separation_sigma_k`` standard deviations of the relative position
-    (independent errors: ``hypot`` of the two), at least ``separation_margin_min_m`` (reported
-    covariances can be over-confident: two corrected estimates 0.1 m apart in relative error
-    came 0.53 m close with a 3-sigma margin of ~2 cm) and at most ``separation_margin_max_m``
-    more (a diverged estimate must not push every neighbour out of a corridor).
+    Between a plan and the vehicle that flies it lie two errors, and each vehicle has both:
+    its estimate is off the truth, and its measured position is off the plan.
+
+    * Estimation: ``separation_sigma_k`` standard deviations of the relative position
+      (independent errors: ``hypot`` of the two sigmas), at least ``separation_margin_min_m``
+      (reported covariances can be over-confident: two corrected estimates 0.1 m apart in
+      relative error came 0.53 m close with a 3-sigma margin of ~2 cm) and at most
+      ``separation_margin_max_m`` (a diverged estimate must not push every neighbour out of a
+      corridor).
+    * Tracking: the sum of the two vehicles' recent peak tracking errors
+      (:mod:`agent.tracking_peak`; the two may fly off towards each other), at most
+      ``separation_tracking_max_m``.
     """
     margin = safety.separation_sigma_k * float(np.hypot(sigma_self_m, sigma_neighbour_m))
-    return safety.d_safe_m + min(safety.separation_margin_max_m, max(safety.separation_margin_min_m, margin))
+    tracking = min(safety.separation_tracking_max_m, tracking_self_m + tracking_neighbour_m)
+    return (safety.d_safe_m + min(safety.separation_margin_max_m, max(safety.separation_margin_min_m, margin))
+            + tracking)
 
 
 def progress_eligible(r_goal: np.ndarray, progress_floor: float) -> np.ndarray:
@@ -406,7 +420,8 @@ class _Checks:
         if self._neighbours is None:
             s = self.config.safety
             self._neighbours = [(nb.trajectory, nb.start_rel_s, _peak_speed_of(nb),
-                                 required_separation(s, self.inputs.position_sigma_m, nb.position_sigma_m))
+                                 required_separation(s, self.inputs.position_sigma_m, nb.position_sigma_m,
+                                                     self.inputs.tracking_peak_m, nb.tracking_peak_m))
                                 for nb in self.inputs.neighbours]
         return self._neighbours
 

@@ -70,11 +70,14 @@ class SafetyConfig:
     all round, beside and behind the camera too (:mod:`agent.collision`). ``d_safe_m``:
     minimum centre distance to any neighbour, between the true positions: the check keeps
     ``d_safe_m + clip(separation_sigma_k * sigma, separation_margin_min_m, separation_margin_max_m)``
-    between the estimates,
-    with ``sigma`` the standard deviation of the relative position (both agents' position
-    uncertainty in W, combined; a failing VIO widens it). ``collision_spacing_m``: sample spacing
-    of the static and inter-agent checks. ``half_spaces``: allowed sides of planes; default: above
-    a floor at z = 0 (the consensus frame's ground, as in the simulated worlds).
+    between the plans, with ``sigma`` the standard deviation of the relative position (both
+    agents' position uncertainty in W, combined; a failing VIO widens it), plus both
+    vehicles' recent peak tracking errors (each shares its own in its plans,
+    :mod:`agent.tracking_peak`), together at most ``separation_tracking_max_m`` (0.3 m: both
+    at the 0.15 m that bounds the obstacle clearance's tracking margin;
+    :func:`agent.planner.required_separation`). ``collision_spacing_m``: sample spacing of the
+    static and inter-agent checks. ``half_spaces``: allowed sides of planes; default: above a
+    floor at z = 0 (the consensus frame's ground, as in the simulated worlds).
     ``tracking_margin_max_m``: the clearance to depth returns and remembered surfaces grows by the
     vehicle's current tracking error (``PlannerInputs.tracking_error_m``: how far the measured
     position is from the reference state a plan starts from), up to this much: the path is
@@ -110,6 +113,7 @@ class SafetyConfig:
     separation_sigma_k: float = 3.0
     separation_margin_max_m: float = 0.4
     separation_margin_min_m: float = 0.1
+    separation_tracking_max_m: float = 0.3
     collision_spacing_m: float = 0.1
     half_spaces: tuple[HalfSpace, ...] = (HalfSpace(),)
     tracking_margin_max_m: float = 0.15
@@ -129,6 +133,7 @@ class SafetyConfig:
         require(self.separation_margin_max_m >= 0.0, "separation_margin_max_m", "must be >= 0")
         require(0.0 <= self.separation_margin_min_m <= self.separation_margin_max_m, "separation_margin_min_m",
                 "must be in [0, separation_margin_max_m]")
+        require(self.separation_tracking_max_m >= 0.0, "separation_tracking_max_m", "must be >= 0")
         require(self.collision_spacing_m > 0.0, "collision_spacing_m", "must be positive")
         require(self.tracking_margin_max_m >= 0.0, "tracking_margin_max_m", "must be >= 0")
         require(self.stop_decel_mps2 > 0.0, "stop_decel_mps2", "must be positive")

@@ -170,7 +170,8 @@ class MinJerkTrajectory:
         return cls(msg.p0, msg.v0, msg.a0, msg.alpha, msg.beta, msg.gamma, np.array([msg.duration_s]))
 
     def to_plan_message(
-        self, agent: str, seq: int, t_start_ns: int, yaw_policy: YawPolicy, yaw_rad: float
+        self, agent: str, seq: int, t_start_ns: int, yaw_policy: YawPolicy, yaw_rad: float,
+        tracking_peak_m: float = 0.0,
     ) -> TrajectoryPlan:
         """Encode a single trajectory (``n == 1``; use :meth:`take` first) as a message."""
         if self.n != 1:
@@ -179,6 +180,7 @@ class MinJerkTrajectory:
             agent=agent, seq=seq, t_start_ns=t_start_ns, duration_s=float(self.duration_s[0]),
             p0=self.p0[0], v0=self.v0[0], a0=self.a0[0], alpha=self.alpha[0], beta=self.beta[0],
             gamma=self.gamma[0], yaw_policy=yaw_policy, yaw_rad=float(yaw_rad),
+            tracking_peak_m=float(tracking_peak_m),
         )
 
     # --- batch handling ----------------------------------------------------------------

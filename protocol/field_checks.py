@@ -54,8 +54,10 @@ def uint() -> Any:
     return field(metadata=_spec(kind="int", minimum=0))
 
 
-def real(*, positive: bool = False, minimum: float | None = None) -> Any:
-    return field(metadata=_spec(kind="float", positive=positive, minimum=minimum))
+def real(*, positive: bool = False, minimum: float | None = None, default: float | None = None) -> Any:
+    """A finite float. ``default``: the constructor's default (the field is still required on the wire)."""
+    meta = _spec(kind="float", positive=positive, minimum=minimum)
+    return field(metadata=meta) if default is None else field(default=float(default), metadata=meta)
 
 
 def array(dtype, shape, *, optional=False, rigid=False, covariance=False) -> Any:

@@ -26,7 +26,9 @@ import numpy as np
 from protocol.errors import ValidationError
 from protocol.field_checks import Checks, Spec, array, choice, compile_checks, counter_map, id_list, ident, real, uint
 
-SCHEMA_VERSION = 2  # 2: every array carries a pad that aligns its data (1: [dtype, shape, data])
+# 3: TrajectoryPlan carries tracking_peak_m. 2: every array carries a pad that aligns its data
+# (1: [dtype, shape, data]).
+SCHEMA_VERSION = 3
 DESCRIPTOR_BYTES = 32  # 256-bit binary descriptors
 
 
@@ -219,6 +221,10 @@ class TrajectoryPlan(Message):
     ``s(t) = alpha/120 t^5 + beta/24 t^4 + gamma/6 t^3 + a0/2 t^2 + v0 t + p0``.
     After ``duration_s`` the vehicle is taken to continue from its final state at rest in
     acceleration (receivers hold it at the final position for collision checks).
+
+    ``tracking_peak_m``: the largest distance between the sender's measured position and its
+    reference over its last few planning steps (:mod:`agent.tracking_peak`). The vehicle flies
+    the plan offset by about that much, so receivers keep that much more distance from it.
     """
 
     KIND: ClassVar[MessageKind] = MessageKind.TRAJECTORY
@@ -234,6 +240,7 @@ class TrajectoryPlan(Message):
     gamma: np.ndarray = array(np.float64, (3,))
     yaw_policy: YawPolicy = choice(YawPolicy)
     yaw_rad: float = real()
+    tracking_peak_m: float = real(minimum=0.0, default=0.0)
 
     @property
     def order_key(self) -> tuple[int, int]:

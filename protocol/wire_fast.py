@@ -85,8 +85,9 @@ def _row(spec: Spec, name: str, blob: bytearray) -> tuple[list[int], _FastField]
     if spec.kind == "int" and spec.minimum == 0:
         row[0] = _k.KIND_UINT
         return row, _FastField(name, _k.KIND_UINT, None, 0, None)
-    if spec.kind == "float" and spec.minimum is None:
-        row[0], row[13] = _k.KIND_FLOAT, int(spec.positive)
+    if spec.kind == "float" and spec.minimum in (None, 0.0):
+        sign = _k.SIGN_POSITIVE if spec.positive else _k.SIGN_NON_NEGATIVE if spec.minimum == 0.0 else _k.SIGN_ANY
+        row[0], row[13] = _k.KIND_FLOAT, sign
         return row, _FastField(name, _k.KIND_FLOAT, None, 0, None)
     if spec.kind == "enum" and all(isinstance(m.value, str) for m in spec.enum_type):
         row[0] = _k.KIND_ENUM

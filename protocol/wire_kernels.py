@@ -170,7 +170,7 @@ def covariance_kernel(c, n):  # pragma: no cover - compiled
 #
 # Field table, one int64 row per field in wire order (built by protocol.wire_fast):
 #   [kind, key_offset, key_len, head_offset, head_len, ndim, dim0, dim1, dim2, dim3, itemsize, check, optional,
-#    positive]
+#    sign]   (sign of a float: 0 any, SIGN_POSITIVE > 0, SIGN_NON_NEGATIVE >= 0)
 # ``key``: the packed field name; ``head``: the packed "[dtype, " of an array (0x94 + dtype str).
 # Dimensions >= 0 are fixed sizes, -1 - s a shared symbol s (0 m, 1 h, 2 w, 3 n).
 # Results: RESULT_COLUMNS int64 per field, flat (``ints[f * RESULT_COLUMNS + k]``): ident/enum (start,
@@ -180,6 +180,7 @@ def covariance_kernel(c, n):  # pragma: no cover - compiled
 
 KIND_IDENT, KIND_UINT, KIND_FLOAT, KIND_ENUM, KIND_ARRAY = 1, 2, 3, 4, 5
 CHECK_NONE, CHECK_FINITE8, CHECK_FINITE4, CHECK_RIGID, CHECK_COVARIANCE = 0, 1, 2, 3, 4
+SIGN_ANY, SIGN_POSITIVE, SIGN_NON_NEGATIVE = 0, 1, 2
 TABLE_COLUMNS = 14
 RESULT_COLUMNS = 5
 MAX_FIELDS = 15  # the scanner expects a fixmap
@@ -282,7 +283,9 @@ def _scan(buf, start, table, blob, res, fl, max_features, max_pixels):  # pragma
             exponent = (bits >> 52) & 0x7FF
             if exponent == 0x7FF:  # infinity or NaN
                 return FALLBACK
-            if row[13] == 1 and bits <= 0:  # a finite double is > 0 iff its bits are > 0 as int64
+            if row[13] == SIGN_POSITIVE and bits <= 0:  # a finite double is > 0 iff its bits are > 0 as int64
+                return FALLBACK
+            if row[13] == SIGN_NON_NEGATIVE and bits < 0:  # -0.0 too (the general decoder judges it)
                 return FALLBACK
             res[r] = bits
             fl[f] = res[r:r + 1].view(np.float64)[0]

@@ -550,3 +550,35 @@ def test_a_departed_neighbours_vehicle_is_still_avoided_where_it_was_left():
     assert len(table.departed_plans(20 * S)) == 1
     assert len(table.departed_plans(20 * S + 25 * S)) == 1  # held since 20 s (its last hold), for 25 s
     assert table.departed_plans(20 * S + 25 * S + 1) == []
+
+
+def test_every_published_plan_carries_the_recent_peak_tracking_error():
+    """Measured at each planning step as the distance from the estimate to the reference; the
+    peak of the last ``tracking_window_s`` (2 s) goes out with the plan, whatever the decision."""
+    scene = WallScene()
+    core = flying_core(scene, goal=(30.0, 0.0, 1.5))
+    step(core, scene, 2 * S, 1)
+    assert core.commit(core.propose_plan(2 * S)).tracking_peak_m == pytest.approx(0.0, abs=1e-9)
+    t = 2 * S + S // 10
+    p, _, _, yaw = core.active.reference(t)
+    prop = step(core, scene, t, 2, T_W_B=pose(p[0], p[1] + 0.2, p[2], yaw))  # flown 0.2 m off the plan
+    assert prop.record["tracking_error_m"] == pytest.approx(0.2) and prop.record["start"] == "reference"
+    msg = core.commit(prop)
+    assert msg.tracking_peak_m == pytest.approx(0.2)
+    for k in range(3, 23):  # back on the plan: the peak holds for the window, then it is gone
+        t = 2 * S + k * S // 10
+        prop = step(core, scene, t, k)
+        expected = 0.2 if t < 2 * S + S // 10 + 2 * S else 0.0
+        assert core._plan_message().tracking_peak_m == pytest.approx(expected, abs=1e-9), k
+        assert prop.record["tracking_peak_m"] == pytest.approx(expected, abs=1e-9)
+
+
+def test_a_neighbours_shared_tracking_peak_reaches_the_planner():
+    scene = WallScene()
+    core = flying_core(scene, goal=(30.0, 0.0, 1.5))
+    z = np.zeros(3)
+    plan = TrajectoryPlan(agent="a1", seq=0, t_start_ns=2 * S, duration_s=3.0, p0=np.array([3.0, 2.0, 1.5]), v0=z,
+                          a0=z, alpha=z, beta=z, gamma=z, yaw_policy="hold", yaw_rad=0.0, tracking_peak_m=0.14)
+    assert core.on_trajectory(plan, 2 * S)
+    (nb,) = core._neighbour_inputs(2 * S)
+    assert nb.tracking_peak_m == 0.14

@@ -88,7 +88,8 @@ def trajectory_plans(draw):
     return TrajectoryPlan(agent=draw(idents), seq=draw(u63), t_start_ns=draw(u63),
                           duration_s=draw(st.floats(min_value=1e-9, max_value=1e9)),
                           **{k: draw(vectors(3)) for k in ("p0", "v0", "a0", "alpha", "beta", "gamma")},
-                          yaw_policy=draw(st.sampled_from(YawPolicy)), yaw_rad=draw(finite))
+                          yaw_policy=draw(st.sampled_from(YawPolicy)), yaw_rad=draw(finite),
+                          tracking_peak_m=draw(st.floats(min_value=0.0, max_value=1e6)))
 
 
 @st.composite
@@ -196,12 +197,12 @@ def _hand_made_plan() -> tuple[bytes, TrajectoryPlan]:
     fields = {"agent": "uav-1", "seq": 7, "t_start_ns": 123456789, "duration_s": 2.5,
               "p0": _f8([0, 0, 1]), "v0": _f8([1, 0, 0]), "a0": _f8([0, 0, 0]),
               "alpha": _f8([0.5, -0.5, 0.0]), "beta": _f8([0, 0, 0.25]), "gamma": _f8([1, 2, 3]),
-              "yaw_policy": "velocity", "yaw_rad": -0.75}
+              "yaw_policy": "velocity", "yaw_rad": -0.75, "tracking_peak_m": 0.125}
     expected = TrajectoryPlan(agent="uav-1", seq=7, t_start_ns=123456789, duration_s=2.5, p0=[0, 0, 1],
                               v0=[1, 0, 0], a0=[0, 0, 0], alpha=[0.5, -0.5, 0], beta=[0, 0, 0.25], gamma=[1, 2, 3],
-                              yaw_policy=YawPolicy.VELOCITY, yaw_rad=-0.75)
+                              yaw_policy=YawPolicy.VELOCITY, yaw_rad=-0.75, tracking_peak_m=0.125)
     # Empty pads, so the data is not aligned: valid, decoded by the general path.
-    return msgpack.packb(["covis", 2, "trajectory", fields], use_bin_type=True), expected
+    return msgpack.packb(["covis", 3, "trajectory", fields], use_bin_type=True), expected
 
 
 def test_a_hand_written_envelope_decodes_to_the_expected_message():
@@ -212,7 +213,7 @@ def test_a_hand_written_envelope_decodes_to_the_expected_message():
 def test_encode_writes_the_documented_envelope(rng):
     msg = random_message(MessageKind.VIO, rng, m=5, with_ids=False)
     env = msgpack.unpackb(encode(msg), raw=False)
-    assert env[:3] == ["covis", 2, "vio"] and SCHEMA_VERSION == 2
+    assert env[:3] == ["covis", 3, "vio"] and SCHEMA_VERSION == 3
     fields = env[3]
     assert list(fields) == list(VioEstimate.specs())
     assert fields["health"] == msg.health.value and fields["landmark_ids"] is None
@@ -244,7 +245,7 @@ def _packb_envelope(msg):
                                                        value.astype(value.dtype.newbyteorder("<")).tobytes()]
         else:
             fields[name] = value.value if spec.kind == "enum" else list(value) if spec.kind == "idents" else value
-    return packb_aligned(["covis", 2, msg.KIND.value, fields])
+    return packb_aligned(["covis", SCHEMA_VERSION, msg.KIND.value, fields])
 
 
 @pytest.mark.parametrize("kind", list(MessageKind), ids=lambda k: k.value)
@@ -289,13 +290,16 @@ def _with(env, **fields):
         (lambda e: e[:3], DecodeError, "envelope"),
         (lambda e: ["kovis", *e[1:]], DecodeError, "envelope"),
         (lambda e: [e[0], 1, *e[2:]], SchemaError, "schema"),  # the unpadded arrays of version 1
-        (lambda e: [e[0], 3, *e[2:]], SchemaError, "schema"),
+        (lambda e: [e[0], 2, *e[2:]], SchemaError, "schema"),  # plans without tracking_peak_m
+        (lambda e: [e[0], 4, *e[2:]], SchemaError, "schema"),
         (lambda e: [e[0], "1", *e[2:]], SchemaError, "schema"),
         (lambda e: [e[0], True, *e[2:]], SchemaError, "schema"),
         (lambda e: [*e[:2], "teleport", e[3]], SchemaError, "type"),
         (lambda e: [*e[:2], "features", e[3]], SchemaError, "stamp_ns"),  # another type: its fields are missing
         (lambda e: [*e[:3], []], DecodeError, "fields"),
         (lambda e: (e[3].pop("gamma"), e)[1], SchemaError, "gamma"),
+        (lambda e: (e[3].pop("tracking_peak_m"), e)[1], SchemaError, "tracking_peak_m"),
+        (lambda e: _with(e, tracking_peak_m=-0.1), ValidationError, "tracking_peak_m"),
         (lambda e: _with(e, bogus=1), SchemaError, "'bogus'"),
         (lambda e: _with(e, seq=7.0), ValidationError, "seq"),
         (lambda e: _with(e, seq=True), ValidationError, "seq"),

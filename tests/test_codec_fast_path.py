@@ -19,7 +19,7 @@ from protocol import array_checks, wire_fast, wire_kernels
 from protocol.codec import DecodeLimits, decode, encode
 from protocol.errors import ProtocolError
 from protocol.fuzzing import fuzz_inputs, packb_aligned, random_message, random_spd, random_transform, seed_corpus
-from protocol.messages import MESSAGE_TYPES, FeatureMap, MessageKind
+from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, FeatureMap, MessageKind
 
 LIMITS = DecodeLimits()
 
@@ -119,6 +119,7 @@ def test_scalars_and_ids(rng):
         "seq": [0, 2**63 - 1, 2**63, 2**64 - 1, -1, True, 1.0],
         "duration_s": [1.5, 0.0, -0.0, -1.0, 5e-324, float("nan"), float("inf"), 3, True],
         "yaw_rad": [0.0, -0.0, -3.0, float("-inf"), 2],
+        "tracking_peak_m": [0.0, -0.0, 0.25, 5e-324, -5e-324, -1.0, float("inf"), float("nan"), 1],
         "yaw_policy": ["hold", "velocity", "HOLD", "", 3, None],
     }
     for name, values in bad_values.items():
@@ -131,16 +132,16 @@ def test_scalars_and_ids(rng):
 def test_unusual_but_valid_encodings_take_the_general_path(rng):
     msg, env = _canonical(MessageKind.TRAJECTORY, rng)
     fields = env[3]
-    reordered = ["covis", 2, "trajectory", dict(reversed(list(fields.items())))]
+    reordered = ["covis", SCHEMA_VERSION, "trajectory", dict(reversed(list(fields.items())))]
     single = msgpack.packb(env, use_bin_type=True, use_single_float=True)  # float32 on the wire
     dtype, shape, pad, data = fields["p0"]
-    unaligned = msgpack.packb(["covis", 2, "trajectory", {**fields, "p0": [dtype, shape, bytes((len(pad) + 1) % 8),
-                                                                           data]}])  # valid, but misaligned
+    misaligned_p0 = [dtype, shape, bytes((len(pad) + 1) % 8), data]
+    unaligned = msgpack.packb(["covis", SCHEMA_VERSION, "trajectory", {**fields, "p0": misaligned_p0}])  # valid
     for data in (_pack(reordered), single, unaligned):
         assert not scanner_accepts(data)
         assert_same(data)
     assert decode(_pack(reordered)) == msg and decode(unaligned) == msg
-    long_agent = _pack(["covis", 2, "trajectory", {**fields, "agent": "q" * 40}])  # a str8 id
+    long_agent = _pack(["covis", SCHEMA_VERSION, "trajectory", {**fields, "agent": "q" * 40}])  # a str8 id
     assert scanner_accepts(long_agent) and assert_same(long_agent) == "ok"
 
 
@@ -213,7 +214,7 @@ def _reference_encode(msg) -> bytes:
             fields[name] = list(value)
         else:
             fields[name] = value
-    return packb_aligned(["covis", 2, msg.KIND.value, fields])
+    return packb_aligned(["covis", SCHEMA_VERSION, msg.KIND.value, fields])
 
 
 @pytest.mark.parametrize("kind", list(MessageKind), ids=lambda k: k.value)

@@ -391,6 +391,30 @@ def test_required_separation_grows_with_the_relative_uncertainty_up_to_the_cap()
     assert required_separation(s, 2.0, 0.0) == pytest.approx(s.d_safe_m + s.separation_margin_max_m)
 
 
+def test_required_separation_adds_both_tracking_peaks_up_to_their_cap():
+    s = CFG.safety  # floor 0.1, tracking cap 0.3
+    base = s.d_safe_m + s.separation_margin_min_m
+    assert required_separation(s, 0.0, 0.0, 0.12, 0.05) == pytest.approx(base + 0.17)
+    assert required_separation(s, 0.03, 0.04, 0.1, 0.0) == pytest.approx(s.d_safe_m + s.separation_sigma_k * 0.05 + 0.1)
+    assert required_separation(s, 0.0, 0.0, 0.25, 0.2) == pytest.approx(base + s.separation_tracking_max_m)
+    assert required_separation(replace(s, separation_tracking_max_m=0.0), 0.0, 0.0, 0.2, 0.2) == pytest.approx(base)
+
+
+def test_a_vehicle_that_flies_off_its_plans_is_given_a_wider_berth(wall):
+    """The hover 0.75 m beside a straight path: clear with perfect tracking (0.7 m required), not
+    once either vehicle's recent peak tracking error is 0.1 m (0.8 m required)."""
+    pts, planes = wall
+    hover = MinJerkTrajectory([1.0, 0.75, 1.5], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [5.0])
+    ahead = MinJerkTrajectory.from_boundary([0.0, 0.0, 1.5], [0, 0, 0], [0, 0, 0], [[2.0, 0.0, 1.5]], 2.0,
+                                            vf=[[0, 0, 0]], af=[[0, 0, 0]])
+    for own, theirs, clear in ((0.0, 0.0, True), (0.0, 0.1, False), (0.1, 0.0, False), (0.05, 0.05, False)):
+        nb = Neighbour("b", hover, -0.1, tracking_peak_m=theirs)
+        inputs = replace(_inputs([0, 0, 1.5], 0.0, [20, 0, 1.5], pts, planes, neighbours=[nb]), tracking_peak_m=own)
+        assert bool(check_trajectories(ahead, inputs, CFG)["inter_agent"][0]) is clear, (own, theirs)
+    with pytest.raises(InputError, match="tracking_peak_m"):
+        Neighbour("b", hover, -0.1, tracking_peak_m=-0.1)
+
+
 def test_an_uncertain_neighbour_is_given_a_wider_berth(wall):
     """A neighbour hovering 0.75 m beside a straight path (1.25 m away now): clear at d_safe, not
     once the relative position is uncertain by 0.1 m (3 sigma: 0.9 m required)."""
