@@ -546,7 +546,7 @@ class AgentCore:
         result = plan(inputs, planner, self.rng, self._incumbent(now_ns))
         record.update(status=result.status.value, n_map=int(inputs.points_W.shape[0]),
                       n_neighbours=sum(nb.sees for nb in inputs.neighbours),
-                      n_departed=sum(not nb.sees for nb in inputs.neighbours), counters=result.counters)
+                      n_held=sum(not nb.sees for nb in inputs.neighbours), counters=result.counters)
         current = result.incumbent_total  # the rest of the current trajectory's objective, if still valid
         if result.ok:
             best = float(result.scores.total[result.index])
@@ -760,18 +760,25 @@ class AgentCore:
         Discarding them cost the turn's whole purpose: on a computer where every step overran
         (8 agents on 2 cores, ``covis bench soak``), an agent that found nothing feasible ahead
         proposed 2,084 turns in 590 s, had every one discarded, and never turned away from its
-        blocked view.
+        blocked view. For the same reason a **new plan** is adopted when the current trajectory
+        (a brake, a hold or a plan) had ended before the step began: its reference stood still,
+        so the new plan's start state is exact. Discarding those froze an overloaded agent where
+        its last brake ended: in a 90 s 8-agent soak one hovered 0.9 m from its waypoint for the
+        last 60 s (94 new plans discarded) and reached no waypoint.
 
         Returns the plan to publish, as :meth:`commit`. ``proposal.record`` gets ``late_commit``.
         """
         active = self.active
         current_invalid = (active is not None and active.kind is PlanKind.PLANNED and proposal.result is not None
                            and proposal.result.incumbent_total is None)
+        # The current trajectory (a brake, a hold, a plan) had ended when the step began: its
+        # reference stood still, so the new plan's start state has not aged either.
+        at_rest = active is not None and active.end_ns <= proposal.now_ns
         if proposal.decision is Decision.BRAKE and proposal.plan is not None:
             p, v, a, yaw = active.reference(now_ns) if active is not None else proposal.plan.reference(now_ns)
             late = PlanProposal(now_ns, Decision.BRAKE, self._brake_plan(now_ns, p, v, a, yaw), proposal.record,
                                 proposal.result)
-        elif proposal.decision is Decision.NEW and current_invalid:
+        elif proposal.decision is Decision.NEW and (current_invalid or at_rest):
             late = proposal
         elif proposal.decision in (Decision.TURN, Decision.HOLD) and proposal.plan is not None:
             late = proposal

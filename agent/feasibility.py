@@ -30,7 +30,10 @@ test and reports ``INFEASIBLE_SPEED``.
 Position feasibility. A half-space ``{p : (p - point) . n > margin}`` (n normalised; floor,
 walls, ceiling) holds on [0, T] iff the minimum of the quintic ``(s(t) - point) . n`` over
 [0, T] exceeds the margin; the minimum is at an end or at a root of the quartic
-``v(t) . n``. Only [0, T] is considered (touching counts as infeasible).
+``v(t) . n``. Only [0, T] is considered (touching counts as infeasible). A vehicle can be
+outside already (an overshoot past a geofence's ceiling, an estimate that moved); then no
+trajectory keeps the margin, so ``position_feasible(..., recovering=True)`` also passes one
+that never goes further out than its start: back in, or along the plane.
 """
 
 from __future__ import annotations
@@ -382,6 +385,11 @@ def min_plane_distance(traj: MinJerkTrajectory, points_W, normals) -> np.ndarray
 
     ``points_W``, ``normals``: ``(m, 3)``; normals are normalised here.
     """
+    return _plane_distances(traj, points_W, normals)[0]
+
+
+def _plane_distances(traj: MinJerkTrajectory, points_W, normals) -> tuple[np.ndarray, np.ndarray]:
+    """``(minimum over [0, T], value at t = 0)`` of the signed plane distances, each ``(n, m)``."""
     P = np.atleast_2d(np.asarray(points_W, dtype=float))
     N = np.atleast_2d(np.asarray(normals, dtype=float))
     N = N / np.linalg.norm(N, axis=1, keepdims=True)
@@ -397,16 +405,25 @@ def min_plane_distance(traj: MinJerkTrajectory, points_W, normals) -> np.ndarray
     times = np.concatenate([np.zeros((n, m, 1)), T.reshape(n, m, 1), roots], axis=2)  # (n, m, 6)
     pos = traj.position(times.reshape(n, m * 6)).reshape(n, m, 6, 3)
     d = np.einsum("nmkj,mj->nmk", pos - P[None, :, None, :], N)
-    return d.min(axis=2)
+    return d.min(axis=2), d[:, :, 0]
 
 
-def position_feasible(traj: MinJerkTrajectory, half_spaces, margin_m: float = 0.0) -> np.ndarray:
+def position_feasible(traj: MinJerkTrajectory, half_spaces, margin_m: float = 0.0, *,
+                      recovering: bool = False) -> np.ndarray:
     """True where a trajectory keeps ``(s(t) - point) . n_hat > margin_m`` for every half-space on [0, T].
 
     ``half_spaces``: a sequence of :class:`HalfSpace`. Returns ``(n,)`` bool (all True if empty).
+    ``recovering``: a half-space also holds where the distance never falls below its value at
+    ``t = 0`` (the minimum is the start itself): the only trajectories left to a vehicle that
+    starts outside it, and never a way out for one that starts inside (whose start is above
+    the margin, so this implies the strict test).
     """
     if not half_spaces:
         return np.ones(traj.n, dtype=bool)
     P = np.array([h.point_W for h in half_spaces], dtype=float)
     N = np.array([h.normal for h in half_spaces], dtype=float)
-    return np.all(min_plane_distance(traj, P, N) > margin_m, axis=1)
+    lowest, start = _plane_distances(traj, P, N)
+    ok = lowest > margin_m
+    if recovering:
+        ok |= lowest >= start  # the start is one of the sampled times, so equality is exact
+    return np.all(ok, axis=1)

@@ -438,7 +438,8 @@ class _Checks:
 
     def position_on(self, idx: np.ndarray) -> np.ndarray:
         s = self.config.safety
-        ok = position_feasible(self.cands.take(idx), s.half_spaces, s.vehicle_radius_m)
+        # Recovering: a vehicle already outside a half-space (past a fence) may only head back.
+        ok = position_feasible(self.cands.take(idx), s.half_spaces, s.vehicle_radius_m, recovering=True)
         self._mark(self.position, idx, ok)
         return ok
 
@@ -465,7 +466,7 @@ class _Checks:
         if s.stop_check and ok.any():
             # Room to stop after the end (see SafetyConfig): the same checks on the stop that follows.
             stops = terminal_stops(sub.take(ok), s.stop_decel_mps2, s.stop_overshoot_s)
-            tail_ok = position_feasible(stops, s.half_spaces, s.vehicle_radius_m)
+            tail_ok = position_feasible(stops, s.half_spaces, s.vehicle_radius_m, recovering=True)
             if tail_ok.any():
                 tail_ok[tail_ok] = static_free(stops.take(tail_ok), self.inputs.depth, self.inputs.p0_W, **common)
             ok[ok] = tail_ok

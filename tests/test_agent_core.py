@@ -278,6 +278,34 @@ def test_a_late_new_plan_is_discarded_while_the_current_one_is_valid_and_adopted
     assert short.active is prop.plan and prop.record["late_commit"]
 
 
+def test_a_late_new_plan_after_a_finished_brake_is_adopted():
+    """Under sustained overload every step overruns. A late new plan was discarded whenever the
+    current trajectory was a brake, so an agent stayed where its last brake ended (an 8-agent
+    soak: 0.9 m from its waypoint for 60 s, 94 new plans discarded). A brake that had ended
+    before the step began holds still, the new plan starts from that rest exactly, and it is
+    adopted; the setpoint does not jump. While the brake is still under way it is discarded."""
+    scene = WallScene()
+    for phase, adopted in (("over", True), ("under way", False)):
+        core = flying_core(scene)
+        t0 = 2 * S
+        # A brake from 1 m/s along x (say a neighbour crossed ahead); the way is free.
+        core.active = core._brake_plan(t0, np.array([0.0, 0, 1.5]), np.array([1.0, 0, 0]), np.zeros(3), 0.0)
+        brake = core.active
+        assert brake.kind is PlanKind.BRAKE and brake.end_ns > t0
+        t = brake.end_ns + S // 2 if phase == "over" else t0 + (brake.end_ns - t0) // 3
+        p, v, _, yaw = brake.reference(t)
+        core.on_vio(scene.vio("a0", pose(*p, yaw), t, 2, v_W=v), t)
+        core.on_depth(scene.free_depth("a0", t, 2), t)
+        prop = core.propose_plan(t)
+        assert prop.decision is Decision.NEW, phase
+        late = t + 130_000_000  # the step took 130 ms
+        core.commit_late(prop, late)
+        assert (core.active is prop.plan) is adopted, phase
+        assert prop.record.get("late_commit", False) is adopted, phase
+        if adopted:
+            np.testing.assert_allclose(core.active.reference(late)[0], brake.reference(late)[0], atol=0.01)
+
+
 def test_a_neighbour_blocking_every_candidate_at_the_end_of_the_plan_makes_it_turn_not_hold():
     """Every candidate heads into a neighbour hovering ahead: once the plan is over (its tail is
     no longer defended), brake, then turn to look elsewhere rather than hold for ever."""
@@ -527,7 +555,7 @@ def test_the_planner_avoids_a_live_neighbour_holding_past_its_plan():
     (nb,) = core._neighbour_inputs(t)
     assert not nb.sees and np.allclose(nb.trajectory.position_clamped(np.array([0.0]))[0], ahead)
     prop = step(core, scene, t, 2)
-    assert prop.record["n_neighbours"] == 0 and prop.record["n_departed"] == 1  # avoided, not seen with
+    assert prop.record["n_neighbours"] == 0 and prop.record["n_held"] == 1  # avoided where held, not seen with
     assert prop.record["counters"]["agents_clear"] < prop.record["counters"]["static_free"]  # it was checked
 
 

@@ -142,6 +142,32 @@ def test_plane_distance_against_dense_sampling(rng):
         assert np.all(got[k] <= dense + 1e-12) and np.all(got[k] >= dense - 1e-6)
 
 
+def test_recovering_lets_a_vehicle_outside_a_half_space_only_head_back(rng):
+    """Starts below a floor's margin (z < 0.25): strictly infeasible all, and with ``recovering``
+    feasible exactly where dense sampling never finds the trajectory lower than its start."""
+    floor, margin, n = [HalfSpace((0, 0, 0), (0, 0, 1))], 0.25, 80
+    p0 = np.column_stack([rng.uniform(-1, 1, (n, 2)), rng.uniform(0.05, 0.2, n)])
+    v0 = rng.normal(size=(n, 3)) * 0.5
+    v0[: n // 4, 2] = np.abs(v0[: n // 4, 2])  # a quarter starts upwards
+    traj = MinJerkTrajectory.from_boundary(p0, v0, np.zeros((n, 3)), p0 + rng.normal(size=(n, 3)),
+                                           rng.uniform(0.5, 2.0, n))
+    assert not position_feasible(traj, floor, margin).any()
+    got = position_feasible(traj, floor, margin, recovering=True)
+    decided = 0
+    for k in range(n):
+        z = traj.take(k).position(np.linspace(0, traj.duration_s[k], 20001))[0, :, 2]
+        dip = z.min() - z[0]
+        if abs(dip) > 1e-9:  # a dip of 0 up to rounding: the start is the minimum
+            assert got[k] == (dip >= 0), k
+            decided += 1
+        else:
+            assert got[k], k
+    assert 0 < got.sum() < n and decided > n // 2  # both outcomes, mostly decided by sampling
+    inside = MinJerkTrajectory.from_boundary([0, 0, 1.0], [0, 0, -2.0], [0, 0, 0], [[0, 0, 0.5]], 1.0,
+                                             vf=[[0, 0, 0]], af=[[0, 0, 0]])  # dips to 0.437 from 1.0
+    assert not position_feasible(inside, floor, 0.45, recovering=True)[0]  # no excuse to leave
+
+
 def test_a_box_geofence_holds_a_trajectory_to_its_bounding_box(rng):
     """The six planes of a box: feasible iff the trajectory's exact bounding box over [0, T]
     (from dense sampling) lies inside the box shrunk by the margin."""

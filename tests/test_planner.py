@@ -196,6 +196,22 @@ def test_no_feasible_candidate_is_reported(wall):
     assert result.counters["check_rounds"] == 5  # chunks of 4, 8, 16, 32, then the remaining 40
 
 
+def test_a_vehicle_above_its_ceiling_plans_back_under_it(wall):
+    """Overshot 0.1 m past a 3 m geofence ceiling (allowed: z < 2.75 m with the vehicle's
+    radius): no candidate keeps the margin, so without the recovering rule nothing would be
+    feasible for ever (an 8-agent soak held one vehicle at its ceiling for 560 s). It plans, and
+    its trajectory never climbs above its start."""
+    pts, planes = wall
+    ceiling = HalfSpace((0.0, 0.0, 3.0), (0.0, 0.0, -1.0))
+    config = replace(CFG, safety=replace(CFG.safety, half_spaces=(HalfSpace(), ceiling)))
+    inputs = _inputs([0, 0, 2.85], 0.0, [4.0, 0.0, 1.5], pts, planes)
+    result = plan(inputs, config, np.random.default_rng(0))
+    assert result.ok
+    traj = result.trajectory
+    z = traj.position(np.linspace(0.0, traj.duration_s[0], 2001))[0, :, 2]
+    assert z.max() <= 2.85 + 1e-9
+
+
 def test_fig4_perception_aware_sees_more_agnostic_progresses_more(wall):
     pts, planes = wall
     inputs = _inputs([0, 0, 1.5], 0.0, [20, -6, 1.5], pts, planes)
