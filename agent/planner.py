@@ -417,12 +417,21 @@ class _Checks:
         return self.inputs.obstacle_tree
 
     def neighbours(self):
+        """``(trajectory, start_rel_s, peak speed, required separation, tail)`` per neighbour. With
+        the stop check on, its tail is the stop its vehicle flies after its plan ends, as our own
+        (:func:`agent.brake.terminal_stops`): a plan ends at speed, and the vehicle goes on."""
         if self._neighbours is None:
             s = self.config.safety
-            self._neighbours = [(nb.trajectory, nb.start_rel_s, _peak_speed_of(nb),
-                                 required_separation(s, self.inputs.position_sigma_m, nb.position_sigma_m,
-                                                     self.inputs.tracking_peak_m, nb.tracking_peak_m))
-                                for nb in self.inputs.neighbours]
+            out = []
+            for nb in self.inputs.neighbours:
+                d_req = required_separation(s, self.inputs.position_sigma_m, nb.position_sigma_m,
+                                            self.inputs.tracking_peak_m, nb.tracking_peak_m)
+                speed, tail = _peak_speed_of(nb), None
+                if s.stop_check:
+                    tail = terminal_stops(nb.trajectory, s.stop_decel_mps2, s.stop_overshoot_s)
+                    speed = max(speed, float(peak_speed(tail)[0]))
+                out.append((nb.trajectory, nb.start_rel_s, speed, d_req, tail))
+            self._neighbours = out
         return self._neighbours
 
     def _mark(self, target: np.ndarray, idx: np.ndarray, passed: np.ndarray) -> None:
@@ -474,8 +483,17 @@ class _Checks:
 
     def inter_agent_on(self, idx: np.ndarray) -> np.ndarray:
         s = self.config.safety
-        ok = inter_agent_clear(self.cands.take(idx), self.neighbours(), s.d_safe_m, s.collision_spacing_m,
+        sub = self.cands.take(idx)
+        ok = inter_agent_clear(sub, self.neighbours(), s.d_safe_m, s.collision_spacing_m,
                                speed_bound=self.speed_bound[idx])
+        if s.stop_check and ok.any() and self.neighbours():
+            # The stop after the end too (as for the static checks): a candidate that ends at
+            # speed 1 m short of a neighbour's path is clear over its duration, but no later plan
+            # could stop in time (two vehicles head-on in an 8-agent soak came 0.29 m close so).
+            done = sub.take(ok)
+            stops = terminal_stops(done, s.stop_decel_mps2, s.stop_overshoot_s)
+            ok[ok] = inter_agent_clear(stops, self.neighbours(), s.d_safe_m, s.collision_spacing_m,
+                                       t0_s=done.duration_s)
         self._mark(self.inter_agent, idx, ok)
         return ok
 

@@ -21,9 +21,12 @@ def test_mode_log_and_control_rate_separation(short_run):
     for log in r.mode_log:
         assert log[0][1] == AgentMode.FLYING.value and log[0][0] == 0.0
     assert r.t_mode_s(0, AgentMode.FLYING) == 0.0 and r.t_mode_s(0, AgentMode.LANDED) is None
-    frame_min = min(f.min_separation_m for f in r.frames_truth)
-    # sampled at every control step (a superset of the frame instants, up to the last frame)
-    assert r.min_separation_m <= frame_min + 1e-9 and r.min_separation_m > 0.5
+    # Sampled at every control step (50 Hz): a superset of the camera frames (20 Hz) at the
+    # instants both share, every 100 ms (frames at 50 ms, 150 ms, ... fall between two steps).
+    control_ns = round(1e9 / r.config.control_rate_hz)
+    shared = [f.min_separation_m for f in r.frames_truth if f.t_ns % control_ns == 0]
+    assert len(shared) >= len(r.frames_truth) // 2 - 1
+    assert r.min_separation_m <= min(shared) + 1e-9 and r.min_separation_m > 0.5
 
 
 def test_metrics_of_a_short_flight(short_run):

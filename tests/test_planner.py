@@ -431,6 +431,20 @@ def test_a_vehicle_that_flies_off_its_plans_is_given_a_wider_berth(wall):
         Neighbour("b", hover, -0.1, tracking_peak_m=-0.1)
 
 
+def test_the_stop_after_a_candidate_must_keep_clear_of_neighbours_too(wall):
+    """A candidate that ends at 2 m/s 1 m short of a hovering neighbour keeps 0.7 m over its
+    duration, but the stop that must follow covers ~0.8 m: it passes only without the stop check."""
+    pts, planes = wall
+    hover = MinJerkTrajectory([3.0, 0.0, 1.5], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [5.0])
+    fast = MinJerkTrajectory.from_boundary([0.0, 0.0, 1.5], [2.0, 0, 0], [0, 0, 0], [[2.0, 0.0, 1.5]], 1.0,
+                                           vf=[[2.0, 0, 0]], af=[[0, 0, 0]])
+    inputs = _inputs([0, 0, 1.5], 0.0, [20, 0, 1.5], pts, planes, v0=(2.0, 0, 0),
+                     neighbours=[Neighbour("b", hover, -0.1)])
+    for stop_check, clear in ((False, True), (True, False)):
+        config = replace(CFG, safety=replace(CFG.safety, stop_check=stop_check))
+        assert bool(check_trajectories(fast, inputs, config)["inter_agent"][0]) is clear, stop_check
+
+
 def test_an_uncertain_neighbour_is_given_a_wider_berth(wall):
     """A neighbour hovering 0.75 m beside a straight path (1.25 m away now): clear at d_safe, not
     once the relative position is uncertain by 0.1 m (3 sigma: 0.9 m required)."""
