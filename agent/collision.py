@@ -304,8 +304,7 @@ def _clamped_positions(traj: MinJerkTrajectory, owner: np.ndarray, t: np.ndarray
 
 
 def neighbour_separation(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, start_rel_s,
-                         spacing_m: float, speed_bound=None, nb_speed_bound: float | None = None, *,
-                         nb_tail: MinJerkTrajectory | None = None
+                         spacing_m: float, speed_bound=None, nb_speed_bound: float | None = None
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sampled separation of each candidate from one neighbour: ``(bound, min_sampled, start)``,
     each ``(n,)`` in metres.
@@ -317,35 +316,24 @@ def neighbour_separation(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, st
     sampled distance; ``start``: the distance now (the first sample, exact).
     ``nb_traj`` holds one trajectory that starts ``start_rel_s`` from the candidates' start
     (negative: it started earlier; an ``(n,)`` array gives each candidate its own, for
-    candidates that start at different times, such as the stops after a batch). ``nb_tail``:
-    what the neighbour does after its trajectory ends (its terminal stop), else it is held at
-    the end. Each candidate gets its own sample count, so its figures do not depend on the rest
-    of the batch. ``speed_bound (n,)`` and ``nb_speed_bound``: optional upper bounds on the
-    speeds (the neighbour's over its trajectory and its tail).
+    candidates that start at different times, such as the stops after a batch); after its end
+    it is held there. Each candidate gets its own sample count, so its figures do not depend on
+    the rest of the batch. ``speed_bound (n,)`` and ``nb_speed_bound``: optional upper bounds
+    on the speeds.
     """
-    if nb_traj.n != 1 or (nb_tail is not None and nb_tail.n != 1):
+    if nb_traj.n != 1:
         raise InputError("neighbour.trajectory", "expected a single trajectory")
     start = np.broadcast_to(np.asarray(start_rel_s, dtype=float), (traj.n,))
-    nb_T = float(nb_traj.duration_s[0])
-    nb_end = start + nb_T + (0.0 if nb_tail is None else float(nb_tail.duration_s[0]))
+    nb_end = start + float(nb_traj.duration_s[0])
     horizon = np.maximum(traj.duration_s, nb_end)  # (n,)
-    if nb_speed_bound is None:
-        nb_speed = float(peak_speed(nb_traj)[0]) if nb_tail is None else \
-            float(max(peak_speed(nb_traj)[0], peak_speed(nb_tail)[0]))
-    else:
-        nb_speed = float(nb_speed_bound)
+    nb_speed = float(peak_speed(nb_traj)[0]) if nb_speed_bound is None else float(nb_speed_bound)
     v_rel = _speed_bound(traj, speed_bound) + nb_speed
     counts = np.maximum(np.ceil(v_rel * horizon / spacing_m).astype(np.int64) + 1, 2)
     owner = np.repeat(np.arange(traj.n), counts)
     first = np.cumsum(counts) - counts
     t = (np.arange(owner.size) - first[owner]) / (counts[owner] - 1) * horizon[owner]  # time from now
     p = _clamped_positions(traj, owner, t)
-    t_nb = t - start[owner]
-    q = _clamped_positions(nb_traj, np.zeros_like(owner), t_nb)
-    if nb_tail is not None:
-        after = np.flatnonzero(t_nb > nb_T)
-        if after.size:
-            q[after] = _clamped_positions(nb_tail, np.zeros_like(after), t_nb[after] - nb_T)
+    q = _clamped_positions(nb_traj, np.zeros_like(owner), t - start[owner])
     d = np.linalg.norm(p - q, axis=1)
     step = v_rel * horizon / (counts - 1)
     pair = 0.5 * (d[:-1] + d[1:] - step[owner[:-1]])
@@ -356,12 +344,10 @@ def neighbour_separation(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, st
 
 
 def neighbour_distance_bound(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, start_rel_s,
-                             spacing_m: float, speed_bound=None, nb_speed_bound: float | None = None, *,
-                             nb_tail: MinJerkTrajectory | None = None) -> np.ndarray:
+                             spacing_m: float, speed_bound=None, nb_speed_bound: float | None = None) -> np.ndarray:
     """A lower bound on each candidate's minimum distance to one neighbour (m), ``(n,)``
     (see :func:`neighbour_separation`)."""
-    return neighbour_separation(traj, nb_traj, start_rel_s, spacing_m, speed_bound, nb_speed_bound,
-                                nb_tail=nb_tail)[0]
+    return neighbour_separation(traj, nb_traj, start_rel_s, spacing_m, speed_bound, nb_speed_bound)[0]
 
 
 def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spacing_m: float,
@@ -369,14 +355,12 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
     """True where a trajectory keeps ``>= d_safe_m`` from every neighbour, ``(n,)``.
 
     ``neighbours``: a sequence of ``(trajectory, start_rel_s)``, ``(trajectory, start_rel_s,
-    speed_bound)``, ``(trajectory, start_rel_s, speed_bound, d_required_m)`` or ``(trajectory,
-    start_rel_s, speed_bound, d_required_m, tail)`` tuples (``d_required_m`` replaces
-    ``d_safe_m`` for that neighbour, e.g. widened by estimation uncertainty; ``tail``: what it
-    flies after its trajectory's end, see :func:`neighbour_separation`). ``start_rel_s`` is
-    from now; ``t0_s (n,)``: the batch's trajectories start this long after now (the stops
-    after a batch of candidates), default 0. Most candidates are far from a neighbour: a
-    coarse bound (step up to 1 m) proves them clear; the rest get the fine bound. Either is a
-    lower bound on the true distance, so a pass is sound.
+    speed_bound)`` or ``(trajectory, start_rel_s, speed_bound, d_required_m)`` tuples
+    (``d_required_m`` replaces ``d_safe_m`` for that neighbour, e.g. widened by estimation
+    uncertainty). ``start_rel_s`` is from now; ``t0_s (n,)``: the batch's trajectories start
+    this long after now (the stops after a batch of candidates), default 0. Most candidates are
+    far from a neighbour: a coarse bound (step up to 1 m) proves them clear; the rest get the
+    fine bound. Either is a lower bound on the true distance, so a pass is sound.
 
     Escape. Two vehicles that are already closer than ``d_safe_m`` plus half a sample step
     (brought there by estimation error or a neighbour's late change of plan) could never pass
@@ -391,18 +375,13 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
     t0 = np.zeros(traj.n) if t0_s is None else np.broadcast_to(np.asarray(t0_s, dtype=float), (traj.n,))
     for nb in neighbours:
         nb_traj, start = nb[0], nb[1] - t0
-        tail = nb[4] if len(nb) > 4 else None
-        if len(nb) > 2 and nb[2] is not None:
-            nb_speed = float(nb[2])
-        else:
-            nb_speed = float(max(peak_speed(nb_traj)[0], 0.0 if tail is None else peak_speed(tail)[0]))
+        nb_speed = nb[2] if len(nb) > 2 and nb[2] is not None else float(peak_speed(nb_traj)[0])
         d_req = float(nb[3]) if len(nb) > 3 else d_safe_m
-        todo = np.flatnonzero(neighbour_distance_bound(traj, nb_traj, start, coarse, speeds, nb_speed, nb_tail=tail)
-                              < d_req)
+        todo = np.flatnonzero(neighbour_distance_bound(traj, nb_traj, start, coarse, speeds, nb_speed) < d_req)
         todo = todo[ok[todo]]
         if todo.size:
             bound, nearest, now = neighbour_separation(traj.take(todo), nb_traj, start[todo], spacing_m, speeds[todo],
-                                                       nb_speed, nb_tail=tail)
+                                                       nb_speed)
             receding = nearest >= now  # then the bound is at least ``now`` less half a step
             ok[todo] = (bound >= d_req) | receding
     return ok

@@ -417,21 +417,13 @@ class _Checks:
         return self.inputs.obstacle_tree
 
     def neighbours(self):
-        """``(trajectory, start_rel_s, peak speed, required separation, tail)`` per neighbour. With
-        the stop check on, its tail is the stop its vehicle flies after its plan ends, as our own
-        (:func:`agent.brake.terminal_stops`): a plan ends at speed, and the vehicle goes on."""
+        """``(trajectory, start_rel_s, peak speed, required separation)`` per neighbour."""
         if self._neighbours is None:
             s = self.config.safety
-            out = []
-            for nb in self.inputs.neighbours:
-                d_req = required_separation(s, self.inputs.position_sigma_m, nb.position_sigma_m,
-                                            self.inputs.tracking_peak_m, nb.tracking_peak_m)
-                speed, tail = _peak_speed_of(nb), None
-                if s.stop_check:
-                    tail = terminal_stops(nb.trajectory, s.stop_decel_mps2, s.stop_overshoot_s)
-                    speed = max(speed, float(peak_speed(tail)[0]))
-                out.append((nb.trajectory, nb.start_rel_s, speed, d_req, tail))
-            self._neighbours = out
+            self._neighbours = [(nb.trajectory, nb.start_rel_s, _peak_speed_of(nb),
+                                 required_separation(s, self.inputs.position_sigma_m, nb.position_sigma_m,
+                                                     self.inputs.tracking_peak_m, nb.tracking_peak_m))
+                                for nb in self.inputs.neighbours]
         return self._neighbours
 
     def _mark(self, target: np.ndarray, idx: np.ndarray, passed: np.ndarray) -> None:

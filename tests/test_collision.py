@@ -253,56 +253,27 @@ def test_point_grid_answers_bounded_nearest_queries_as_a_kd_tree():
         PointGrid(np.zeros((3, 3))).query(np.zeros((1, 3)))  # unbounded: not offered
 
 
-def _dense_min_distance(traj_k: MinJerkTrajectory, nb, start_s: float, nb_tail=None, n=40001) -> float:
+def _dense_min_distance(traj_k: MinJerkTrajectory, nb, start_s: float, n=40001) -> float:
     """The minimum distance by brute force: the candidate and the neighbour (its trajectory from
-    ``start_s``, then its tail or a hold) on one dense time grid, both held after their ends."""
-    T_nb = float(nb.duration_s[0])
-    T_tail = 0.0 if nb_tail is None else float(nb_tail.duration_s[0])
-    horizon = max(float(traj_k.duration_s[0]), start_s + T_nb + T_tail)
+    ``start_s``) on one dense time grid, both held after their ends."""
+    horizon = max(float(traj_k.duration_s[0]), start_s + float(nb.duration_s[0]))
     t = np.linspace(0.0, horizon, n)
-    p = traj_k.position_clamped(t)[0]
-    t_nb = t - start_s
-    q = nb.position_clamped(t_nb)[0]
-    if nb_tail is not None:
-        after = t_nb > T_nb
-        q[after] = nb_tail.position_clamped(t_nb[after] - T_nb)[0]
-    return float(np.linalg.norm(p - q, axis=1).min())
-
-
-def test_a_neighbours_tail_is_where_it_flies_after_its_plan_ends():
-    """Head-on: the neighbour's plan ends at 2 m/s 1.2 m before our path's end. Held at its end
-    it is clear at 0.9 m; with its stop as the tail (0.5 m further) it is not, and the bound
-    stays below the dense minimum either way."""
-    from agent.brake import terminal_stops
-
-    traj = _line_to([[4.0, 0.0, 1.5]], T=2.0)  # from x = 0, at rest at x = 4
-    nb = MinJerkTrajectory([7.0, 0.0, 1.5], [-2.0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0.9])
-    tail = terminal_stops(nb, 8.0, 0.2)  # ends at x = 5.2 at 2 m/s; stops 0.775 m later
-    assert 0.5 < 5.2 - tail.final_state()[0][0, 0] < 1.0
-    for t_s, clear in ((None, True), (tail, False)):
-        bound, nearest, _ = neighbour_separation(traj, nb, 0.0, 0.05, nb_tail=t_s)
-        dense = _dense_min_distance(traj, nb, 0.0, t_s)
-        assert bound[0] <= dense + 1e-12 and nearest[0] >= dense - 1e-9
-        assert bool(inter_agent_clear(traj, [(nb, 0.0, None, 0.9, t_s)], 0.6, 0.05)[0]) is clear
-    assert _dense_min_distance(traj, nb, 0.0, tail) < 0.9 < _dense_min_distance(traj, nb, 0.0)
+    return float(np.linalg.norm(traj_k.position_clamped(t)[0] - nb.position_clamped(t - start_s)[0], axis=1).min())
 
 
 def test_batch_starts_later_equal_one_call_per_trajectory(rng):
-    """``t0_s`` (each trajectory of the batch starts that long after now) equals calling each
-    alone with the neighbour's start shifted by it; the tail is included in both."""
-    from agent.brake import terminal_stops
-
+    """``t0_s`` (each trajectory of the batch starts that long after now: the stops after a
+    batch of candidates) equals calling each alone with the neighbour's start shifted by it."""
     n = 12
     trajs = MinJerkTrajectory.from_boundary(rng.uniform(-1, 1, (n, 3)), rng.normal(size=(n, 3)), np.zeros((n, 3)),
                                             rng.uniform(-2, 2, (n, 3)), rng.uniform(0.3, 2.0, n))
     nb = MinJerkTrajectory.from_boundary([[1.0, 1.0, 0.0]], [[-1.0, 0, 0]], [[0, 0, 0]], [[-1.0, 0.5, 0.0]], [1.5])
-    tail = terminal_stops(nb, 8.0, 0.2)
     t0 = rng.uniform(0.0, 2.0, n)
-    batch = inter_agent_clear(trajs, [(nb, -0.2, None, 0.8, tail)], 0.6, 0.1, t0_s=t0)
-    bounds, _, _ = neighbour_separation(trajs, nb, -0.2 - t0, 0.1, nb_tail=tail)
+    batch = inter_agent_clear(trajs, [(nb, -0.2, None, 0.8)], 0.6, 0.1, t0_s=t0)
+    bounds, _, _ = neighbour_separation(trajs, nb, -0.2 - t0, 0.1)
     for k in range(n):
         one = trajs.take(k)
-        assert inter_agent_clear(one, [(nb, -0.2 - t0[k], None, 0.8, tail)], 0.6, 0.1)[0] == batch[k]
-        assert neighbour_separation(one, nb, -0.2 - t0[k], 0.1, nb_tail=tail)[0][0] == bounds[k]
-        assert bounds[k] <= _dense_min_distance(one, nb, -0.2 - t0[k], tail) + 1e-12
+        assert inter_agent_clear(one, [(nb, -0.2 - t0[k], None, 0.8)], 0.6, 0.1)[0] == batch[k]
+        assert neighbour_separation(one, nb, -0.2 - t0[k], 0.1)[0][0] == bounds[k]
+        assert bounds[k] <= _dense_min_distance(one, nb, -0.2 - t0[k]) + 1e-12
     assert 0 < batch.sum() < n  # both outcomes
