@@ -75,8 +75,10 @@ from protocol.messages import MessageKind
 from protocol.transport import Transport
 from protocol.zenoh_config import TransportConfig
 t = Transport("xp", TransportConfig(listen=("tcp/127.0.0.1:0",), connect=(sys.argv[1],)))
-t.subscribe(MessageKind.STATUS, print)
-t.watch_presence(print, print)
+# Callbacks that stay registered, but print nothing: a presence callback (its own token's join)
+# printing from a Zenoh thread could interleave with READY on the same line and hide it.
+t.subscribe(MessageKind.STATUS, lambda msg: None)
+t.watch_presence(lambda agent: None, lambda agent: None)
 t.declare_alive("forgetful")
 print("READY", flush=True)
 """
