@@ -411,6 +411,20 @@ class _Checks:
         self.inter_agent = self.position.copy()
         self.speed_bound = np.full(n, np.nan)
         self._neighbours = None
+        self._stops = None
+
+    def stops(self, idx: np.ndarray) -> MinJerkTrajectory:
+        """The terminal stops (:func:`agent.brake.terminal_stops`) of candidates ``idx``.
+
+        Built once for the whole set on first use: both the depth and the inter-agent checks
+        need them, and for the handful of candidates a check round reaches the work is all
+        per-call overhead, so one batch of all costs about what one of a few does. Each stop
+        depends on its own candidate alone, so the rows equal those of a batch of ``idx``.
+        """
+        if self._stops is None:
+            s = self.config.safety
+            self._stops = terminal_stops(self.cands, s.stop_decel_mps2, s.stop_overshoot_s)
+        return self._stops.take(idx)
 
     @property
     def remembered(self):
@@ -466,7 +480,7 @@ class _Checks:
         ok = static_free(sub, self.inputs.depth, self.inputs.p0_W, speed_bound=self.speed_bound[idx], **common)
         if s.stop_check and ok.any():
             # Room to stop after the end (see SafetyConfig): the same checks on the stop that follows.
-            stops = terminal_stops(sub.take(ok), s.stop_decel_mps2, s.stop_overshoot_s)
+            stops = self.stops(idx[ok])
             tail_ok = position_feasible(stops, s.half_spaces, s.vehicle_radius_m, recovering=True)
             if tail_ok.any():
                 tail_ok[tail_ok] = static_free(stops.take(tail_ok), self.inputs.depth, self.inputs.p0_W, **common)
@@ -482,10 +496,8 @@ class _Checks:
             # The stop after the end too (as for the static checks): a candidate that ends at
             # speed 1 m short of a neighbour's path is clear over its duration, but no later plan
             # could stop in time (two vehicles head-on in an 8-agent soak came 0.29 m close so).
-            done = sub.take(ok)
-            stops = terminal_stops(done, s.stop_decel_mps2, s.stop_overshoot_s)
-            ok[ok] = inter_agent_clear(stops, self.neighbours(), s.d_safe_m, s.collision_spacing_m,
-                                       t0_s=done.duration_s)
+            ok[ok] = inter_agent_clear(self.stops(idx[ok]), self.neighbours(), s.d_safe_m, s.collision_spacing_m,
+                                       t0_s=self.cands.duration_s[idx[ok]])
         self._mark(self.inter_agent, idx, ok)
         return ok
 
