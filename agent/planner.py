@@ -411,20 +411,23 @@ class _Checks:
         self.inter_agent = self.position.copy()
         self.speed_bound = np.full(n, np.nan)
         self._neighbours = None
-        self._stops = None
+        self._stops = self._stop_speed = None
 
-    def stops(self, idx: np.ndarray) -> MinJerkTrajectory:
-        """The terminal stops (:func:`agent.brake.terminal_stops`) of candidates ``idx``.
+    def stops(self, idx: np.ndarray) -> tuple[MinJerkTrajectory, np.ndarray]:
+        """The terminal stops (:func:`agent.brake.terminal_stops`) of candidates ``idx`` and
+        their peak speeds (:func:`agent.collision.peak_speed`, the sample spacing of both checks).
 
         Built once for the whole set on first use: both the depth and the inter-agent checks
         need them, and for the handful of candidates a check round reaches the work is all
         per-call overhead, so one batch of all costs about what one of a few does. Each stop
-        depends on its own candidate alone, so the rows equal those of a batch of ``idx``.
+        and its speed depend on its own candidate alone, so the rows equal those of a batch of
+        ``idx``.
         """
         if self._stops is None:
             s = self.config.safety
             self._stops = terminal_stops(self.cands, s.stop_decel_mps2, s.stop_overshoot_s)
-        return self._stops.take(idx)
+            self._stop_speed = peak_speed(self._stops)
+        return self._stops.take(idx), self._stop_speed[idx]
 
     @property
     def remembered(self):
@@ -480,10 +483,11 @@ class _Checks:
         ok = static_free(sub, self.inputs.depth, self.inputs.p0_W, speed_bound=self.speed_bound[idx], **common)
         if s.stop_check and ok.any():
             # Room to stop after the end (see SafetyConfig): the same checks on the stop that follows.
-            stops = self.stops(idx[ok])
+            stops, speed = self.stops(idx[ok])
             tail_ok = position_feasible(stops, s.half_spaces, s.vehicle_radius_m, recovering=True)
             if tail_ok.any():
-                tail_ok[tail_ok] = static_free(stops.take(tail_ok), self.inputs.depth, self.inputs.p0_W, **common)
+                tail_ok[tail_ok] = static_free(stops.take(tail_ok), self.inputs.depth, self.inputs.p0_W,
+                                               speed_bound=speed[tail_ok], **common)
             ok[ok] = tail_ok
         return ok
 
@@ -496,7 +500,8 @@ class _Checks:
             # The stop after the end too (as for the static checks): a candidate that ends at
             # speed 1 m short of a neighbour's path is clear over its duration, but no later plan
             # could stop in time (two vehicles head-on in an 8-agent soak came 0.29 m close so).
-            ok[ok] = inter_agent_clear(self.stops(idx[ok]), self.neighbours(), s.d_safe_m, s.collision_spacing_m,
+            stops, speed = self.stops(idx[ok])
+            ok[ok] = inter_agent_clear(stops, self.neighbours(), s.d_safe_m, s.collision_spacing_m, speed_bound=speed,
                                        t0_s=self.cands.duration_s[idx[ok]])
         self._mark(self.inter_agent, idx, ok)
         return ok
