@@ -42,8 +42,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent import collision_kernel as _kernel
 from agent.feasibility import max_speed
 from agent.information import camera_point
+from agent.jit import HAVE_NUMBA
 from agent.point_grid import PointGrid
 from agent.primitives import MinJerkTrajectory
 from protocol.errors import InputError
@@ -52,6 +54,9 @@ from protocol.messages import DepthImage
 MAX_TABLE_WIDTH_PX = 160
 CONTAINED_FROM_DEPTH_M = 1.0  # beyond this depth a path point's body footprint must lie inside the image
 _SPEED_SLACK = 1e-9  # relative, on the exact peak speed (root-finding accuracy)
+# The compiled kernels (agent.collision_kernel) compute exactly what the numpy code below does;
+# that code stays as their reference (tests switch this off to compare) and for want of numba.
+USE_KERNELS = HAVE_NUMBA
 
 
 @dataclass(frozen=True, eq=False)
@@ -182,6 +187,8 @@ def path_samples(traj: MinJerkTrajectory, spacing_m: float, speed_bound=None) ->
     upper bound on it, when the caller already has one), so the samples form one ragged list;
     ``owner`` names the trajectory of each point.
     """
+    if USE_KERNELS:
+        return _kernel.path_samples(traj, _speed_bound(traj, speed_bound), spacing_m)
     counts = np.maximum(np.ceil(_speed_bound(traj, speed_bound) * traj.duration_s / spacing_m).astype(np.int64) + 1,
                         2)
     owner = np.repeat(np.arange(traj.n), counts)
@@ -266,6 +273,9 @@ def _view_verdict(view: DepthView, pts_W: np.ndarray, vehicle_radius_m: float,
     reaches past the image's side). ``p_C``: the points in the view's camera frame.
     """
     table, fx, fy, cx, cy, (h, w) = view._lookup
+    if USE_KERNELS:
+        return _kernel.view_verdict_of(view.T_W_C, table.table, fx, fy, cx, cy, h, w, pts_W, vehicle_radius_m,
+                                       clearance)
     p_C = camera_point(pts_W, view.T_W_C)
     z = p_C[..., 2]
     pos = z > 1e-6
@@ -324,9 +334,11 @@ def neighbour_separation(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, st
     if nb_traj.n != 1:
         raise InputError("neighbour.trajectory", "expected a single trajectory")
     start = np.broadcast_to(np.asarray(start_rel_s, dtype=float), (traj.n,))
+    nb_speed = float(peak_speed(nb_traj)[0]) if nb_speed_bound is None else float(nb_speed_bound)
+    if USE_KERNELS and traj.n:
+        return _kernel.separation_of(traj, _speed_bound(traj, speed_bound), nb_traj, start, nb_speed, spacing_m)
     nb_end = start + float(nb_traj.duration_s[0])
     horizon = np.maximum(traj.duration_s, nb_end)  # (n,)
-    nb_speed = float(peak_speed(nb_traj)[0]) if nb_speed_bound is None else float(nb_speed_bound)
     v_rel = _speed_bound(traj, speed_bound) + nb_speed
     counts = np.maximum(np.ceil(v_rel * horizon / spacing_m).astype(np.int64) + 1, 2)
     owner = np.repeat(np.arange(traj.n), counts)
@@ -373,10 +385,13 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
     speeds = _speed_bound(traj, speed_bound)
     coarse = max(spacing_m, 1.0)
     t0 = np.zeros(traj.n) if t0_s is None else np.broadcast_to(np.asarray(t0_s, dtype=float), (traj.n,))
-    for nb in neighbours:
-        nb_traj, start = nb[0], nb[1] - t0
-        nb_speed = nb[2] if len(nb) > 2 and nb[2] is not None else float(peak_speed(nb_traj)[0])
-        d_req = float(nb[3]) if len(nb) > 3 else d_safe_m
+    parsed = [(nb[0], nb[1] - t0, nb[2] if len(nb) > 2 and nb[2] is not None else float(peak_speed(nb[0])[0]),
+               float(nb[3]) if len(nb) > 3 else d_safe_m) for nb in neighbours]
+    if USE_KERNELS and parsed and traj.n:
+        if any(nb_traj.n != 1 for nb_traj, *_ in parsed):
+            raise InputError("neighbour.trajectory", "expected a single trajectory")
+        return _kernel.inter_agent_of(traj, speeds, parsed, coarse, spacing_m)
+    for nb_traj, start, nb_speed, d_req in parsed:
         todo = np.flatnonzero(neighbour_distance_bound(traj, nb_traj, start, coarse, speeds, nb_speed) < d_req)
         todo = todo[ok[todo]]
         if todo.size:
