@@ -24,7 +24,7 @@ from agent.planner import PlannerInputs, plan
 def warm_up(config: AgentConfig) -> float:
     """Run one planning step, one two-agent alignment and a codec round trip, and compile every
     alignment and wire-check kernel; returns the seconds it took."""
-    from agent import alignment, obstacle_memory_kernel, point_grid
+    from agent import alignment, collision_kernel, obstacle_memory_kernel, point_grid
     from protocol import array_checks
 
     t0 = time.perf_counter()
@@ -32,6 +32,7 @@ def warm_up(config: AgentConfig) -> float:
     array_checks.warm_up()
     obstacle_memory_kernel.warm_up()
     point_grid.warm_up()
+    collision_kernel.warm_up()
     rng = np.random.default_rng(12345)
     n = 400
     wall = np.column_stack([np.full(n, 5.0), rng.uniform(-3, 3, n), rng.uniform(0.2, 3.0, n)])
