@@ -4,7 +4,10 @@ The calls are recorded from two sources: the planning steps of a short batch fli
 one agent, perception-aware) and planning steps in the room with seven hovering neighbours
 (:mod:`launch_scripts.planner_scenes`). Each recorded call is then replayed ``--reps`` times;
 a call's cost is the median of its CPU times (``time.process_time``). Printed per function: the
-number of calls, the median over calls of that cost, and the total per recorded call set.
+number of calls, the median over calls of that cost, and the total per recorded call set. The
+calls are recorded with the numpy code (``agent.collision.USE_KERNELS`` off), so that the inner
+functions the kernels bypass are recorded too and the call set is the same with and without
+them; the replay uses the kernels unless ``--numpy``.
 
     PYTHONPATH=. python launch_scripts/bench_collision.py [--reps 15] [--calls 300]
 """
@@ -26,7 +29,8 @@ _INNER = ("neighbour_separation", "_view_verdict", "path_samples", "start_ball")
 
 def _recording(calls: dict, limit: int):
     """Wrap the functions to record their arguments (the first ``limit`` calls of each)."""
-    saved = []
+    saved = [(col, "USE_KERNELS", col.USE_KERNELS)]
+    col.USE_KERNELS = False
 
     def wrap(mod, name):
         fn = getattr(mod, name)
@@ -100,6 +104,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--calls", type=int, default=300, help="recorded calls per function and source")
+    ap.add_argument("--numpy", action="store_true", help="replay with the numpy code, not the kernels")
     args = ap.parse_args()
     from agent.agent_config import AgentConfig
     from agent.warmup import warm_up
@@ -108,6 +113,7 @@ def main() -> None:
     for label, record in (("flight hallway", _record_flight), ("room, 7 neighbours", _record_neighbours)):
         calls: dict = {}
         record(calls, args.calls)
+        col.USE_KERNELS = col.HAVE_NUMBA and not args.numpy
         print(f"== {label}")
         for name in _PUBLIC + _INNER:
             if calls.get(name):
