@@ -275,7 +275,7 @@ def _view_verdict(view: DepthView, pts_W: np.ndarray, vehicle_radius_m: float,
     table, fx, fy, cx, cy, (h, w) = view._lookup
     if USE_KERNELS:
         return _kernel.view_verdict_of(view.T_W_C, table.table, fx, fy, cx, cy, h, w, pts_W, vehicle_radius_m,
-                                       clearance)
+                                       clearance, CONTAINED_FROM_DEPTH_M)
     p_C = camera_point(pts_W, view.T_W_C)
     z = p_C[..., 2]
     pos = z > 1e-6

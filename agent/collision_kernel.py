@@ -141,11 +141,12 @@ def _floor_log2(n):
 
 
 @_jit()
-def view_verdict(pts, R, t, table, fx, fy, cx, cy, h, w, rx, ry, rb_f, clearance, wide):
+def view_verdict(pts, R, t, table, fx, fy, cx, cy, h, w, rx, ry, rb_f, clearance, wide, contained_from):
     """``(free, blocked, p_C)`` of points ``(M, 3)`` in one view (camera ``R, t`` in W), as
     :func:`agent.collision._view_verdict`; ``table`` is the view's float32 min table. ``rx, ry,
     rb_f``: the clearance times ``fx``, ``fy`` and the vehicle radius times ``fx`` (px m);
-    ``wide``: the window minimum less the clearance is formed in float64, not float32."""
+    ``wide``: the window minimum less the clearance is formed in float64, not float32;
+    ``contained_from``: :data:`agent.collision.CONTAINED_FROM_DEPTH_M`."""
     m = pts.shape[0]
     free = np.zeros(m, dtype=np.bool_)
     blocked = np.zeros(m, dtype=np.bool_)
@@ -166,7 +167,7 @@ def view_verdict(pts, R, t, table, fx, fy, cx, cy, h, w, rx, ry, rb_f, clearance
         ru, rv, rb = np.ceil(rx / z), np.ceil(ry / z), np.ceil(rb_f / z)
         ui = min(max(np.int64(u), 0), w - 1)
         vi = min(max(np.int64(v), 0), h - 1)
-        contained = ((ui - rb >= 0) & (ui + rb <= w - 1)) | (z < 1.0)  # CONTAINED_FROM_DEPTH_M
+        contained = ((ui - rb >= 0) & (ui + rb <= w - 1)) | (z < contained_from)
         u0 = np.int64(min(max(ui - ru, 0.0), w - 1.0))
         u1 = np.int64(min(max(ui + ru, 0.0), w - 1.0))
         v0 = np.int64(min(max(vi - rv, 0.0), h - 1.0))
@@ -193,7 +194,7 @@ def path_samples(traj, speeds, spacing_m):
     return samples(traj.power_coefficients(0), T, sample_counts(T, _f64(speeds), float(spacing_m)))
 
 
-def view_verdict_of(T_W_C, table, fx, fy, cx, cy, h, w, pts_W, vehicle_radius_m, clearance):
+def view_verdict_of(T_W_C, table, fx, fy, cx, cy, h, w, pts_W, vehicle_radius_m, clearance, contained_from_m):
     """:func:`agent.collision._view_verdict` of a view with pose ``T_W_C``, float32 min table
     ``table`` and (pooled) intrinsics ``fx .. cy`` of an ``h x w`` image."""
     # The scalar products as numpy forms them (in the intrinsics' own type), and the window
@@ -201,7 +202,7 @@ def view_verdict_of(T_W_C, table, fx, fy, cx, cy, h, w, pts_W, vehicle_radius_m,
     wide = np.result_type(np.float32, clearance) == np.float64
     return view_verdict(_f64(pts_W).reshape(-1, 3), _f64(T_W_C[:3, :3]), _f64(T_W_C[:3, 3]), table, float(fx),
                         float(fy), float(cx), float(cy), int(h), int(w), float(clearance * fx), float(clearance * fy),
-                        float(vehicle_radius_m * fx), float(clearance), bool(wide))
+                        float(vehicle_radius_m * fx), float(clearance), bool(wide), float(contained_from_m))
 
 
 def separation_of(traj, speeds, nb_traj, start, nb_speed, spacing_m):
@@ -240,4 +241,4 @@ def warm_up() -> None:
     table = np.zeros((1, 1, 1, 1), dtype=np.float32)
     for wide in (False, True):
         view_verdict(np.zeros((1, 3)), np.eye(3), np.zeros(3), table, 1.0, 1.0, 0.5, 0.5, 1, 1, 0.4, 0.4, 0.2, 0.4,
-                     wide)
+                     wide, 1.0)
