@@ -33,6 +33,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "protocol": ("launch_scripts.bench_protocol", "codec and Zenoh delivery latency"),
     "planner": ("launch_scripts.bench_planner", "planning-step time vs a reference"),
     "alignment": ("launch_scripts.bench_alignment", "alignment solve vs scipy least_squares"),
+    "collision": ("launch_scripts.bench_collision", "collision checks per call: kernels vs numpy"),
     "sim": ("launch_scripts.bench_sim", "camera-frame time of the simulated world"),
     "mavlink": ("launch_scripts.bench_mavlink", "setpoint rate and jitter over MAVLink"),
     "swarm": ("launch_scripts.bench_swarm", "plan-loop rate and deadlines for 2/4/8 agents"),

@@ -99,6 +99,7 @@ ROWS = [
     Row(("bench", "fuzz"), ("--config-inputs", "-5"), "--config-inputs"),
     Row(("bench", "fuzz"), ("--target", "toaster"), "--target"),
     Row(("bench", "protocol"), ("--reps", "many"), "--reps"),
+    Row(("bench", "collision"), ("--reps", "0"), "--reps"),
 ]
 # The first row of each command also runs as a real process.
 PROCESS_ROWS = list({row.command: row for row in reversed(ROWS) if isinstance(row, Row)}.values())
