@@ -24,7 +24,9 @@ Replanning (issue 7's three user requests):
 If no candidate is feasible the agent keeps its current trajectory when that is still valid,
 else brakes to hover (and says so in its status and records); once at rest with still nothing
 feasible in view it turns in place towards the goal's side, since candidates can only be
-sampled in, and checked against, what the camera and depth image currently see.
+sampled in, and checked against, what the camera and depth image currently see. Brakes, holds
+and turns start from the current reference, or from the measured state when the estimate is
+farther than ``tracking_error_threshold_m`` from it (:meth:`AgentCore._recovery_state`).
 
 Missions. ``goal_W`` is one goal, or several waypoints ``(k, 3)`` visited in order; with
 ``cycle_goals`` the list repeats for ever (a patrol, ended by the runtime's duration). Reaching a
@@ -616,7 +618,8 @@ class AgentCore:
         self.counters[f"no_plan_{reason}"] += 1
         record.update(reason=reason)
         est = self.estimate(now_ns)
-        stopping, (p, yaw) = self._come_to_rest(now_ns, est, record, result, "brakes")
+        stopping, (p, yaw) = self._come_to_rest(now_ns, est, record, result, "brakes",
+                                                measured_ok=reason != "vio_stale")
         if stopping is not None:
             return stopping
         if reason == "vio_stale" or self._suspended is not None or b.recovery_turn_rad == 0.0:
@@ -654,15 +657,13 @@ class AgentCore:
         to_goal = float(np.arctan2(offset[1], offset[0]))
         return abs(float(wrap_angle(to_goal - yaw_of(T_W_B[:3, :3])))) > b.facing_tolerance_rad
 
-    def _come_to_rest(self, now_ns: int, est, record: dict, result: PlanResult | None, counter: str):
+    def _come_to_rest(self, now_ns: int, est, record: dict, result: PlanResult | None, counter: str,
+                      measured_ok: bool = True):
         """The first part of every recovery: keep braking, or start a brake if moving (or still on a
-        planned trajectory). Returns ``(proposal or None once at rest, (p_W, yaw_rad))`` of the
-        current reference (of the estimate ``est`` without a plan); ``counter`` counts new brakes."""
+        planned trajectory). Returns ``(proposal or None once at rest, (p_W, yaw_rad))`` of where the
+        recovery starts (:meth:`_recovery_state`); ``counter`` counts new brakes."""
         active = self.active
-        if active is not None:
-            p, v, a, yaw = active.reference(now_ns)
-        else:
-            p, v, a, yaw = est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
+        p, v, a, yaw = self._recovery_state(now_ns, est, measured_ok)
         if active is not None and active.kind is PlanKind.BRAKE and now_ns < active.end_ns:
             record["decision"] = Decision.KEEP.value  # still braking
             return PlanProposal(now_ns, Decision.KEEP, None, record, result), (p, yaw)
@@ -672,6 +673,28 @@ class AgentCore:
             self.counters[counter] += 1
             return PlanProposal(now_ns, Decision.BRAKE, new, record, result), (p, yaw)
         return None, (p, yaw)
+
+    def _recovery_state(self, now_ns: int, est, measured_ok: bool = True):
+        """Where a recovery (brake, hold, turn) starts: ``(p_W, v_W, a_W, yaw_rad)``.
+
+        The current reference, so the setpoints stay continuous; but the measured position and
+        velocity (at the reference's yaw, so a turn in progress keeps its target) when the
+        estimate is farther than ``tracking_error_threshold_m`` from it, as for a replan. A hold
+        at a reference the vehicle is far from is an unchecked flight back to it: in Table III
+        (hallway, agnostic, seed 74) a VIO failure left the estimate 0.95 m off its hold point,
+        and once the alignment had corrected the estimate the vehicle flew that metre straight
+        at its landing neighbour, to 0.50 m. Not while the vehicle is suspended: then the hold
+        must stay where the reference was, to climb back to after :meth:`resume`; nor when the
+        VIO is stale (``measured_ok`` False): then the estimate is no measurement.
+        """
+        active = self.active
+        if active is None:
+            return est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
+        p, v, a, yaw = active.reference(now_ns)
+        far = est is not None and float(np.linalg.norm(est[0] - p)) > self.config.behaviour.tracking_error_threshold_m
+        if far and measured_ok and self._suspended is None:
+            return est[0], est[1], np.zeros(3), yaw
+        return p, v, a, yaw
 
     def _brake_plan(self, now_ns: int, p, v, a, yaw: float) -> ActivePlan:
         return ActivePlan(brake_trajectory(p, v, a, self.config.planner.limits), now_ns, YawPolicy.HOLD, yaw,
@@ -775,7 +798,9 @@ class AgentCore:
         # reference stood still, so the new plan's start state has not aged either.
         at_rest = active is not None and active.end_ns <= proposal.now_ns
         if proposal.decision is Decision.BRAKE and proposal.plan is not None:
-            p, v, a, yaw = active.reference(now_ns) if active is not None else proposal.plan.reference(now_ns)
+            est = self.estimate(now_ns)
+            p, v, a, yaw = (self._recovery_state(now_ns, est, proposal.record.get("reason") != "vio_stale")
+                            if active is not None and est is not None else proposal.plan.reference(now_ns))
             late = PlanProposal(now_ns, Decision.BRAKE, self._brake_plan(now_ns, p, v, a, yaw), proposal.record,
                                 proposal.result)
         elif proposal.decision is Decision.NEW and (current_invalid or at_rest):

@@ -331,6 +331,34 @@ def test_a_neighbour_blocking_every_candidate_at_the_end_of_the_plan_makes_it_tu
     assert Decision.TURN in decisions, decisions
 
 
+def _at_rest_before_a_wall(offset_m):
+    """An agent at rest on a hold at (0, 0, 1.5) with a wall 0.3 m ahead (nothing feasible), whose
+    estimate now says it is ``offset_m`` to the side of the hold; the proposal of the next step."""
+    from agent.active_plan import hold_plan
+
+    scene = WallScene()
+    core = flying_core(scene)
+    t = 2 * S
+    core.active = hold_plan(np.array([0.0, 0.0, 1.5]), 0.0, t - S, 7, 1.0)  # ended: at rest, nothing to defend
+    at = pose(0.0, offset_m, 1.5)
+    core.on_vio(scene.vio("a0", at, t, 1), t)
+    core.on_depth(scene.free_depth("a0", t, 1, depth_m=0.3), t)
+    return core, core.propose_plan(t), at[:3, 3]
+
+
+@pytest.mark.parametrize("offset_m, anchored_at", [(0.1, "reference"), (0.8, "measured")])
+def test_a_recovery_turn_holds_where_the_vehicle_is_when_it_is_far_from_its_reference(offset_m, anchored_at):
+    """A hold at a reference the vehicle is far from is an unchecked flight back to it (Table III,
+    hallway, seed 74: after a VIO failure a vehicle flew 0.95 m back to its hold point, straight
+    at its neighbour). Within the tracking threshold the turn keeps the reference (continuous
+    setpoints); beyond it, it holds at the measured position, as a replan would start there."""
+    core, prop, measured = _at_rest_before_a_wall(offset_m)
+    assert prop.decision is Decision.TURN
+    assert core.config.behaviour.tracking_error_threshold_m == pytest.approx(0.3)  # between the two offsets
+    expected = np.array([0.0, 0.0, 1.5]) if anchored_at == "reference" else measured
+    np.testing.assert_allclose(prop.plan.trajectory.p0[0], expected, atol=1e-9)
+
+
 def _fly_to_goal_behind(config, steps=60):
     scene = WallScene()
     core = flying_core(scene, goal=(-1.2, 0.4, 1.5), config=config)  # behind: the camera faces +x
