@@ -58,8 +58,9 @@ from agent.active_plan import ActivePlan, PlanKind, hold_plan, to_vehicle_frame
 from agent.agent_config import AgentConfig, VehicleFrame
 from agent.alignment import align
 from agent.alignment_types import AgentMapInput, AlignmentResult, AlignmentStatus
-from agent.brake import brake_trajectory
+from agent.brake import brake_trajectory, stop_trajectories
 from agent.collision import DepthView, peak_speed
+from agent.feasibility import position_feasible
 from agent.geometry import invert_transform, transform_points, wrap_angle, yaw_of
 from agent.hover_view import best_hover_yaw
 from agent.landmark_memory import LandmarkMemory, add_new_places
@@ -692,9 +693,17 @@ class AgentCore:
             return est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
         p, v, a, yaw = active.reference(now_ns)
         far = est is not None and float(np.linalg.norm(est[0] - p)) > self.config.behaviour.tracking_error_threshold_m
-        if far and measured_ok and self._suspended is None:
+        if far and measured_ok and self._suspended is None and self._may_hold_at(est[0]):
             return est[0], est[1], np.zeros(3), yaw
         return p, v, a, yaw
+
+    def _may_hold_at(self, p_W: np.ndarray) -> bool:
+        """Whether a hold at ``p_W`` keeps the half-spaces (floor, ceiling, fence) with the vehicle
+        radius. A vehicle that a link loss's fail-safe let sink to the floor before the loss was
+        noticed (tests/test_faults_e2e.py) must climb back to its reference, not hold down there."""
+        s = self.config.planner.safety
+        still = stop_trajectories(p_W, np.zeros(3), np.zeros(3), [1.0])
+        return bool(position_feasible(still, s.half_spaces, s.vehicle_radius_m)[0])
 
     def _brake_plan(self, now_ns: int, p, v, a, yaw: float) -> ActivePlan:
         return ActivePlan(brake_trajectory(p, v, a, self.config.planner.limits), now_ns, YawPolicy.HOLD, yaw,

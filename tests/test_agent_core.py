@@ -331,16 +331,16 @@ def test_a_neighbour_blocking_every_candidate_at_the_end_of_the_plan_makes_it_tu
     assert Decision.TURN in decisions, decisions
 
 
-def _at_rest_before_a_wall(offset_m):
+def _at_rest_before_a_wall(offset_m, z_m=1.5):
     """An agent at rest on a hold at (0, 0, 1.5) with a wall 0.3 m ahead (nothing feasible), whose
-    estimate now says it is ``offset_m`` to the side of the hold; the proposal of the next step."""
+    estimate now says it is at (0, ``offset_m``, ``z_m``); the proposal of the next step."""
     from agent.active_plan import hold_plan
 
     scene = WallScene()
     core = flying_core(scene)
     t = 2 * S
     core.active = hold_plan(np.array([0.0, 0.0, 1.5]), 0.0, t - S, 7, 1.0)  # ended: at rest, nothing to defend
-    at = pose(0.0, offset_m, 1.5)
+    at = pose(0.0, offset_m, z_m)
     core.on_vio(scene.vio("a0", at, t, 1), t)
     core.on_depth(scene.free_depth("a0", t, 1, depth_m=0.3), t)
     return core, core.propose_plan(t), at[:3, 3]
@@ -357,6 +357,15 @@ def test_a_recovery_turn_holds_where_the_vehicle_is_when_it_is_far_from_its_refe
     assert core.config.behaviour.tracking_error_threshold_m == pytest.approx(0.3)  # between the two offsets
     expected = np.array([0.0, 0.0, 1.5]) if anchored_at == "reference" else measured
     np.testing.assert_allclose(prop.plan.trajectory.p0[0], expected, atol=1e-9)
+
+
+def test_a_recovery_never_holds_where_the_vehicle_may_not_be():
+    """Sunk to 0.1 m (a fail-safe's descent before the link loss was noticed, the fault e2e test):
+    below the floor's margin (the vehicle radius) the hold stays at the reference, to climb back."""
+    core, prop, _ = _at_rest_before_a_wall(0.0, z_m=0.1)
+    assert core.config.planner.safety.vehicle_radius_m > 0.1
+    assert prop.decision in (Decision.TURN, Decision.BRAKE)
+    np.testing.assert_allclose(prop.plan.trajectory.p0[0], [0.0, 0.0, 1.5], atol=1e-9)
 
 
 def _fly_to_goal_behind(config, steps=60):
