@@ -686,7 +686,8 @@ class AgentCore:
         and once the alignment had corrected the estimate the vehicle flew that metre straight
         at its landing neighbour, to 0.50 m. Not while the vehicle is suspended: then the hold
         must stay where the reference was, to climb back to after :meth:`resume`; nor when the
-        VIO is stale (``measured_ok`` False): then the estimate is no measurement.
+        VIO is stale (``measured_ok`` False): then the estimate is no measurement; nor where a
+        hold may not be (:meth:`_may_hold_at`).
         """
         active = self.active
         if active is None:
