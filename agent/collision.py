@@ -315,15 +315,16 @@ def _clamped_positions(traj: MinJerkTrajectory, owner: np.ndarray, t: np.ndarray
 
 def neighbour_separation(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, start_rel_s,
                          spacing_m: float, speed_bound=None, nb_speed_bound: float | None = None
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sampled separation of each candidate from one neighbour: ``(bound, min_sampled, start)``,
-    each ``(n,)`` in metres.
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sampled separation of each candidate from one neighbour: ``(bound, min_sampled, start,
+    end)``, each ``(n,)`` in metres.
 
     ``bound``: a lower bound on the true minimum distance over the window (module docstring).
     Between two samples the relative position moves by at most ``step``, so the distance there
     is at least ``(d_i + d_{i+1} - step) / 2``; the bound is the least of these over the
     intervals (never below the least sample less half a step). ``min_sampled``: the least
-    sampled distance; ``start``: the distance now (the first sample, exact).
+    sampled distance; ``start``: the distance now (the first sample, exact); ``end``: the distance
+    at the end of the window (the last sample, exact: both held at their end points by then).
     ``nb_traj`` holds one trajectory that starts ``start_rel_s`` from the candidates' start
     (negative: it started earlier; an ``(n,)`` array gives each candidate its own, for
     candidates that start at different times, such as the stops after a batch); after its end
@@ -352,7 +353,7 @@ def neighbour_separation(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, st
     pair[owner[:-1] != owner[1:]] = np.inf  # no interval between two candidates' samples
     # Every candidate has at least two samples, so each segment of ``pair`` holds an interval.
     bound = np.minimum.reduceat(pair, first) if pair.size else np.full(traj.n, np.inf)
-    return bound, np.minimum.reduceat(d, first), d[first]
+    return bound, np.minimum.reduceat(d, first), d[first], d[first + counts - 1]
 
 
 def neighbour_distance_bound(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, start_rel_s,
@@ -377,9 +378,13 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
     Escape. Two vehicles that are already closer than ``d_safe_m`` plus half a sample step
     (brought there by estimation error or a neighbour's late change of plan) could never pass
     the bound, not even by moving apart, and would hold face to face for ever. Such a candidate
-    also passes when it does not approach the neighbour: no sample nearer than the distance now,
-    and the bound no more than half a step below it (the most the path can dip between two
-    samples). Approaching is never allowed, so the rule cannot bring two vehicles closer.
+    also passes when it moves out: no sample nearer than the distance now (so the bound is no
+    more than half a step below it, the most the path can dip between two samples), and the
+    required distance reached by the end of the window. Approaching is never allowed, so the
+    rule cannot bring two vehicles closer; nor can a vehicle stay inside the required distance
+    by flying round or alongside the neighbour (a first version, "never nearer", let it: a
+    hallway flight circled a landing neighbour 0.5 m away, 0.1 m inside d_safe, on its way to
+    a goal beside it, and dipped to 0.44 m true with its tracking error).
     """
     ok = np.ones(traj.n, dtype=bool)
     speeds = _speed_bound(traj, speed_bound)
@@ -395,8 +400,8 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
         todo = np.flatnonzero(neighbour_distance_bound(traj, nb_traj, start, coarse, speeds, nb_speed) < d_req)
         todo = todo[ok[todo]]
         if todo.size:
-            bound, nearest, now = neighbour_separation(traj.take(todo), nb_traj, start[todo], spacing_m, speeds[todo],
-                                                       nb_speed)
-            receding = nearest >= now  # then the bound is at least ``now`` less half a step
-            ok[todo] = (bound >= d_req) | receding
+            bound, nearest, now, end = neighbour_separation(traj.take(todo), nb_traj, start[todo], spacing_m,
+                                                            speeds[todo], nb_speed)
+            moving_out = (nearest >= now) & (end >= d_req)  # the bound is then at least ``now`` less half a step
+            ok[todo] = (bound >= d_req) | moving_out
     return ok

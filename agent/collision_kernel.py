@@ -51,8 +51,8 @@ def _horner(C, i, t, T):
 
 @_jit()
 def separation_one(C, i, T_i, speed_i, C_nb, T_nb, start_i, nb_speed, spacing):
-    """``(bound, min_sampled, start)`` of candidate ``i`` against one neighbour (trajectory 0 of
-    ``C_nb``, starting ``start_i`` from now), as :func:`agent.collision.neighbour_separation`."""
+    """``(bound, min_sampled, start, end)`` of candidate ``i`` against one neighbour (trajectory 0
+    of ``C_nb``, starting ``start_i`` from now), as :func:`agent.collision.neighbour_separation`."""
     nb_end = start_i + T_nb
     horizon = T_i if T_i >= nb_end or T_i != T_i else nb_end  # np.maximum
     v_rel = speed_i + nb_speed
@@ -76,14 +76,15 @@ def separation_one(C, i, T_i, speed_i, C_nb, T_nb, start_i, nb_speed, spacing):
             bound = _nanmin(bound, 0.5 * ((prev + d) - step))
         nearest = _nanmin(nearest, d)
         prev = d
-    return bound, nearest, now
+    return bound, nearest, now, prev
 
 
 @_jit()
-def separation(C, T, speed, C_nb, T_nb, start, nb_speed, spacing, bound, nearest, now):
-    """:func:`separation_one` for every candidate, into ``bound, nearest, now (n,)``."""
+def separation(C, T, speed, C_nb, T_nb, start, nb_speed, spacing, bound, nearest, now, end):
+    """:func:`separation_one` for every candidate, into ``bound, nearest, now, end (n,)``."""
     for i in range(C.shape[0]):
-        bound[i], nearest[i], now[i] = separation_one(C, i, T[i], speed[i], C_nb, T_nb, start[i], nb_speed, spacing)
+        bound[i], nearest[i], now[i], end[i] = separation_one(C, i, T[i], speed[i], C_nb, T_nb, start[i], nb_speed,
+                                                              spacing)
 
 
 @_jit()
@@ -91,16 +92,17 @@ def inter_agent(C, T, speed, C_nb, T_nb, start, nb_speed, d_req, coarse, spacing
     """:func:`agent.collision.inter_agent_clear` over neighbours ``k``: ``C_nb (k, 6, 3)``,
     ``T_nb, nb_speed, d_req (k,)``, ``start (k, n)``; clears ``ok (n,)`` where a candidate fails.
     A candidate is checked against each neighbour in turn until one fails it: first the coarse
-    bound, then, if that is below ``d_req``, the fine bound or the escape rule."""
+    bound, then, if that is below ``d_req``, the fine bound or the escape rule (never nearer than
+    now, and ``d_req`` apart at the end)."""
     for k in range(C_nb.shape[0]):
         for i in range(C.shape[0]):
             if not ok[i]:
                 continue
             b = separation_one(C, i, T[i], speed[i], C_nb[k:k + 1], T_nb[k], start[k, i], nb_speed[k], coarse)[0]
             if b < d_req[k]:
-                b, nearest, now = separation_one(C, i, T[i], speed[i], C_nb[k:k + 1], T_nb[k], start[k, i],
-                                                 nb_speed[k], spacing)
-                ok[i] = (b >= d_req[k]) | (nearest >= now)
+                b, nearest, now, end = separation_one(C, i, T[i], speed[i], C_nb[k:k + 1], T_nb[k], start[k, i],
+                                                      nb_speed[k], spacing)
+                ok[i] = (b >= d_req[k]) | ((nearest >= now) & (end >= d_req[k]))
 
 
 @_jit()
@@ -206,12 +208,13 @@ def view_verdict_of(T_W_C, table, fx, fy, cx, cy, h, w, pts_W, vehicle_radius_m,
 
 
 def separation_of(traj, speeds, nb_traj, start, nb_speed, spacing_m):
-    """:func:`agent.collision.neighbour_separation`: ``(bound, min_sampled, start)``, each ``(n,)``;
-    ``start (n,)`` the neighbour's start from now per candidate."""
-    out = np.empty((3, traj.n))
+    """:func:`agent.collision.neighbour_separation`: ``(bound, min_sampled, start, end)``, each
+    ``(n,)``; ``start (n,)`` the neighbour's start from now per candidate."""
+    out = np.empty((4, traj.n))
     separation(traj.power_coefficients(0), _f64(traj.duration_s), _f64(speeds), nb_traj.power_coefficients(0),
-               float(nb_traj.duration_s[0]), _f64(start), float(nb_speed), float(spacing_m), out[0], out[1], out[2])
-    return out[0], out[1], out[2]
+               float(nb_traj.duration_s[0]), _f64(start), float(nb_speed), float(spacing_m), out[0], out[1], out[2],
+               out[3])
+    return out[0], out[1], out[2], out[3]
 
 
 def inter_agent_of(traj, speeds, neighbours, coarse_m, spacing_m) -> np.ndarray:
@@ -235,7 +238,7 @@ def warm_up() -> None:
         return
     C = np.zeros((1, 6, 3))
     T, one = np.ones(1), np.ones(1)
-    separation(C, T, one, C, 1.0, np.zeros(1), 1.0, 0.1, np.empty(1), np.empty(1), np.empty(1))
+    separation(C, T, one, C, 1.0, np.zeros(1), 1.0, 0.1, np.empty(1), np.empty(1), np.empty(1), np.empty(1))
     inter_agent(C, T, one, C, T, np.zeros((1, 1)), one, one, 1.0, 0.1, np.ones(1, dtype=np.bool_))
     samples(C, T, sample_counts(T, one, 0.1))
     table = np.zeros((1, 1, 1, 1), dtype=np.float32)

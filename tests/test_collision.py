@@ -136,8 +136,9 @@ def test_interval_bound_is_tight_for_a_receding_path_and_sound():
     and, for a path straight away from a hovering neighbour, equals the distance now."""
     nb = MinJerkTrajectory([-0.55, 0.0, 1.5], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [5.0])
     away = _line_to([[4.0, 0.0, 1.5]], T=2.0)  # from P0, straight away from the neighbour
-    bound, nearest, now = neighbour_separation(away, nb, -0.5, 0.1)
+    bound, nearest, now, end = neighbour_separation(away, nb, -0.5, 0.1)
     assert now[0] == pytest.approx(0.55) and nearest[0] == pytest.approx(0.55)
+    assert end[0] == pytest.approx(4.55)  # the window ends at the neighbour's end (5 s), both at rest
     assert 0.55 - 0.05 <= bound[0] <= 0.55 + 1e-12
     tt = np.linspace(0.0, 5.0, 50001)
     dense = np.linalg.norm(away.position_clamped(tt[None]) - nb.position_clamped((tt + 0.5)[None]), axis=-1).min()
@@ -158,6 +159,28 @@ def test_vehicles_already_too_close_may_move_apart_but_never_closer():
     np.testing.assert_array_equal(inter_agent_clear(trajs, [(nb, -0.5)], 0.6, 0.1), [True, True, False])
     # Far enough apart the rule changes nothing: d_safe is the requirement.
     np.testing.assert_array_equal(inter_agent_clear(trajs, [(nb, -0.5)], 0.3, 0.1), [True, True, True])
+
+
+def test_escape_must_reach_the_required_distance_by_its_end():
+    """Inside d_safe, flying alongside the neighbour (never nearer, but never out) is refused; the
+    same flight drifting out to d_safe by its end passes. Both vehicles start together from rest
+    with the same duration, so the relative position is exactly ``d0 + (d1 - d0) s(t)``."""
+    p_nb = P0 + np.array([0.0, 0.55, 0.0])
+    nb = MinJerkTrajectory.from_boundary(p_nb, [0, 0, 0], [0, 0, 0], [p_nb + np.array([3.0, 0.02, 0.0])], 2.0,
+                                         vf=[[0, 0, 0]], af=[[0, 0, 0]])
+    ends = P0 + np.array([[3.0, 0.0, 0.0],     # 0.55 -> 0.57 m: receding, still inside
+                          [3.0, -0.2, 0.0],    # 0.55 -> 0.77 m: out by the end
+                          [3.0, 0.02, 0.0]])   # 0.55 m throughout (the old rule's tie)
+    trajs = MinJerkTrajectory.from_boundary(P0, [0, 0, 0], [0, 0, 0], ends, [2.0, 2.0, 2.0],
+                                            vf=np.zeros((3, 3)), af=np.zeros((3, 3)))
+    bound, nearest, now, end = neighbour_separation(trajs, nb, 0.0, 0.1)
+    np.testing.assert_allclose(now, 0.55)
+    np.testing.assert_allclose(end, [0.57, 0.77, 0.55], atol=1e-12)
+    assert (bound < 0.6).all() and nearest[0] >= now[0] and nearest[1] >= now[1]
+    np.testing.assert_array_equal(inter_agent_clear(trajs, [(nb, 0.0)], 0.6, 0.1), [False, True, False])
+    # A per-neighbour requirement is the distance to reach: 0.75 is reached by the second, 0.8 not.
+    np.testing.assert_array_equal(inter_agent_clear(trajs, [(nb, 0.0, None, 0.75)], 0.6, 0.1), [False, True, False])
+    np.testing.assert_array_equal(inter_agent_clear(trajs, [(nb, 0.0, None, 0.8)], 0.6, 0.1), [False, False, False])
 
 
 def test_bounds_do_not_depend_on_the_batch(rng):
@@ -270,7 +293,7 @@ def test_batch_starts_later_equal_one_call_per_trajectory(rng):
     nb = MinJerkTrajectory.from_boundary([[1.0, 1.0, 0.0]], [[-1.0, 0, 0]], [[0, 0, 0]], [[-1.0, 0.5, 0.0]], [1.5])
     t0 = rng.uniform(0.0, 2.0, n)
     batch = inter_agent_clear(trajs, [(nb, -0.2, None, 0.8)], 0.6, 0.1, t0_s=t0)
-    bounds, _, _ = neighbour_separation(trajs, nb, -0.2 - t0, 0.1)
+    bounds = neighbour_separation(trajs, nb, -0.2 - t0, 0.1)[0]
     for k in range(n):
         one = trajs.take(k)
         assert inter_agent_clear(one, [(nb, -0.2 - t0[k], None, 0.8)], 0.6, 0.1)[0] == batch[k]
