@@ -196,7 +196,11 @@ NOT_EVALUATED_DYNAMIC = -1  # code in ``PlanResult.dynamic`` for candidates neve
 class TrajectoryScores:
     """Objective terms of ``n`` trajectories: ``r_goal`` (m/s), ``r_perc`` (nats), ``total``;
     per pose ``(n, n_poses)``: times (s), visible and covisible feature counts;
-    ``perception_weight``: the ``k_perc`` used in ``total`` (after the taper)."""
+    ``perception_weight``: the ``k_perc`` used in ``total`` (after the taper).
+
+    Where perception was not scored (see ``PerceptionConfig.lazy_when_unweighted`` and
+    ``lazy_below_floor``) ``r_perc`` is NaN and the counts -1; ``total`` too is NaN there when
+    the weight is positive (such trajectories rank last within their tier)."""
 
     r_goal: np.ndarray
     r_perc: np.ndarray
@@ -341,13 +345,25 @@ def _perception_counts(inputs: PlannerInputs, config: PlannerConfig) -> bool:
     return perception_weight(inputs, config) > 0.0 or not config.perception.lazy_when_unweighted
 
 
-def _with_perception_of(scores: TrajectoryScores, index: int, trajs: MinJerkTrajectory, inputs: PlannerInputs,
-                        config: PlannerConfig) -> TrajectoryScores:
-    """``scores`` (perception not scored) with the perception terms and counts of ``index`` filled in."""
-    one = score_trajectories(trajs.take(np.array([index])), inputs, config)
-    r_perc, visible, covisible = scores.r_perc.copy(), scores.visible.copy(), scores.covisible.copy()
-    r_perc[index], visible[index], covisible[index] = one.r_perc[0], one.visible[0], one.covisible[0]
-    return replace(scores, r_perc=r_perc, visible=visible, covisible=covisible)
+def _perceive(pooled: TrajectoryScores, idx: np.ndarray, pool: MinJerkTrajectory, inputs: PlannerInputs,
+              config: PlannerConfig, yaw=None, *, totals: bool = True) -> TrajectoryScores:
+    """``pooled`` with the perception terms, counts and (unless ``totals`` is False) totals of
+    trajectories ``idx`` scored.
+
+    ``yaw``: the pool's per-trajectory initial yaw (None: ``inputs.yaw0_rad``). Each
+    trajectory's score is its own (the information kernel culls per trajectory, the sums are per
+    pose), so scoring a subset gives the values that scoring the whole pool would. With no
+    weight on perception the totals are already right and stay as they are (``totals=False``:
+    the records of the agnostic choice).
+    """
+    if idx.size == 0:
+        return pooled
+    sub = score_trajectories(pool.take(idx), inputs, config, yaw_rad=None if yaw is None else yaw[idx])
+    names = ("r_perc", "total", "visible", "covisible") if totals else ("r_perc", "visible", "covisible")
+    out = {name: getattr(pooled, name).copy() for name in names}
+    for name, values in out.items():
+        values[idx] = getattr(sub, name)
+    return replace(pooled, **out)
 
 
 def required_separation(safety, sigma_self_m: float, sigma_neighbour_m: float, tracking_self_m: float = 0.0,
@@ -593,11 +609,18 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
     if batched:
         pool = MinJerkTrajectory.concatenate([cands, incumbent.trajectory])
         yaw = np.append(np.full(n, float(inputs.yaw0_rad)), float(incumbent.yaw_rad))
-        pooled = score_trajectories(pool, inputs, config, yaw_rad=yaw, perception=perceive)
-        scores = _head(pooled, n, config.progress_floor)
         extra = np.array([n], dtype=np.intp)
     else:
-        pool, scores, extra = cands, score_trajectories(cands, inputs, config, perception=perceive), None
+        pool, yaw, extra = cands, None, None
+    # Candidates within the progress floor rank before all others whatever their rewards, so the
+    # others' perception matters only if none of the first passes the checks (lazy_below_floor).
+    tiered = perceive and config.checks is CheckStrategy.LAZY and config.perception.lazy_below_floor
+    pooled = score_trajectories(pool, inputs, config, yaw_rad=yaw, perception=perceive and not tiered)
+    if tiered:
+        first = np.append(progress_eligible(pooled.r_goal[:n], config.progress_floor), np.ones(pool.n - n, bool))
+        pooled = _perceive(replace(pooled, total=np.full(pool.n, np.nan)), np.flatnonzero(first), pool, inputs,
+                           config, yaw)
+    scores = _head(pooled, n, config.progress_floor)
     order = scores.ranking()
     checks = _Checks(pool, inputs, config, _may_remember(config.safety.memory_scope, pool.n, n - (
         0 if stops is None else stops.n)))
@@ -606,6 +629,16 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
         ranked = order[passed[order]]
         index, n_evaluated, rounds = (int(ranked[0]) if ranked.size else -1), n, 1
         extra_ok = passed[n:]
+    elif tiered:
+        n_first = int(scores.eligible.sum())
+        index, n_evaluated, rounds, extra_ok = _first_passing(checks, order[:n_first], config.first_check_chunk,
+                                                              extra)
+        if index < 0 and n_first < n:
+            pooled = _perceive(pooled, np.flatnonzero(~scores.eligible), pool, inputs, config, yaw)
+            scores = _head(pooled, n, config.progress_floor)
+            order = scores.ranking()  # the first tier's order is unchanged
+            index, more, more_rounds, _ = _first_passing(checks, order[n_first:], config.first_check_chunk)
+            n_evaluated, rounds = n_evaluated + more, rounds + more_rounds
     else:
         index, n_evaluated, rounds, extra_ok = _first_passing(checks, order, config.first_check_chunk, extra)
     incumbent_total = None
@@ -616,7 +649,7 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
     if index >= 0:
         status = PlanStatus.OK
         if not perceive:
-            scores = _with_perception_of(scores, index, cands, inputs, config)
+            scores = _perceive(scores, np.array([index]), cands, inputs, config, totals=False)
     else:
         status = PlanStatus.NO_DEPTH_IMAGE if inputs.depth is None else PlanStatus.NO_FEASIBLE_CANDIDATE
     dynamic, position, static, inter = (a[:n] for a in (checks.dynamic, checks.position, checks.static,

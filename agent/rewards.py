@@ -70,6 +70,13 @@ class PerceptionConfig:
     planner, or at the goal itself), :func:`agent.planner.plan` scores the perception of its
     chosen trajectory alone (for the records) instead of every candidate's, which cannot change
     the choice; False scores every candidate (their counts are then in ``PlanResult.scores``).
+
+    ``lazy_below_floor``: with a positive weight and lazy checks, ``plan`` scores the perception
+    of the candidates within the progress floor first (they rank before all others whatever
+    their rewards) and that of the others only if none of the first passes the checks: the same
+    choice, often for a fraction of the information kernel's work (in Table III flights about 17
+    % of the candidates are within the floor, and one of them is chosen in about 60 % of the
+    steps). False scores every candidate.
     """
 
     n_poses: int = 10
@@ -80,6 +87,7 @@ class PerceptionConfig:
     cull: bool = True
     kernel: RewardKernel = RewardKernel.AUTO
     lazy_when_unweighted: bool = True
+    lazy_below_floor: bool = True
 
     def __post_init__(self) -> None:
         require(self.n_poses >= 1, "n_poses", "must be >= 1")

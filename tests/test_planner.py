@@ -165,7 +165,8 @@ def test_agnostic_planner_scores_the_perception_of_its_choice_alone(wall):
     pts, planes = wall
     inputs, config = _hard_scene(pts, planes)
     agnostic = replace(config, k_perc=0.0)
-    full_cfg = replace(agnostic, perception=replace(agnostic.perception, lazy_when_unweighted=False))
+    full_cfg = replace(agnostic, perception=replace(agnostic.perception, lazy_when_unweighted=False,
+                                                    lazy_below_floor=False))
     prev = plan(inputs, agnostic, np.random.default_rng(99)).candidates
     for seed in range(6):
         inc = Incumbent(prev.take(seed % 3), agnostic.yaw_policy if seed % 2 else YawPolicy.HOLD, 0.2)
@@ -181,9 +182,53 @@ def test_agnostic_planner_scores_the_perception_of_its_choice_alone(wall):
         np.testing.assert_array_equal(lazy.covisible_counts, full.covisible_counts)
         others = np.arange(lazy.candidates.n) != k
         assert np.isnan(lazy.scores.r_perc[others]).all() and (lazy.scores.visible[others] == -1).all()
-    # A positive weight scores every candidate as before.
-    aware = plan(inputs, config, np.random.default_rng(0))
+    # A positive weight scores every candidate when neither laziness applies.
+    eager = replace(config, perception=replace(config.perception, lazy_below_floor=False))
+    aware = plan(inputs, eager, np.random.default_rng(0))
     assert np.isfinite(aware.scores.r_perc).all() and (aware.scores.visible >= 0).all()
+
+
+def test_perception_below_the_progress_floor_is_scored_only_when_needed(wall):
+    """With a positive weight, plan() scores the candidates within the progress floor (and the
+    incumbent) first and the rest only when none of the first passes every check. Against
+    scoring all of them: the same choice, incumbent objective and verdicts of the first tier; the
+    same scores wherever scored; the unscored rest NaN / -1 and ranked last. Over these seeds
+    both cases occur."""
+    pts, planes = wall
+    hard = _hard_scene(pts, planes)
+    easy = (_inputs([0, 0, 1.5], 0.0, [20, 0, 1.5], pts, planes), CFG)
+    tiers = set()
+    for seed in range(12):
+        inputs, config = hard if seed % 2 else easy
+        eager_cfg = replace(config, perception=replace(config.perception, lazy_below_floor=False))
+        prev = plan(inputs, config, np.random.default_rng(98)).candidates
+        inc = Incumbent(prev.take(seed % 4), config.yaw_policy if seed % 3 else YawPolicy.HOLD, 0.1)
+        lazy = plan(inputs, config, np.random.default_rng(seed), inc)
+        eager = plan(inputs, eager_cfg, np.random.default_rng(seed), inc)
+        assert lazy.index == eager.index and lazy.incumbent_total == eager.incumbent_total
+        first = eager.scores.eligible
+        np.testing.assert_array_equal(lazy.scores.eligible, first)
+        scored = np.isfinite(lazy.scores.r_perc)
+        for name in ("r_perc", "total", "visible", "covisible"):
+            np.testing.assert_array_equal(getattr(lazy.scores, name)[scored], getattr(eager.scores, name)[scored])
+        assert scored[first].all()
+        n_first = int(first.sum())
+        np.testing.assert_array_equal(lazy.order[:n_first], eager.order[:n_first])
+        np.testing.assert_array_equal(lazy.order, lazy.scores.ranking())
+        if scored.all():  # the second tier was needed: the chosen one lies below the floor
+            tiers.add("both")
+            assert lazy.index < 0 or not first[lazy.index]
+            np.testing.assert_array_equal(lazy.order, eager.order)
+        else:
+            tiers.add("first")
+            assert lazy.ok and first[lazy.index] and not scored[~first].any()
+            assert np.isnan(lazy.scores.total[~first]).all() and (lazy.scores.visible[~first] == -1).all()
+            np.testing.assert_array_equal(np.sort(lazy.order[n_first:]), np.flatnonzero(~first))
+        for name in ("dynamic", "position", "static", "inter_agent"):
+            got, want = getattr(lazy, name)[first], getattr(eager, name)[first]
+            ev = got != (NOT_EVALUATED_DYNAMIC if name == "dynamic" else CheckOutcome.NOT_EVALUATED)
+            np.testing.assert_array_equal(got[ev], want[ev])
+    assert tiers == {"first", "both"}
 
 
 def test_no_feasible_candidate_is_reported(wall):
@@ -193,7 +238,19 @@ def test_no_feasible_candidate_is_reported(wall):
     result = plan(inputs, blocked, np.random.default_rng(0))
     assert result.status is PlanStatus.NO_FEASIBLE_CANDIDATE and result.index == -1 and result.trajectory is None
     assert result.counters["evaluated"] == 100 and result.counters["agents_clear"] == 0
-    assert result.counters["check_rounds"] == 5  # chunks of 4, 8, 16, 32, then the remaining 40
+    # Chunks of 4, 8, 16, ... over the candidates within the progress floor, then over the rest.
+    n_first = int(result.scores.eligible.sum())
+    assert result.counters["check_rounds"] == _rounds(n_first) + _rounds(100 - n_first)
+    eager = replace(blocked, perception=replace(blocked.perception, lazy_below_floor=False))
+    assert plan(inputs, eager, np.random.default_rng(0)).counters["check_rounds"] == 5  # 4, 8, 16, 32, then 40
+
+
+def _rounds(m: int, first: int = 4) -> int:
+    """Chunks that doubling from ``first`` takes to cover ``m`` candidates."""
+    rounds, covered, size = 0, 0, first
+    while covered < m:
+        covered, size, rounds = covered + size, 2 * size, rounds + 1
+    return rounds
 
 
 def test_a_vehicle_above_its_ceiling_plans_back_under_it(wall):
