@@ -389,9 +389,7 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
     ok = np.ones(traj.n, dtype=bool)
     speeds = _speed_bound(traj, speed_bound)
     coarse = max(spacing_m, 1.0)
-    t0 = np.zeros(traj.n) if t0_s is None else np.broadcast_to(np.asarray(t0_s, dtype=float), (traj.n,))
-    parsed = [(nb[0], nb[1] - t0, nb[2] if len(nb) > 2 and nb[2] is not None else float(peak_speed(nb[0])[0]),
-               float(nb[3]) if len(nb) > 3 else d_safe_m) for nb in neighbours]
+    parsed = _parse_neighbours(traj, neighbours, d_safe_m, t0_s)
     if USE_KERNELS and parsed and traj.n:
         if any(nb_traj.n != 1 for nb_traj, *_ in parsed):
             raise InputError("neighbour.trajectory", "expected a single trajectory")
@@ -405,3 +403,31 @@ def inter_agent_clear(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spac
             moving_out = (nearest >= now) & (end >= d_req)  # the bound is then at least ``now`` less half a step
             ok[todo] = (bound >= d_req) | moving_out
     return ok
+
+
+def _parse_neighbours(traj: MinJerkTrajectory, neighbours, d_safe_m: float, t0_s):
+    """``(trajectory, start_rel_s (n,), peak speed, required distance)`` per neighbour tuple of
+    :func:`inter_agent_clear`, the start taken from each candidate's own start ``t0_s``."""
+    t0 = np.zeros(traj.n) if t0_s is None else np.broadcast_to(np.asarray(t0_s, dtype=float), (traj.n,))
+    return [(nb[0], nb[1] - t0, nb[2] if len(nb) > 2 and nb[2] is not None else float(peak_speed(nb[0])[0]),
+             float(nb[3]) if len(nb) > 3 else d_safe_m) for nb in neighbours]
+
+
+def separation_shortfall(traj: MinJerkTrajectory, neighbours, d_safe_m: float, spacing_m: float,
+                         speed_bound=None, *, t0_s=None) -> np.ndarray:
+    """By how much each trajectory keeps clear of its nearest-coming neighbour, ``(n,)`` metres:
+    the least, over the neighbours, of the lower bound on the distance over the window
+    (:func:`neighbour_separation`) less the required distance. Negative: it comes that much too
+    close (by the bound); ``+inf`` with no neighbours. ``neighbours``, ``t0_s`` and
+    ``speed_bound`` as for :func:`inter_agent_clear`, whose pass without the escape rule is
+    ``shortfall >= 0``. The bound never exceeds the distance now, so among trajectories that all
+    fall short the largest value is the one that closes in least.
+    """
+    out = np.full(traj.n, np.inf)
+    if not traj.n:
+        return out
+    speeds = _speed_bound(traj, speed_bound)
+    for nb_traj, start, nb_speed, d_req in _parse_neighbours(traj, neighbours, d_safe_m, t0_s):
+        bound = neighbour_separation(traj, nb_traj, start, spacing_m, speeds, nb_speed)[0]
+        out = np.minimum(out, bound - d_req)
+    return out

@@ -68,7 +68,7 @@ from agent.mavlink_frames import TrackingSetpoint
 from agent.neighbours import NeighbourTable
 from agent.obstacle_memory import ObstacleMemory
 from agent.persistent_correction import PersistentCorrection
-from agent.planner import Incumbent, Neighbour, PlannerInputs, PlanResult, plan
+from agent.planner import Incumbent, Neighbour, PlannerInputs, PlanResult, PlanStatus, plan
 from agent.planner_config import PlannerConfig
 from agent.primitives import MinJerkTrajectory
 from agent.tracking_peak import TrackingPeak
@@ -552,6 +552,8 @@ class AgentCore:
                       n_held=sum(not nb.sees for nb in inputs.neighbours), counters=result.counters)
         current = result.incumbent_total  # the rest of the current trajectory's objective, if still valid
         if result.ok:
+            if result.status is PlanStatus.LEAST_SHORTFALL:  # no candidate clear of the neighbours: see SafetyConfig
+                self.counters["plan_least_shortfall"] += 1
             best = float(result.scores.total[result.index])
             record.update(r_goal=float(result.scores.r_goal[result.index]),
                           r_perc=float(result.scores.r_perc[result.index]), total=best,
@@ -784,7 +786,8 @@ class AgentCore:
           stop starts from where the setpoints are now, not from where they were at the step's
           start;
         * a **new plan** that replaces a planned trajectory whose remaining part failed the
-          checks: adopted as planned (every check holds along it from its start; the vehicle's
+          checks, or that was chosen instead of a brake (``PlanStatus.LEAST_SHORTFALL``):
+          adopted as planned (every check holds along it from its start; the vehicle's
           setpoint jumps by the two trajectories' divergence over the overrun, a few
           centimetres).
 
@@ -807,13 +810,15 @@ class AgentCore:
         # The current trajectory (a brake, a hold, a plan) had ended when the step began: its
         # reference stood still, so the new plan's start state has not aged either.
         at_rest = active is not None and active.end_ns <= proposal.now_ns
+        # Chosen over the brake (a brake's own stand-in), because braking would close in more.
+        least_short = proposal.result is not None and proposal.result.status is PlanStatus.LEAST_SHORTFALL
         if proposal.decision is Decision.BRAKE and proposal.plan is not None:
             est = self.estimate(now_ns)
             p, v, a, yaw = (self._recovery_state(now_ns, est, proposal.record.get("reason") != "vio_stale")
                             if active is not None and est is not None else proposal.plan.reference(now_ns))
             late = PlanProposal(now_ns, Decision.BRAKE, self._brake_plan(now_ns, p, v, a, yaw), proposal.record,
                                 proposal.result)
-        elif proposal.decision is Decision.NEW and (current_invalid or at_rest):
+        elif proposal.decision is Decision.NEW and (current_invalid or at_rest or least_short):
             late = proposal
         elif proposal.decision in (Decision.TURN, Decision.HOLD) and proposal.plan is not None:
             late = proposal

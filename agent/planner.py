@@ -37,10 +37,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.attitude import camera_poses, sample_poses
-from agent.brake import terminal_stops
+from agent.brake import brake_trajectory, terminal_stops
 from agent.camera import CameraConfig
 from agent.candidates import goal_candidates, sample_candidates
-from agent.collision import DepthView, inter_agent_clear, peak_speed, static_free
+from agent.collision import DepthView, inter_agent_clear, peak_speed, separation_shortfall, static_free
 from agent.feasibility import GRAVITY_W, InputFeasibility, dynamic_feasibility, peak_speeds, position_feasible
 from agent.planner_config import CheckStrategy, MemoryScope, PlannerConfig
 from agent.point_grid import PointGrid
@@ -179,6 +179,9 @@ class PlanStatus(enum.Enum):
     OK = "ok"
     NO_FEASIBLE_CANDIDATE = "no_feasible_candidate"
     NO_DEPTH_IMAGE = "no_depth_image"  # nothing known to be free: every candidate fails the static check
+    # None passed, the current trajectory neither; the chosen one passed every check but the
+    # inter-agent one and keeps more clearance than a brake would (SafetyConfig.least_shortfall).
+    LEAST_SHORTFALL = "least_shortfall"
 
 
 class CheckOutcome(enum.IntEnum):
@@ -223,7 +226,7 @@ class TrajectoryScores:
 
 @dataclass(frozen=True, eq=False)
 class PlanResult:
-    """A planning step's outcome; ``index`` is -1 unless ``status`` is OK.
+    """A planning step's outcome; ``index`` is -1 unless ``status`` is OK or LEAST_SHORTFALL.
 
     Per-candidate verdicts, each ``(n,)`` and *as evaluated* (see the module docstring):
     ``dynamic`` holds :class:`InputFeasibility` codes (``INFEASIBLE_SPEED`` for the speed
@@ -260,7 +263,8 @@ class PlanResult:
 
     @property
     def ok(self) -> bool:
-        return self.status is PlanStatus.OK
+        """A trajectory was chosen (``OK`` or ``LEAST_SHORTFALL``)."""
+        return self.status in (PlanStatus.OK, PlanStatus.LEAST_SHORTFALL)
 
     @property
     def trajectory(self) -> MinJerkTrajectory | None:
@@ -522,6 +526,18 @@ class _Checks:
         self._mark(self.inter_agent, idx, ok)
         return ok
 
+    def shortfall_on(self, idx: np.ndarray) -> np.ndarray:
+        """:func:`agent.collision.separation_shortfall` of candidates ``idx`` (already through the
+        dynamic check), the least of the candidate's and its terminal stop's; ``(len(idx),)`` m."""
+        s = self.config.safety
+        short = separation_shortfall(self.cands.take(idx), self.neighbours(), s.d_safe_m, s.collision_spacing_m,
+                                     speed_bound=self.speed_bound[idx])
+        if s.stop_check:
+            stops, speed = self.stops(idx)
+            short = np.minimum(short, separation_shortfall(stops, self.neighbours(), s.d_safe_m, s.collision_spacing_m,
+                                                           speed_bound=speed, t0_s=self.cands.duration_s[idx]))
+        return short
+
     def cascade(self, idx: np.ndarray) -> np.ndarray:
         """All checks on ``idx``, each on the survivors of the previous ones; ``(len(idx),)`` bool."""
         alive = idx
@@ -586,6 +602,35 @@ def _head(scores: TrajectoryScores, n: int, progress_floor: float) -> Trajectory
                             progress_eligible(scores.r_goal[:n], progress_floor))
 
 
+def _least_shortfall(checks: _Checks, order: np.ndarray, inputs: PlannerInputs, config: PlannerConfig) -> int:
+    """The candidate to fly instead of a brake when none passed, or -1; ``order`` ranks the
+    ``n`` candidates (the first ``n`` of the checks' pool).
+
+    Only candidates that passed every check but the inter-agent one qualify (after a failed
+    step the cascade has run on all of them). The one with the largest
+    :meth:`_Checks.shortfall_on` wins if that beats the brake from the start state (the
+    runtime's fallback, :func:`agent.brake.brake_trajectory`, held at rest after its end) by
+    ``least_shortfall_gain_m``; ties go to the better-ranked candidate.
+    """
+    n = order.size
+    if not checks.neighbours():
+        return -1
+    only_agents = np.flatnonzero((checks.dynamic[:n] == int(InputFeasibility.FEASIBLE))
+                                 & (checks.position[:n] == int(CheckOutcome.PASS))
+                                 & (checks.static[:n] == int(CheckOutcome.PASS))
+                                 & (checks.inter_agent[:n] == int(CheckOutcome.FAIL)))
+    if not only_agents.size:
+        return -1
+    s = config.safety
+    brake = brake_trajectory(inputs.p0_W, inputs.v0_W, inputs.a0_W, config.limits)
+    brake_short = float(separation_shortfall(brake, checks.neighbours(), s.d_safe_m, s.collision_spacing_m)[0])
+    short = checks.shortfall_on(only_agents)
+    rank = np.empty(n, dtype=np.intp)
+    rank[order] = np.arange(n)
+    best = int(np.lexsort((rank[only_agents], -short))[0])
+    return int(only_agents[best]) if short[best] >= brake_short + s.least_shortfall_gain_m else -1
+
+
 def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
          incumbent: Incumbent | None = None) -> PlanResult:
     """One planning step (Algorithm 1); see the module docstring.
@@ -646,8 +691,11 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
         incumbent_total = float(pooled.total[n]) if bool(extra_ok[0]) else None
     elif incumbent is not None:
         incumbent_total = _score_if_clear(incumbent, inputs, config)
+    status = PlanStatus.OK
+    if index < 0 and incumbent_total is None and config.safety.least_shortfall:
+        index = _least_shortfall(checks, order, inputs, config)
+        status = PlanStatus.LEAST_SHORTFALL
     if index >= 0:
-        status = PlanStatus.OK
         if not perceive:
             scores = _perceive(scores, np.array([index]), cands, inputs, config, totals=False)
     else:

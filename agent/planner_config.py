@@ -103,6 +103,13 @@ class SafetyConfig:
     by default those two may use the memory and frustum candidates keep the paper's check:
     with ``ALL`` they may curve out of the current view too, which Table III's room flights
     showed costs the perception-aware planner its gain in visible features (docs/planner.md).
+    ``least_shortfall``: when no candidate passes and the current trajectory fails too, and some
+    candidates failed the inter-agent check alone, fly the one of them that falls least short
+    of the required separations (its terminal stop included) instead of braking, if it keeps at
+    least ``least_shortfall_gain_m`` more clearance than the brake would
+    (:class:`PlanStatus` ``LEAST_SHORTFALL``). A brake is flown unchecked, straight on along the
+    current motion: two vehicles whose plans have just come into conflict both brake towards
+    each other (every close approach traced in the 8-agent soaks, docs/planner.md).
     """
 
     vehicle_radius_m: float = 0.25
@@ -121,6 +128,8 @@ class SafetyConfig:
     stop_decel_mps2: float = 8.0
     stop_overshoot_s: float = 0.2
     memory_scope: MemoryScope = MemoryScope.GOAL_STOPS
+    least_shortfall: bool = True
+    least_shortfall_gain_m: float = 0.05
 
     def __post_init__(self) -> None:
         require(self.vehicle_radius_m >= 0.0, "vehicle_radius_m", "must be >= 0")
@@ -138,6 +147,7 @@ class SafetyConfig:
         require(self.tracking_margin_max_m >= 0.0, "tracking_margin_max_m", "must be >= 0")
         require(self.stop_decel_mps2 > 0.0, "stop_decel_mps2", "must be positive")
         require(self.stop_overshoot_s >= 0.0, "stop_overshoot_s", "must be >= 0")
+        require(self.least_shortfall_gain_m >= 0.0, "least_shortfall_gain_m", "must be >= 0")
 
 
 class CheckStrategy(enum.Enum):

@@ -647,3 +647,38 @@ def test_a_neighbours_shared_tracking_peak_reaches_the_planner():
     assert core.on_trajectory(plan, 2 * S)
     (nb,) = core._neighbour_inputs(2 * S)
     assert nb.tracking_peak_m == 0.14
+
+
+def test_a_head_on_neighbour_mid_brake_gets_the_least_short_plan_even_late():
+    """Braking at 1 m/s along x while a neighbour flies straight at us: with a wide d_safe
+    nothing clears it, and the brake under way stops in its path. The step flies the candidate
+    that falls least short instead (PlanStatus.LEAST_SHORTFALL), and adopts it even after an
+    overrun, where a new plan during a brake is otherwise discarded (the test above)."""
+    scene = WallScene()
+    base = AgentConfig()
+    config = replace(base, planner=replace(base.planner, safety=replace(base.planner.safety, d_safe_m=2.0)))
+    for least_shortfall in (True, False):
+        cfg = replace(config, planner=replace(config.planner, safety=replace(
+            config.planner.safety, least_shortfall=least_shortfall)))
+        core = flying_core(scene, goal=(30.0, 0.0, 1.5), config=cfg)
+        t0 = 2 * S
+        core.active = core._brake_plan(t0, np.array([0.0, 0, 1.5]), np.array([1.0, 0, 0]), np.zeros(3), 0.0)
+        t = t0 + (core.active.end_ns - t0) // 3
+        p, v, _, yaw = core.active.reference(t)
+        z = np.zeros(3)
+        head_on = TrajectoryPlan(agent="a1", seq=0, t_start_ns=t - S // 10, duration_s=3.0,
+                                 p0=p + np.array([3.0, 0.0, 0.0]), v0=np.array([-2.0, 0.0, 0.0]), a0=z,
+                                 alpha=z, beta=z, gamma=z, yaw_policy="hold", yaw_rad=np.pi)
+        assert core.on_trajectory(head_on, t)
+        core.on_vio(scene.vio("a0", pose(*p, yaw), t, 2, v_W=v), t)
+        core.on_depth(scene.free_depth("a0", t, 2), t)
+        brake = core.active
+        prop = core.propose_plan(t)
+        if least_shortfall:
+            assert prop.record["status"] == "least_shortfall" and prop.decision is Decision.NEW
+            assert core.counters["plan_least_shortfall"] == 1
+            core.commit_late(prop, t + 130_000_000)
+            assert core.active is prop.plan and prop.record["late_commit"]
+        else:
+            assert prop.record["status"] == "no_feasible_candidate" and prop.decision is Decision.KEEP
+            assert core.active is brake
