@@ -54,3 +54,18 @@ def warm_up(config: AgentConfig) -> float:
             for a, dx in (("warm-a", 0.0), ("warm-b", 0.05))]
     align(maps, config.alignment)
     return time.perf_counter() - t0
+
+
+def main() -> int:
+    """``python -m agent.warmup``: compile every kernel once, into numba's on-disk cache.
+
+    ``covis launch`` runs it before it starts the agents. On a fresh clone the cache is empty,
+    and N agents that each compile the same kernels at once (about 19 s of CPU each) kept 8
+    agents on 2 cores in their warm-up for over 90 s; one compile, then N loads from the cache
+    (about 0.3 s each), does not."""
+    print(f"covis warm-up: {warm_up(AgentConfig()):.1f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

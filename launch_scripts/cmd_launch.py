@@ -231,9 +231,16 @@ def run(plan: Plan, duration_s: float, *, quiet: bool = False, on_started=None, 
             router = group.start("router", plan.router_argv)
             if not _wait_for_line(group.children["router"].log_path, "covis router: running", 30.0, router.process):
                 raise RuntimeError(f"the router did not start; see {group.children['router'].log_path}")
+        # Fill numba's kernel cache in one process while the world starts, so that the agents
+        # load the kernels instead of each compiling them (agent.warmup.main).
+        primer = group.start("warmup", [sys.executable, "-m", "agent.warmup"])
         sim = group.start("sim", plan.sim_argv)
         if not _wait_for_line(group.children["sim"].log_path, "covis sim: running", 60.0, sim.process):
             raise RuntimeError(f"the world server did not start; see {group.children['sim'].log_path}")
+        while primer.returncode() is None and not stop["flag"]:
+            time.sleep(0.1)
+        if primer.returncode() not in (0, None):  # the agents then compile for themselves
+            say(f"the kernel warm-up failed (exit code {primer.returncode()}); see {primer.log_path}")
         say(f"world running (swarm {plan.swarm}, zenoh {plan.zenoh_endpoint}); starting {len(plan.agent_argv)} agents")
         for name, argv in plan.agent_argv.items():
             group.start(name, argv, niceness=AGENT_NICENESS)

@@ -46,6 +46,9 @@ def test_two_agents_fly_the_room_exchange_maps_and_keep_apart(tmp_path):
         assert warm["compiled_kernels"] and warm["gc_frozen"] > 10_000, warm
     assert summary["min_separation_m"] >= D_SAFE_M
     assert all(code is not None for code in summary["exit_codes"].values())  # nothing left running
+    # The launcher filled the kernel cache once, before the agents (agent.warmup.main).
+    assert summary["exit_codes"]["warmup"] == 0
+    assert "covis warm-up:" in (tmp_path / "logs" / "warmup.log").read_text()
     assert summary["topview_png"] and (tmp_path / "topview.png").stat().st_size > 10_000
 
 
