@@ -180,6 +180,8 @@ class AgentCore:
         self._settle_since_ns: int | None = None  # resumed: holding until the vehicle is back
         self.tracking = TrackingPeak(self.config.behaviour.tracking_window_s)  # shared in every plan
         self._tracking_peak_m = 0.0  # its value at the latest planning step
+        self._takeoff_top_z: float | None = None  # the take-off's height in W (takeoff_plan)
+        self._takeoff_speed_mps = 1.0
 
     # --- inputs ----------------------------------------------------------------------------
 
@@ -251,9 +253,41 @@ class AgentCore:
         """VIO and depth have arrived: the vehicle may take off."""
         return self._own.vio is not None and self._own.depth is not None
 
-    def takeoff_started(self) -> None:
-        if self.mode is AgentMode.INIT:
+    def takeoff_started(self, now_ns: int | None = None, climb_m: float | None = None,
+                        climb_speed_mps: float = 1.0) -> None:
+        """The vehicle is taking off (first time or a relaunch). With ``now_ns`` and ``climb_m``
+        (the autopilot link's climb above where the vehicle stands, at ``climb_speed_mps``)
+        the agent announces the climb (:meth:`takeoff_plan`)."""
+        if self.mode in (AgentMode.INIT, AgentMode.TAKEOFF):
             self.mode = AgentMode.TAKEOFF
+        est = None if now_ns is None or climb_m is None else self.estimate(now_ns)
+        self._takeoff_top_z = None if est is None else float(est[0][2] + climb_m)
+        self._takeoff_speed_mps = float(climb_speed_mps)
+
+    def takeoff_plan(self, now_ns: int) -> TrajectoryPlan | None:
+        """While taking off: the climb as a plan for the neighbours, or None.
+
+        The autopilot link flies the take-off, not a plan, so without this a vehicle that is
+        climbing, or already hovering at its take-off height waiting to be handed over,
+        publishes nothing, and its neighbours plan through it: in a 2-core bench swarm an agent
+        that took off 1 s earlier flew at one still in its take-off, both estimates 0.34 m
+        apart at the closest (d_safe 0.6). The announced climb runs from the current estimate
+        straight up to the take-off height, at rest there after the remaining climb at the
+        climb speed plus 1 s; the runtime renews it every planning period. It is only
+        published: the vehicle keeps flying the link's own take-off."""
+        if self.mode is not AgentMode.TAKEOFF or self._takeoff_top_z is None:
+            return None
+        est = self.estimate(now_ns)
+        if est is None:
+            return None
+        p, v = est[0], est[1]
+        top = np.array([p[0], p[1], max(p[2], self._takeoff_top_z)])
+        duration_s = (top[2] - p[2]) / max(self._takeoff_speed_mps, 0.1) + 1.0
+        climb = MinJerkTrajectory.from_boundary(p, v, np.zeros(3), top, duration_s, vf=np.zeros(3), af=np.zeros(3))
+        plan_ = ActivePlan(climb, now_ns, YawPolicy.HOLD, float(yaw_of(est[2][:3, :3])), self._next_seq("plan"),
+                           PlanKind.HOLD)
+        self.counters["takeoff_plans"] += 1
+        return plan_.to_message(self.id, self._tracking_peak_m)
 
     def airborne(self, now_ns: int) -> None:
         """The vehicle is in the air and tracking our setpoints: start planning."""

@@ -319,7 +319,7 @@ class AgentRuntime:
 
     def _launch(self, client: OffboardClient, why: str) -> None:
         client.fly()
-        self.core.takeoff_started()
+        self.core.takeoff_started(time.time_ns(), self.o.mavlink.takeoff_altitude_m, self.o.mavlink.takeoff_speed_mps)
         self._waiting_since = None
         self._link_losses_at_launch = client.counters.link_losses
         self.record.write("phase", mode="takeoff", reason=why, t_ns=time.time_ns())
@@ -402,6 +402,9 @@ class AgentRuntime:
         msg = core.commit_late(proposal, time.time_ns()) if overrun else core.commit(proposal)
         if msg is not None and proposal.decision.value != "skip":
             transport.publish(msg)
+        elif (climb := core.takeoff_plan(time.time_ns())) is not None:  # neighbours keep clear of the climb
+            transport.publish(climb)
+            proposal.record["takeoff_plan"] = True
         if overrun:
             what = "adopted anyway (" + proposal.decision.value + ")" if proposal.record.get("late_commit") \
                 else "the previous trajectory continues"

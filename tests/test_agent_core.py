@@ -15,6 +15,7 @@ from agent.core import AgentCore, Decision
 from agent.descriptors import random_descriptors
 from agent.geometry import invert_transform, make_transform, rot_z, transform_points
 from agent.neighbours import NeighbourTable
+from agent.primitives import MinJerkTrajectory
 from protocol.messages import AgentMode, DepthImage, FeatureMap, TrajectoryPlan, VioEstimate, VioHealth
 
 CAM = CameraConfig()
@@ -682,3 +683,59 @@ def test_a_head_on_neighbour_mid_brake_gets_the_least_short_plan_even_late():
         else:
             assert prop.record["status"] == "no_feasible_candidate" and prop.decision is Decision.KEEP
             assert core.active is brake
+
+
+def test_a_vehicle_taking_off_announces_its_climb_until_it_flies():
+    """The autopilot link flies the take-off, not a plan; the agent publishes the climb so that
+    neighbours keep clear of it: from the estimate straight up by the link's climb, at rest
+    after the remaining climb at the climb speed plus 1 s, renewed with a new seq each step."""
+    scene = WallScene()
+    core = AgentCore("a0", (4.0, 0.0, 1.5), AgentConfig(), rng=np.random.default_rng(0))
+    t0 = S
+    core.on_vio(scene.vio("a0", pose(1.0, 2.0, 0.1), t0, 0), t0)
+    core.on_depth(scene.free_depth("a0", t0, 0), t0)
+    assert core.takeoff_plan(t0) is None  # not taking off
+    core.takeoff_started()
+    assert core.mode is AgentMode.TAKEOFF and core.takeoff_plan(t0) is None  # no climb given: nothing to say
+    core.takeoff_started(t0, climb_m=1.5, climb_speed_mps=1.0)
+    first = core.takeoff_plan(t0)
+    assert first.agent == "a0" and first.t_start_ns == t0
+    np.testing.assert_allclose(first.p0, [1.0, 2.0, 0.1], atol=1e-12)
+    assert first.duration_s == pytest.approx(2.5)
+    traj = MinJerkTrajectory.from_plan_message(first)
+    p_end, v_end, a_end = (x[0] for x in traj.final_state())
+    np.testing.assert_allclose(p_end, [1.0, 2.0, 1.6], atol=1e-9)
+    np.testing.assert_allclose(np.r_[v_end, a_end], 0.0, atol=1e-9)
+    xy = traj.position(np.linspace(0.0, 2.5, 26))[0][:, :2]
+    np.testing.assert_allclose(xy, [[1.0, 2.0]] * 26, atol=1e-12)  # straight up
+    # Half-way up 1 s later: the rest of the climb, under a new seq.
+    t1 = t0 + S
+    core.on_vio(scene.vio("a0", pose(1.0, 2.0, 0.85), t1, 1, v_W=np.array([0.0, 0.0, 1.0])), t1)
+    later = core.takeoff_plan(t1)
+    assert later.seq > first.seq and later.duration_s == pytest.approx(1.75)
+    np.testing.assert_allclose(later.v0, [0.0, 0.0, 1.0], atol=1e-12)
+    assert core.counters["takeoff_plans"] == 2
+    core.airborne(t1)
+    assert core.mode is AgentMode.FLYING and core.takeoff_plan(t1) is None
+
+
+def test_a_neighbour_plans_around_a_vehicle_still_taking_off():
+    """A flying agent heading for its goal through the point where a neighbour is taking off:
+    with the climb announced, the chosen plan keeps d_safe from it all along."""
+    scene = WallScene()
+    lifting = AgentCore("a1", (5.0, 0.0, 1.5), AgentConfig(), rng=np.random.default_rng(0))
+    t0 = S
+    lifting.on_vio(scene.vio("a1", pose(1.5, 0.0, 1.0), t0, 0, v_W=np.array([0.0, 0.0, 1.0])), t0)
+    lifting.takeoff_started(t0, climb_m=0.5, climb_speed_mps=1.0)  # hovering at 1.5 m in 0.5 s
+    climb = lifting.takeoff_plan(t0)
+    core = flying_core(scene, goal=(4.0, 0.0, 1.5), t0=t0)
+    core.on_presence("a1", True, t0)
+    assert core.on_trajectory(climb, t0)
+    t = t0 + S // 10
+    prop = step(core, scene, t, 1)
+    assert prop.record["n_neighbours"] == 1
+    d_safe = AgentConfig().planner.safety.d_safe_m
+    ts = np.linspace(0.0, 3.0, 301)
+    ours = prop.plan.trajectory.position_clamped(ts + (t - prop.plan.t_start_ns) * 1e-9)[0]
+    theirs = MinJerkTrajectory.from_plan_message(climb).position_clamped(ts + (t - t0) * 1e-9)[0]
+    assert np.linalg.norm(ours - theirs, axis=1).min() >= d_safe
