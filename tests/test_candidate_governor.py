@@ -11,22 +11,21 @@ BUDGET = 0.1
 
 
 def test_long_steps_shrink_the_count_geometrically_down_to_the_floor():
-    gov = CandidateGovernor(100, GovernorConfig(target_share=0.5, decrease=0.75, min_candidates=20))
+    gov = CandidateGovernor(100, GovernorConfig(target_share=0.5, decrease=0.75, min_candidates=20, start_low=False))
+    assert gov.count == 100
     counts = [gov.update(0.08, BUDGET) for _ in range(8)]  # 80 ms > 50 ms target
     assert counts == [75, 56, 42, 31, 23, 20, 20, 20]
 
 
 def test_short_steps_grow_it_additively_up_to_the_configured_count():
     gov = CandidateGovernor(100, GovernorConfig(increase=4, min_candidates=20))
-    for _ in range(10):
-        gov.update(0.09, BUDGET)
-    assert gov.count == 20
+    assert gov.count == 20  # it starts at the floor (start_low)
     counts = [gov.update(0.01, BUDGET) for _ in range(25)]  # 10 ms < 25 ms (half the target)
     assert counts[:3] == [24, 28, 32] and counts[-1] == 100 and max(counts) == 100
 
 
 def test_steps_within_the_band_keep_the_count():
-    gov = CandidateGovernor(100)
+    gov = CandidateGovernor(100, GovernorConfig(start_low=False))
     gov.update(0.07, BUDGET)
     kept = gov.count
     assert [gov.update(0.04, BUDGET) for _ in range(5)] == [kept] * 5  # 25 ms <= 40 ms <= 50 ms
@@ -47,6 +46,7 @@ def test_a_step_time_that_scales_with_the_count_settles_inside_the_band():
 
 def test_disabled_or_a_small_configured_count():
     off = CandidateGovernor(100, GovernorConfig(enabled=False))
+    assert off.count == 100  # disabled: the configured count from the first step
     assert [off.update(1.0, BUDGET) for _ in range(3)] == [100, 100, 100]
     small = CandidateGovernor(8, GovernorConfig(min_candidates=20))  # the floor never exceeds the count
     assert small.update(1.0, BUDGET) == 8 and small.update(0.0, BUDGET) == 8
