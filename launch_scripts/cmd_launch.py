@@ -43,8 +43,13 @@ from protocol.keys import validate_ident
 # serve everything it is the agents that fall behind (and record their missed deadlines), not
 # the world. At equal priority, 8 agents on 2 cores starved the world server: in three 600 s
 # soaks its frames fell up to 60-190 s behind the wall clock, so the agents flew on stale VIO
-# and the soak did not measure a real-time flight. Positive niceness needs no privileges.
-AGENT_NICENESS = 5
+# and the soak did not measure a real-time flight. At niceness 5 it still fell behind in 3 of
+# 3 runs of `covis bench swarm --agents 8` (maximum lag 1.2-4.4 s, 800-1,400 messages not sent),
+# and the vehicles jumped with it (tracking error p95 0.75-1.04 m, two grazed a tree); at 10
+# its maximum lag was 45-68 ms in 4 of 4 runs, no message unsent (one run still had 6 % of its
+# frames late, over the 5 % that the server calls falling behind), tracking p95 0.41-0.54 m, at
+# about the same planning rates. Positive niceness needs no privileges.
+AGENT_NICENESS = 10
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
