@@ -372,7 +372,7 @@ class AgentRuntime:
         return self._landing_since is not None and now_mono - self._landing_since > self.o.land_timeout_s
 
     def _communicate(self, transport: Transport) -> None:
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         align = t0 >= self._next_align
         now = time.time_ns()
         # Age of the neighbours' maps at the time they are used (latency and loss make them older).
@@ -386,15 +386,18 @@ class AgentRuntime:
             # large swarm (many maps to match) cannot starve the planning loop.
             share = self.o.config.loops.align_cpu_share
             self._next_align = t0 + max(1.0 / self.o.config.loops.comm_rate_hz, elapsed / share) - 1e-3
-        self.record.write("comm", duration_ms=elapsed * 1e3, map_age_s=ages, **out.record)
+        self.record.write("comm", duration_ms=elapsed * 1e3, cpu_ms=(time.thread_time() - cpu0) * 1e3, map_age_s=ages,
+                          **out.record)
 
     def _plan(self, transport: Transport, late_s: float = 0.0, missed: int = 0) -> None:
         core = self.core
-        t0 = time.perf_counter()
+        # Wall time decides the deadline; the thread's CPU time tells how much of it was this
+        # step's own work and how much waiting for a core (a shared or overloaded computer).
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         now = time.time_ns()
         ages = [(now - p.t_start_ns) * 1e-9 for p in core.neighbours.live_plans(now)]  # of the plans used
         proposal = core.propose_plan(now, self.governor.count)
-        elapsed = time.perf_counter() - t0
+        elapsed, cpu_s = time.perf_counter() - t0, time.thread_time() - cpu0
         budget = self.o.config.loops.plan_budget_s
         overrun = elapsed > budget
         if "n_candidates" in proposal.record:  # a step that planned: its time tells the next count
@@ -411,7 +414,7 @@ class AgentRuntime:
             log.warning("%s: planning step took %.1f ms (budget %.0f ms); %s",
                         self.o.agent, elapsed * 1e3, self.o.config.loops.plan_budget_s * 1e3, what)
         self.plan_deadline_misses += int(overrun)
-        self.record.write("plan", duration_ms=elapsed * 1e3, overrun=overrun, late_ms=late_s * 1e3,
+        self.record.write("plan", duration_ms=elapsed * 1e3, cpu_ms=cpu_s * 1e3, overrun=overrun, late_ms=late_s * 1e3,
                           missed_slots=missed, plan_age_s=ages, **proposal.record)
 
     def _counters(self, transport: Transport, client: OffboardClient) -> dict[str, int]:

@@ -2,7 +2,8 @@
 
 Each size is a real ``covis launch``: a world server and N ``covis agent`` processes over Zenoh
 and MAVLink. Per agent it reports the plan-loop rate achieved (planning steps per second of
-flight), the planning-step time p50/p99, the missed deadlines (planning slots that passed
+flight), the planning-step time p50/p99 (wall clock: what the deadline sees) and the step's own
+CPU time p50 (the rest of the wall time was waiting for a core), the missed deadlines (planning slots that passed
 unserved or whose step overran its 0.1 s budget, as a share of the slots), the agent's CPU use
 (process CPU seconds per wall second), the mean candidate count of its planning steps
 (:mod:`agent.candidate_governor` lowers it while steps run long;
@@ -49,18 +50,21 @@ def _agent_figures(path: Path, t_from_ns: int | None, t_to_ns: int | None) -> di
     status = [r for r in recs if r["kind"] == "status" and (lo is None or r["t_ns"] >= lo)]
     if len(window) < 2:
         return {"plan_steps": len(window), "rate_hz": float("nan"), "plan_p50_ms": float("nan"),
-                "plan_p99_ms": float("nan"), "missed_deadlines_pct": float("nan"), "cpu_pct": float("nan"),
-                "candidates_mean": float("nan")}
+                "plan_p99_ms": float("nan"), "plan_cpu_p50_ms": float("nan"), "missed_deadlines_pct": float("nan"),
+                "cpu_pct": float("nan"), "candidates_mean": float("nan")}
     span_s = (window[-1]["t_ns"] - window[0]["t_ns"]) * 1e-9
     durations = np.array([p["duration_ms"] for p in window])
     missed = sum(int(p.get("missed_slots", 0)) + int(bool(p.get("overrun"))) for p in window)
     slots = len(window) + sum(int(p.get("missed_slots", 0)) for p in window)
     counts = [p["n_candidates"] for p in window if "n_candidates" in p]  # steps that planned
+    # The step's own CPU time (the main thread's): what is left of the wall time was waiting for a core.
+    cpu_ms = [p["cpu_ms"] for p in window if "n_candidates" in p and "cpu_ms" in p]
     cpu = float("nan")
     if len(status) >= 2:
         cpu = 100.0 * (status[-1]["cpu_s"] - status[0]["cpu_s"]) / ((status[-1]["t_ns"] - status[0]["t_ns"]) * 1e-9)
     return {"plan_steps": len(window), "rate_hz": (len(window) - 1) / span_s if span_s > 0 else float("nan"),
             "plan_p50_ms": float(np.percentile(durations, 50)), "plan_p99_ms": float(np.percentile(durations, 99)),
+            "plan_cpu_p50_ms": float(np.percentile(cpu_ms, 50)) if cpu_ms else float("nan"),
             "missed_deadlines_pct": 100.0 * missed / max(slots, 1), "cpu_pct": cpu,
             "candidates_mean": float(np.mean(counts)) if counts else float("nan")}
 
@@ -82,8 +86,8 @@ def run(args: argparse.Namespace) -> BenchReport:
     duration = 8.0 if args.quick else args.duration_s
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="covis-bench-swarm-"))
     table = Table("swarm: plan loop per agent (target 10 Hz, < 1 % missed deadlines)",
-                  ["agents", "agent", "rate Hz", "rate ratio", "plan p50 ms", "plan p99 ms", "missed %", "CPU %",
-                   "candidates", "collided"])
+                  ["agents", "agent", "rate Hz", "rate ratio", "plan p50 ms", "plan p99 ms", "plan CPU p50 ms",
+                   "missed %", "CPU %", "candidates", "collided"])
     figures: dict = {"target_rate_hz": 10.0, "sizes": {}}
     for n in sizes:
         run_dir = base / f"swarm-{n}"
@@ -115,7 +119,7 @@ def run(args: argparse.Namespace) -> BenchReport:
             f = _agent_figures(run_dir / f"{a}.jsonl", window.get("t0"), window.get("t1"))
             f["collided"] = bool(collided[i]) if i < len(collided) else None
             per_agent[a] = f
-            table.add(n, a, f["rate_hz"], f["rate_hz"] / 10.0, f["plan_p50_ms"], f["plan_p99_ms"],
+            table.add(n, a, f["rate_hz"], f["rate_hz"] / 10.0, f["plan_p50_ms"], f["plan_p99_ms"], f["plan_cpu_p50_ms"],
                       f["missed_deadlines_pct"], f["cpu_pct"], f["candidates_mean"], _yes(f["collided"]))
         rates = [f["rate_hz"] for f in per_agent.values()]
         misses = [f["missed_deadlines_pct"] for f in per_agent.values()]
