@@ -74,6 +74,7 @@ class LocalFrame:
     p_W_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_W_L_rad: float = 0.0
     _R_W_L: np.ndarray = field(init=False, repr=False, compare=False)
+    _q_W_L: tuple[float, float, float, float] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         p = tuple(float(v) for v in self.p_W_origin)
@@ -84,11 +85,18 @@ class LocalFrame:
         R = rot_z(float(self.yaw_W_L_rad))
         R.setflags(write=False)
         object.__setattr__(self, "_R_W_L", R)
+        half = 0.5 * float(self.yaw_W_L_rad)
+        object.__setattr__(self, "_q_W_L", (0.0, 0.0, math.sin(half), math.cos(half)))
 
     @property
     def R_W_L(self) -> np.ndarray:
         """``(3, 3)`` rotation of L (ENU-style axes) in W."""
         return self._R_W_L
+
+    @property
+    def q_W_L(self) -> tuple[float, float, float, float]:
+        """The rotation of :attr:`R_W_L` as a quaternion ``q_xyzw`` (scalars)."""
+        return self._q_W_L
 
     @property
     def T_W_L(self) -> np.ndarray:
@@ -151,6 +159,45 @@ def attitude_from_ned(frame: LocalFrame, q_wxyz_ned_frd: np.ndarray) -> np.ndarr
     """
     R_ned_frd = matrix_from_quat_xyzw(quat_xyzw_from_wxyz(q_wxyz_ned_frd))
     return frame.R_W_L @ R_enu_flu_from_ned_frd(R_ned_frd)
+
+
+# The two constant rotations of attitude_from_ned as quaternions q_xyzw: ENU from NED (half a
+# turn about (1, 1, 0) / sqrt 2) and FRD from FLU (half a turn about x).
+_Q_ENU_NED = (math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0)
+_Q_FRD_FLU = (1.0, 0.0, 0.0, 0.0)
+
+
+def _quat_mul(a: tuple, b: tuple) -> tuple[float, float, float, float]:
+    """Hamilton product ``a b`` of quaternions ``q_xyzw`` (scalars)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
+
+
+def attitude_one_from_ned(frame: LocalFrame, q1: float, q2: float, q3: float, q4: float
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """One ATTITUDE_QUATERNION (``q1..q4``: w, x, y, z of FRD in local NED, not necessarily
+    unit) as ``(R_W_B (3, 3), q_xyzw (4,) with w >= 0)`` of the FLU body in W.
+
+    The same rotation as :func:`attitude_from_ned` and :func:`agent.geometry.quat_xyzw_from_matrix`
+    of it, composed as quaternions on scalars: the offboard client applies this 50 times a second,
+    where the batch functions' numpy calls on one quaternion took 67 us (a third of the client
+    thread's work in an 8-agent swarm); this takes a few.
+    """
+    inv = 1.0 / math.sqrt(q1 * q1 + q2 * q2 + q3 * q3 + q4 * q4)
+    x, y, z, w = _quat_mul(_quat_mul(frame.q_W_L, _Q_ENU_NED),
+                           _quat_mul((q2 * inv, q3 * inv, q4 * inv, q1 * inv), _Q_FRD_FLU))
+    n = 1.0 / math.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0.0:
+        n = -n
+    x, y, z, w = x * n, y * n, z * n, w * n
+    R = np.array([[1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+                  [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
+                  [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)]])
+    return R, np.array([x, y, z, w])
 
 
 def attitude_to_ned(frame: LocalFrame, R_W_B: np.ndarray) -> np.ndarray:

@@ -56,12 +56,11 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from agent.geometry import quat_xyzw_from_matrix
 from agent.mavlink_frames import (
     MAV_FRAME_LOCAL_NED,
     LocalFrame,
     TrackingSetpoint,
-    attitude_from_ned,
+    attitude_one_from_ned,
     position_from_ned,
     setpoint_to_ned,
     vector_from_ned,
@@ -408,9 +407,7 @@ class OffboardClient:
             self._v = vector_from_ned(self.frame, pv[3:])
             self._p_t = now
         elif kind == "ATTITUDE_QUATERNION":
-            q_wxyz = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
-            self._R = attitude_from_ned(self.frame, q_wxyz)
-            self._q = quat_xyzw_from_matrix(self._R)
+            self._R, self._q = attitude_one_from_ned(self.frame, msg.q1, msg.q2, msg.q3, msg.q4)
             self._w = np.array([msg.rollspeed, -msg.pitchspeed, -msg.yawspeed])  # FRD -> FLU rates
             self._R_t = now
         elif kind == "EXTENDED_SYS_STATE":

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.geometry import rot_x, rot_y, rot_z, so3_exp
+from agent.geometry import quat_xyzw_from_matrix, rot_x, rot_y, rot_z, so3_exp
 from agent.mavlink_frames import (
     IGNORE_YAW,
     MASK_POSITION,
@@ -16,6 +16,7 @@ from agent.mavlink_frames import (
     LocalFrame,
     TrackingSetpoint,
     attitude_from_ned,
+    attitude_one_from_ned,
     attitude_to_ned,
     position_from_ned,
     position_to_ned,
@@ -84,6 +85,23 @@ def test_attitude_round_trip_batch_equals_loop(rng):
     for i in range(20):
         np.testing.assert_allclose(attitude_to_ned(frame, R[i]), q[i], atol=1e-12)
     assert np.all(q[:, 0] >= 0)
+
+
+def test_one_attitude_on_scalars_equals_the_batch_path(rng):
+    """The offboard client's per-message path (quaternions on scalars) against the batch path
+    (rotation matrices, then Shepperd's method), for unnormalised quaternions of either sign
+    in rotated frames; and a known answer: level, facing east in W = L."""
+    for _ in range(200):
+        frame = LocalFrame((0.5, -1.0, 0.2), float(rng.uniform(-4.0, 4.0)))
+        q_wxyz = rng.normal(size=4) * rng.uniform(0.6, 1.9)
+        R, q = attitude_one_from_ned(frame, *q_wxyz)
+        np.testing.assert_allclose(R, attitude_from_ned(frame, q_wxyz), atol=1e-12)
+        np.testing.assert_allclose(q, quat_xyzw_from_matrix(R), atol=1e-12)
+        assert q[3] >= 0.0 and abs(np.linalg.norm(q) - 1.0) < 1e-12
+    east = attitude_to_ned(LocalFrame(), np.eye(3))
+    R, q = attitude_one_from_ned(LocalFrame(), *(-2.0 * east))  # -q is the same rotation
+    np.testing.assert_allclose(R, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(q, [0.0, 0.0, 0.0, 1.0], atol=1e-12)
 
 
 def test_positions_and_vectors_round_trip_batch_equals_loop(rng):
