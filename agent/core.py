@@ -85,6 +85,7 @@ from protocol.messages import (
     YawPolicy,
 )
 
+_LAND_SPEED_MPS = 0.7  # PX4's MPC_LAND_SPEED default: the descent announced while landing
 _VIO_HISTORY = 64  # VIO poses kept to pair depth images with the pose they were taken at
 
 
@@ -181,6 +182,7 @@ class AgentCore:
         self.tracking = TrackingPeak(self.config.behaviour.tracking_window_s)  # shared in every plan
         self._tracking_peak_m = 0.0  # its value at the latest planning step
         self._takeoff_top_z: float | None = None  # the take-off's height in W (takeoff_plan)
+        self._ground_z: float | None = None  # the height in W it took off from (the landing's end)
         self._takeoff_speed_mps = 1.0
 
     # --- inputs ----------------------------------------------------------------------------
@@ -257,10 +259,12 @@ class AgentCore:
                         climb_speed_mps: float = 1.0) -> None:
         """The vehicle is taking off (first time or a relaunch). With ``now_ns`` and ``climb_m``
         (the autopilot link's climb above where the vehicle stands, at ``climb_speed_mps``)
-        the agent announces the climb (:meth:`takeoff_plan`)."""
+        the agent announces the climb (:meth:`takeoff_plan`) and, when it lands, the descent to
+        the height it took off from (:meth:`_plan_message`)."""
         if self.mode in (AgentMode.INIT, AgentMode.TAKEOFF):
             self.mode = AgentMode.TAKEOFF
         est = None if now_ns is None or climb_m is None else self.estimate(now_ns)
+        self._ground_z = None if est is None else float(est[0][2])
         self._takeoff_top_z = None if est is None else float(est[0][2] + climb_m)
         self._takeoff_speed_mps = float(climb_speed_mps)
 
@@ -277,17 +281,24 @@ class AgentCore:
         published: the vehicle keeps flying the link's own take-off."""
         if self.mode is not AgentMode.TAKEOFF or self._takeoff_top_z is None:
             return None
+        plan_ = self._vertical_plan(now_ns, self._takeoff_top_z, self._takeoff_speed_mps)
+        if plan_ is None:
+            return None
+        self.counters["takeoff_plans"] += 1
+        return plan_.to_message(self.id, self._tracking_peak_m)
+
+    def _vertical_plan(self, now_ns: int, z_W: float, speed_mps: float) -> ActivePlan | None:
+        """From the current estimate straight up or down to height ``z_W``, at rest there after the
+        height difference at ``speed_mps`` plus 1 s (None without an estimate)."""
         est = self.estimate(now_ns)
         if est is None:
             return None
         p, v = est[0], est[1]
-        top = np.array([p[0], p[1], max(p[2], self._takeoff_top_z)])
-        duration_s = (top[2] - p[2]) / max(self._takeoff_speed_mps, 0.1) + 1.0
-        climb = MinJerkTrajectory.from_boundary(p, v, np.zeros(3), top, duration_s, vf=np.zeros(3), af=np.zeros(3))
-        plan_ = ActivePlan(climb, now_ns, YawPolicy.HOLD, float(yaw_of(est[2][:3, :3])), self._next_seq("plan"),
-                           PlanKind.HOLD)
-        self.counters["takeoff_plans"] += 1
-        return plan_.to_message(self.id, self._tracking_peak_m)
+        end = np.array([p[0], p[1], z_W])
+        duration_s = abs(z_W - p[2]) / max(speed_mps, 0.1) + 1.0
+        path = MinJerkTrajectory.from_boundary(p, v, np.zeros(3), end, duration_s, vf=np.zeros(3), af=np.zeros(3))
+        return ActivePlan(path, now_ns, YawPolicy.HOLD, float(yaw_of(est[2][:3, :3])), self._next_seq("plan"),
+                          PlanKind.HOLD)
 
     def airborne(self, now_ns: int) -> None:
         """The vehicle is in the air and tracking our setpoints: start planning."""
@@ -793,18 +804,30 @@ class AgentCore:
                 self._turn_sign = 0.0
         self.counters[f"plan_{proposal.decision.value}"] += 1
         self._set_health(HealthFlags.PLAN_OVERRUN, False)
-        return self._plan_message()
+        return self._plan_message(proposal.now_ns)
 
     def discard(self, proposal: PlanProposal) -> TrajectoryPlan | None:
         """A proposal that came too late: the previous trajectory continues."""
         self.counters["plan_overrun"] += 1
         self._set_health(HealthFlags.PLAN_OVERRUN, True)
-        return self._plan_message()
+        return self._plan_message(proposal.now_ns)
 
-    def _plan_message(self) -> TrajectoryPlan | None:
-        """The flown plan as published, with the vehicle's recent peak tracking error."""
+    def _plan_message(self, now_ns: int | None = None) -> TrajectoryPlan | None:
+        """The flown plan as published, with the vehicle's recent peak tracking error.
+
+        While landing, the autopilot flies the descent (MAV_CMD_NAV_LAND), not the hold above
+        the goal: published instead is the descent from the current estimate straight down to
+        the height the vehicle took off from, at PX4's default landing speed (MPC_LAND_SPEED
+        0.7 m/s), renewed every step. The hold was also wrong where the landing was not at the
+        goal (a stop or the end of the duration): in a bench swarm a vehicle landing 4.6 m from
+        its goal published a hold at the goal."""
         if self.active is None:
             return None
+        if self.mode is AgentMode.LANDING and self._ground_z is not None and now_ns is not None:
+            descent = self._vertical_plan(now_ns, self._ground_z, _LAND_SPEED_MPS)
+            if descent is not None:
+                self.counters["landing_plans"] += 1
+                return descent.to_message(self.id, self._tracking_peak_m)
         return self.active.to_message(self.id, self._tracking_peak_m)
 
     def commit_late(self, proposal: PlanProposal, now_ns: int) -> TrajectoryPlan | None:

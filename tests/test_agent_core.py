@@ -739,3 +739,30 @@ def test_a_neighbour_plans_around_a_vehicle_still_taking_off():
     ours = prop.plan.trajectory.position_clamped(ts + (t - prop.plan.t_start_ns) * 1e-9)[0]
     theirs = MinJerkTrajectory.from_plan_message(climb).position_clamped(ts + (t - t0) * 1e-9)[0]
     assert np.linalg.norm(ours - theirs, axis=1).min() >= d_safe
+
+
+def test_a_landing_vehicle_announces_its_descent_where_it_is():
+    """Landing away from the goal (a stop): the published plan is the descent from the estimate
+    straight down to the height the vehicle took off from, at 0.7 m/s plus 1 s, not the hold
+    above the goal; without a known take-off height, the hold as before."""
+    scene = WallScene()
+    for known_ground in (True, False):
+        core = AgentCore("a0", (4.0, 0.0, 1.5), AgentConfig(), rng=np.random.default_rng(0))
+        t0 = S
+        core.on_vio(scene.vio("a0", pose(0.0, 0.0, 0.1), t0, 0), t0)
+        core.on_depth(scene.free_depth("a0", t0, 0), t0)
+        core.takeoff_started(*((t0, 1.5) if known_ground else ()))
+        core.airborne(t0)
+        t = 3 * S
+        core.on_vio(scene.vio("a0", pose(1.0, -1.0, 1.5), t, 1), t)
+        core.on_depth(scene.free_depth("a0", t, 1), t)
+        core.mode = AgentMode.LANDING  # as the runtime's stop request sets it
+        msg = core.commit(core.propose_plan(t))
+        traj = MinJerkTrajectory.from_plan_message(msg)
+        p_end = traj.final_state()[0][0]
+        if known_ground:
+            np.testing.assert_allclose(msg.p0, [1.0, -1.0, 1.5], atol=1e-12)
+            np.testing.assert_allclose(p_end, [1.0, -1.0, 0.1], atol=1e-9)
+            assert msg.duration_s == pytest.approx(1.4 / 0.7 + 1.0) and core.counters["landing_plans"] == 1
+        else:
+            np.testing.assert_allclose(p_end, [4.0, 0.0, 1.5], atol=1e-12)  # the hold above the goal
