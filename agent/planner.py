@@ -694,7 +694,8 @@ def plan(inputs: PlannerInputs, config: PlannerConfig, rng: np.random.Generator,
     status = PlanStatus.OK
     if index < 0 and incumbent_total is None and config.safety.least_shortfall:
         index = _least_shortfall(checks, order, inputs, config)
-        status = PlanStatus.LEAST_SHORTFALL
+        if index >= 0:
+            status = PlanStatus.LEAST_SHORTFALL
     if index >= 0:
         if not perceive:
             scores = _perceive(scores, np.array([index]), cands, inputs, config, totals=False)
