@@ -50,6 +50,7 @@ from protocol.keys import validate_ident
 # frames late, over the 5 % that the server calls falling behind), tracking p95 0.41-0.54 m, at
 # about the same planning rates. Positive niceness needs no privileges.
 AGENT_NICENESS = 10
+_WARM_UP_TIMEOUT_S = 300.0  # the launcher's wait for agent.warmup (see run)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -242,9 +243,15 @@ def run(plan: Plan, duration_s: float, *, quiet: bool = False, on_started=None, 
         sim = group.start("sim", plan.sim_argv)
         if not _wait_for_line(group.children["sim"].log_path, "covis sim: running", 60.0, sim.process):
             raise RuntimeError(f"the world server did not start; see {group.children['sim'].log_path}")
-        while primer.returncode() is None and not stop["flag"]:
+        # Bounded: a warm-up that hangs must not hold the launch (the agents then compile for
+        # themselves; a cold one took 17 s alone, 44 s beside the world server's start).
+        give_up = time.monotonic() + _WARM_UP_TIMEOUT_S
+        while primer.returncode() is None and not stop["flag"] and time.monotonic() < give_up:
             time.sleep(0.1)
-        if primer.returncode() not in (0, None):  # the agents then compile for themselves
+        if primer.returncode() is None and not stop["flag"]:  # (on a stop signal the finally below ends it)
+            group.stop(["warmup"], grace_s=1.0)
+            say(f"the kernel warm-up did not finish; the agents compile for themselves (see {primer.log_path})")
+        elif primer.returncode() != 0:  # the agents then compile for themselves
             say(f"the kernel warm-up failed (exit code {primer.returncode()}); see {primer.log_path}")
         say(f"world running (swarm {plan.swarm}, zenoh {plan.zenoh_endpoint}); starting {len(plan.agent_argv)} agents")
         for name, argv in plan.agent_argv.items():
