@@ -68,7 +68,7 @@ from agent.mavlink_frames import TrackingSetpoint
 from agent.neighbours import NeighbourTable
 from agent.obstacle_memory import ObstacleMemory
 from agent.persistent_correction import PersistentCorrection
-from agent.planner import Incumbent, Neighbour, PlannerInputs, PlanResult, PlanStatus, plan
+from agent.planner import Incumbent, Neighbour, PlannerInputs, PlanResult, PlanStatus, neighbours_clear, plan
 from agent.planner_config import PlannerConfig
 from agent.primitives import MinJerkTrajectory
 from agent.tracking_peak import TrackingPeak
@@ -118,6 +118,10 @@ class PlanProposal:
     plan: ActivePlan | None
     record: dict[str, Any]
     result: PlanResult | None = None
+    # What the step planned with, for the recheck (AgentCore.recheck): its inputs and how many
+    # neighbour plans the core had taken in when it began.
+    inputs: PlannerInputs | None = None
+    plans_taken: int = -1
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,6 +166,7 @@ class AgentCore:
         # Per neighbour: its latest plan's (seq, start) key, trajectory and peak speed, which stay
         # the same over the planning steps that use that plan (only the time shift changes).
         self._nb_plans: dict[str, tuple[tuple[int, int], MinJerkTrajectory, float]] = {}
+        self._plans_taken = 0  # neighbour plans accepted so far (the recheck's "anything new?")
         self.mode = AgentMode.INIT
         self.active: ActivePlan | None = None
         self._own = _Own()
@@ -238,7 +243,9 @@ class AgentCore:
         return self.neighbours.ingest_map(msg, now_ns, None if vio is None else vio.stamp_ns)
 
     def on_trajectory(self, msg: TrajectoryPlan, now_ns: int) -> bool:
-        return self.neighbours.ingest_plan(msg, now_ns)
+        taken = self.neighbours.ingest_plan(msg, now_ns)
+        self._plans_taken += int(taken)
+        return taken
 
     def on_presence(self, agent: str, present: bool, now_ns: int | None = None) -> None:
         """Liveliness of ``agent`` changed (``now_ns``: when; a departed vehicle is avoided where
@@ -590,8 +597,10 @@ class AgentCore:
                                tracking_error_m=tracking_err if start == "reference" else 0.0,
                                tracking_peak_m=self._tracking_peak_m)
         planner = self._planner_config(n_candidates)
+        plans_taken = self._plans_taken
         record["n_candidates"] = planner.sampling.n_traj
         result = plan(inputs, planner, self.rng, self._incumbent(now_ns))
+        record["nb_plans"] = self._nb_plan_seqs(inputs.neighbours)
         record.update(status=result.status.value, n_map=int(inputs.points_W.shape[0]),
                       n_neighbours=sum(nb.sees for nb in inputs.neighbours),
                       n_held=sum(not nb.sees for nb in inputs.neighbours), counters=result.counters)
@@ -616,7 +625,7 @@ class AgentCore:
             new = ActivePlan(result.trajectory, now_ns, result.yaw_policy, result.yaw_rad, self._next_seq("plan"),
                              PlanKind.PLANNED, self.config.planner.min_yaw_speed_mps)
             record.update(decision=Decision.NEW.value, current_total=current)
-            return PlanProposal(now_ns, Decision.NEW, new, record, result)
+            return PlanProposal(now_ns, Decision.NEW, new, record, result, inputs, plans_taken)
         if current is not None:
             record.update(decision=Decision.KEEP.value, current_total=current)
             return PlanProposal(now_ns, Decision.KEEP, None, record, result)
@@ -794,6 +803,45 @@ class AgentCore:
         new = hold_plan(self.goal_W, yaw, now_ns, self._next_seq("plan"), b.hover_plan_duration_s)
         record.update(decision=Decision.HOLD.value, mode=self.mode.value)
         return PlanProposal(now_ns, Decision.HOLD, new, record)
+
+    def _nb_plan_seqs(self, neighbours) -> dict[str, int]:
+        """``{agent: seq}`` of the neighbour plans a step checked against (for the records)."""
+        return {nb.agent: self._nb_plans[nb.agent][0][0] for nb in neighbours if nb.agent in self._nb_plans}
+
+    def recheck(self, proposal: PlanProposal) -> PlanProposal:
+        """The recheck of check-recheck (MADER, Tordesillas and How 2021), before a commit.
+
+        A step checks its candidates against the neighbours' plans it had when it began; a
+        neighbour that replanned meanwhile made its new plan against the trajectory this agent
+        flies now, not against the one this step is about to publish. Adopting both is how two
+        vehicles came head-on into conflict in an 8-agent soak (docs/planner.md). So a new plan
+        (``PlanStatus.OK``) is checked once more against the neighbour plans that arrived while
+        the step ran (the caller takes them in first); if it is no longer clear of them it is
+        dropped and the current trajectory, which those neighbours planned against, continues
+        (``decision`` keep, ``recheck`` "fail" in the record, counter ``plan_recheck_failed``);
+        when the current trajectory is no longer valid either (the step found no objective for
+        its rest), the vehicle brakes or holds as when nothing is feasible (reason
+        ``recheck_failed``).
+        Nothing new arrived: the proposal stands as it is (``recheck`` absent). A least-shortfall
+        plan is not rechecked: it is flown because nothing is clear of the neighbours.
+        """
+        if (proposal.decision is not Decision.NEW or proposal.inputs is None or proposal.result is None
+                or proposal.result.status is not PlanStatus.OK or proposal.plans_taken == self._plans_taken):
+            return proposal
+        fresh = self._neighbour_inputs(proposal.now_ns)
+        proposal.record["recheck_plans"] = self._nb_plan_seqs(fresh)
+        inputs = replace(proposal.inputs, neighbours=fresh)
+        planner = self._planner_config(proposal.record.get("n_candidates"))
+        if bool(neighbours_clear(proposal.plan.trajectory, inputs, planner)[0]):
+            proposal.record["recheck"] = "pass"
+            return proposal
+        self.counters["plan_recheck_failed"] += 1
+        proposal.record["recheck"] = "fail"
+        if proposal.record.get("current_total") is None:  # the current trajectory is no longer valid
+            return self._brake_or_hold(proposal.now_ns, proposal.record, reason="recheck_failed",
+                                       result=proposal.result)
+        proposal.record["decision"] = Decision.KEEP.value
+        return PlanProposal(proposal.now_ns, Decision.KEEP, None, proposal.record, proposal.result)
 
     def commit(self, proposal: PlanProposal) -> TrajectoryPlan | None:
         """Adopt a proposal; returns the plan to publish (the current one when kept)."""

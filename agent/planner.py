@@ -569,6 +569,21 @@ def check_trajectories(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: 
             "static": checks.static == passed, "inter_agent": checks.inter_agent == passed}
 
 
+def neighbours_clear(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig) -> np.ndarray:
+    """The inter-agent check of :func:`plan` alone (with its terminal stop, as
+    ``SafetyConfig.stop_check`` says), against ``inputs.neighbours``; ``(n,)`` bool.
+
+    For the runtime's recheck (:meth:`agent.core.AgentCore.recheck`): a plan chosen against
+    the neighbours' plans at the step's start, checked again against those that arrived while
+    the step ran. Only the neighbours, sigmas and tracking margins of ``inputs`` matter.
+    """
+    checks = _Checks(trajs, inputs, config)
+    idx = np.arange(trajs.n)
+    up = -GRAVITY_W / np.linalg.norm(GRAVITY_W)
+    checks.speed_bound[idx] = peak_speeds(trajs, up)[0] * (1.0 + 1e-9) + 1e-3  # the sample spacing
+    return checks.inter_agent_on(idx)
+
+
 def _first_passing(checks: _Checks, order: np.ndarray, first_chunk: int,
                    extra: np.ndarray | None = None) -> tuple[int, int, int, np.ndarray]:
     """Algorithm 1, lazily: ``(index or -1, candidates evaluated, rounds, extra passed)``.

@@ -397,6 +397,9 @@ class AgentRuntime:
         now = time.time_ns()
         ages = [(now - p.t_start_ns) * 1e-9 for p in core.neighbours.live_plans(now)]  # of the plans used
         proposal = core.propose_plan(now, self.governor.count)
+        # Check-recheck: the neighbour plans that came in while the step ran, against its choice.
+        self._ingest()
+        proposal = core.recheck(proposal)
         elapsed, cpu_s = time.perf_counter() - t0, time.thread_time() - cpu0
         budget = self.o.config.loops.plan_budget_s
         overrun = elapsed > budget

@@ -198,7 +198,7 @@ def run_lockstep(config: LockstepConfig, *, agent_configs: list[AgentConfig] | N
         if world.t_ns >= next_plan:
             next_plan += plan_ns
             for i, core in enumerate(cores):
-                prop = core.propose_plan(now)
+                prop = core.recheck(core.propose_plan(now))  # a no-op here: mail arrives between steps
                 plan_records[i].append(prop.record)
                 msg = core.commit(prop)
                 if msg is not None:

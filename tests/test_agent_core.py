@@ -685,6 +685,52 @@ def test_a_head_on_neighbour_mid_brake_gets_the_least_short_plan_even_late():
             assert core.active is brake
 
 
+def test_a_new_plan_is_rechecked_against_neighbour_plans_that_arrived_during_the_step():
+    """Check-recheck: a neighbour that replans while the step runs made its plan against the
+    trajectory flown now. A new plan in conflict with the arrival is dropped and the current
+    trajectory continues; one clear of it, or with nothing new arrived, is adopted."""
+    scene = WallScene()
+    z = np.zeros(3)
+    for where in ("on_path", "on_path_braking", "far", "none"):
+        core = flying_core(scene, goal=(30.0, 0.0, 1.5))
+        assert step(core, scene, 2 * S, 1).decision is Decision.NEW
+        before = core.active
+        t = 2 * S + S // 2
+        p, v, _, yaw = before.reference(t)
+        core.on_vio(scene.vio("a0", pose(*p, yaw), t, 2, v_W=v), t)
+        core.on_depth(scene.free_depth("a0", t, 2), t)
+        prop = core.propose_plan(t)
+        if prop.decision is not Decision.NEW or where == "on_path_braking":
+            # A brake is no planned trajectory to continue: the step has no current objective.
+            core.active = core._brake_plan(t - S, p, np.zeros(3), np.zeros(3), yaw)
+            prop = core.propose_plan(t)
+        assert prop.decision is Decision.NEW and prop.record["nb_plans"] == {}
+        assert (prop.record["current_total"] is None) == (where == "on_path_braking")
+        before = core.active
+        new_traj = prop.plan.trajectory
+        at = new_traj.position_clamped(np.array([0.6 * new_traj.duration_s[0]]))[0, 0]
+        spot = {"on_path": at, "on_path_braking": at, "far": at + np.array([0.0, 25.0, 0.0])}.get(where)
+        if spot is not None:
+            hold = TrajectoryPlan(agent="a1", seq=7, t_start_ns=t, duration_s=5.0, p0=spot, v0=z, a0=z, alpha=z,
+                                  beta=z, gamma=z, yaw_policy="hold", yaw_rad=0.0)
+            assert core.on_trajectory(hold, t + S // 20)  # arrived while the step ran
+        out = core.recheck(prop)
+        core.commit(out)
+        ts = np.linspace(0.0, new_traj.duration_s[0], 400)
+        if spot is at:  # truly in conflict: the plan passes through where a1 holds
+            assert np.min(np.linalg.norm(new_traj.position_clamped(ts)[0] - spot, axis=-1)) < 0.05
+            assert out.record["recheck"] == "fail" and out.record["recheck_plans"] == {"a1": 7}
+            assert core.counters["plan_recheck_failed"] == 1 and core.active is not prop.plan
+            if where == "on_path":  # the current trajectory, still valid, continues
+                assert out.decision is Decision.KEEP and core.active is before
+            else:  # nothing valid to continue: brake or hold, as when nothing is feasible
+                assert out.record["reason"] == "recheck_failed" and core.counters["no_plan_recheck_failed"] == 1
+                assert out.decision is not Decision.NEW
+        else:
+            assert out is prop and core.active is prop.plan and core.counters["plan_recheck_failed"] == 0
+            assert out.record.get("recheck") == ("pass" if where == "far" else None)
+
+
 def test_a_vehicle_taking_off_announces_its_climb_until_it_flies():
     """The autopilot link flies the take-off, not a plan; the agent publishes the climb so that
     neighbours keep clear of it: from the estimate straight up by the link's climb, at rest

@@ -13,7 +13,16 @@ from agent.brake import brake_trajectory, terminal_stops
 from agent.collision import inter_agent_clear, neighbour_separation, separation_shortfall
 from agent.feasibility import InputFeasibility
 from agent.geometry import make_transform, rot_z
-from agent.planner import CheckOutcome, Neighbour, PlannerInputs, PlanStatus, plan, required_separation
+from agent.planner import (
+    CheckOutcome,
+    Neighbour,
+    PlannerInputs,
+    PlanStatus,
+    check_trajectories,
+    neighbours_clear,
+    plan,
+    required_separation,
+)
 from agent.planner_config import PlannerConfig
 from agent.primitives import MinJerkTrajectory
 from launch_scripts.planner_scenes import render_depth, wall_scene
@@ -127,3 +136,19 @@ def test_the_brake_stays_when_it_keeps_the_most_clearance(wall):
     assert result.status is PlanStatus.NO_FEASIBLE_CANDIDATE and result.index == -1
     assert (result.inter_agent == CheckOutcome.FAIL).any()
     assert _by_loop(result, inputs, config)[0] == -1
+
+
+def test_the_recheck_is_the_planners_inter_agent_check_alone(wall, rng):
+    """neighbours_clear (the runtime's recheck) gives check_trajectories' inter-agent verdict on a
+    batch, and a plain loop over single trajectories gives the same; some pass and some fail."""
+    pts, planes = wall
+    inputs, config = _head_on(pts, planes, 0.6)
+    n = 48
+    ends = np.c_[rng.uniform(0.5, 4.0, n), rng.uniform(-3.0, 3.0, n), rng.uniform(1.0, 2.0, n)]
+    trajs = MinJerkTrajectory.from_boundary(inputs.p0_W, inputs.v0_W, inputs.a0_W, ends, rng.uniform(1.0, 3.0, n))
+    got = neighbours_clear(trajs, inputs, config)
+    np.testing.assert_array_equal(got, check_trajectories(trajs, inputs, config)["inter_agent"])
+    np.testing.assert_array_equal(got, [neighbours_clear(trajs.take(k), inputs, config)[0] for k in range(n)])
+    assert got.any() and not got.all()
+    # No neighbours: nothing to keep clear of.
+    assert neighbours_clear(trajs, replace(inputs, neighbours=()), config).all()
