@@ -228,6 +228,10 @@ def agent_figures(path: Path, t_from_ns: int | None, t_to_ns: int | None) -> dic
         "airborne_statuses": len(airborne), "waypoints_reached": int(counters.get("waypoints_reached", 0)),
         "alignments": int(counters.get("alignments", 0)), "relaunches": int(counters.get("relaunches", 0)),
         "exit_code": None if end is None else end.get("code"),
+        # Check-recheck (AgentCore.recheck): new plans checked again against neighbour plans that
+        # arrived while the step ran; "failed" ones were dropped for the current trajectory.
+        "rechecks": sum(p.get("recheck") in ("pass", "fail") for p in plans),
+        "rechecks_failed": sum(p.get("recheck") == "fail" for p in plans),
     }
 
 
@@ -324,7 +328,8 @@ def _report(args, plan, run_dir: Path, samples: dict, marks: dict, n: int, durat
     deadlines = Table("soak: planning and CPU per agent (target 10 Hz)",
                       ["agent", "plan steps", "rate Hz", "rate ratio", "plan p50 ms", "plan p99 ms", "missed %",
                        "overruns", "CPU %"])
-    flight = Table("soak: flight per agent", ["agent", "flight s", "waypoints reached", "relaunches", "exit code"])
+    flight = Table("soak: flight per agent", ["agent", "flight s", "waypoints reached", "relaunches", "rechecks",
+                                             "rechecks failed", "exit code"])
     for a in plan.agent_argv:
         f = agent_figures(run_dir / f"{a}.jsonl", marks.get("t0_ns"), marks.get("t1_ns"))
         figures["per_agent"][a] = f
@@ -333,7 +338,8 @@ def _report(args, plan, run_dir: Path, samples: dict, marks: dict, n: int, durat
                      f["alignments"])
         deadlines.add(a, f["plan_steps"], f["rate_hz"], f["rate_hz"] / TARGET_RATE_HZ, f["plan_p50_ms"],
                       f["plan_p99_ms"], f["missed_deadlines_pct"], f["overruns"], f["cpu_pct"])
-        flight.add(a, f["flight_s"], f["waypoints_reached"], f["relaunches"], f["exit_code"])
+        flight.add(a, f["flight_s"], f["waypoints_reached"], f["relaunches"], f["rechecks"], f["rechecks_failed"],
+                   f["exit_code"])
     from agent.planner_config import PlannerConfig
 
     safety = safety_figures(run_dir, marks.get("t0_ns"), marks.get("t1_ns"), PlannerConfig().safety.d_safe_m)
