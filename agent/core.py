@@ -498,12 +498,14 @@ class AgentCore:
 
     # --- planning step --------------------------------------------------------------------
 
-    def _neighbour_inputs(self, now_ns: int) -> tuple[Neighbour, ...]:
+    def _neighbour_inputs(self, now_ns: int, *, count: bool = True) -> tuple[Neighbour, ...]:
+        """The neighbours a step plans against (``count`` false: the recheck's second look, whose
+        stale and unusable plans the step has counted already)."""
         maps = {m.agent: m for m in self.neighbours.live_maps(now_ns)}
         out = []
         # Departed vehicles, and live ones whose plan ended long ago, are held where they were left
         # (agent.neighbours) and avoided only: sees=False keeps them out of covisibility.
-        plans = [(m, True) for m in self.neighbours.live_plans(now_ns)]
+        plans = [(m, True) for m in self.neighbours.live_plans(now_ns, count=count)]
         plans += [(m, False) for m in self.neighbours.departed_plans(now_ns)]
         plans += [(m, False) for m in self.neighbours.stale_holds(now_ns)]
         for msg, sees in plans:
@@ -516,7 +518,7 @@ class AgentCore:
                                                  trajectory=traj, peak_speed_mps=speed)
                 out.append(nb if sees else replace(nb, sees=False))
             except ValueError:
-                self.counters["plan_unusable"] += 1
+                self.counters["plan_unusable"] += int(count)
         return tuple(out)
 
     def _neighbour_trajectory(self, msg: TrajectoryPlan) -> tuple[MinJerkTrajectory, float]:
@@ -828,7 +830,7 @@ class AgentCore:
         if (proposal.decision is not Decision.NEW or proposal.inputs is None or proposal.result is None
                 or proposal.result.status is not PlanStatus.OK or proposal.plans_taken == self._plans_taken):
             return proposal
-        fresh = self._neighbour_inputs(proposal.now_ns)
+        fresh = self._neighbour_inputs(proposal.now_ns, count=False)
         proposal.record["recheck_plans"] = self._nb_plan_seqs(fresh)
         inputs = replace(proposal.inputs, neighbours=fresh)
         planner = self._planner_config(proposal.record.get("n_candidates"))

@@ -182,15 +182,16 @@ class NeighbourTable:
     def live_maps(self, now_ns: int) -> list[FeatureMap]:
         return [st.feature_map for st in self.live(now_ns) if st.feature_map is not None]
 
-    def live_plans(self, now_ns: int) -> list[TrajectoryPlan]:
-        """Live neighbours' plans, minus those that ended more than the timeout ago."""
+    def live_plans(self, now_ns: int, *, count: bool = True) -> list[TrajectoryPlan]:
+        """Live neighbours' plans, minus those that ended more than the timeout ago (counted as
+        ``plan_stale`` unless ``count`` is false: a second look within the same step)."""
         out = []
         for st in self.live(now_ns):
             p = st.plan
             if p is None:
                 continue
             if self._ended_long_ago(p, now_ns):
-                self.counters["plan_stale"] += 1
+                self.counters["plan_stale"] += int(count)
                 continue
             out.append(p)
         return out

@@ -395,7 +395,7 @@ class AgentRuntime:
         # step's own work and how much waiting for a core (a shared or overloaded computer).
         t0, cpu0 = time.perf_counter(), time.thread_time()
         now = time.time_ns()
-        ages = [(now - p.t_start_ns) * 1e-9 for p in core.neighbours.live_plans(now)]  # of the plans used
+        ages = [(now - p.t_start_ns) * 1e-9 for p in core.neighbours.live_plans(now, count=False)]  # of the plans used
         proposal = core.propose_plan(now, self.governor.count)
         # Check-recheck: the neighbour plans that came in while the step ran, against its choice.
         self._ingest()

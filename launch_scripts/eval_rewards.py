@@ -62,7 +62,7 @@ def study_step(world: str, seed: int, at_s: float, candidates: int) -> dict[str,
         captured["proposal"] = core.propose_plan(now)
         captured["plan_ms"] = (time.perf_counter() - t0) * 1e3
         captured["t_s"] = t_s
-        captured["neighbours"] = core.neighbours.live_plans(now)
+        captured["neighbours"] = core.neighbours.live_plans(now, count=False)
         captured["now_ns"] = now
         captured["config"] = core.config.planner
 

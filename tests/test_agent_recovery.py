@@ -60,6 +60,19 @@ def test_stale_and_future_messages_are_dropped_without_keeping_a_neighbour_alive
     assert nt.prune(later) == ["a1"]
 
 
+def test_a_plan_that_ended_long_ago_is_counted_stale_once_per_step():
+    """The recheck and the runtime's plan-age figure look at the live plans again within a step;
+    only the step's own look counts the one left out."""
+    nt = NeighbourTable("a0", timeout_s=1.0)
+    now = 100 * S
+    assert nt.ingest_plan(_plan("a1", 0, now - S // 2, duration_s=0.5), now)
+    assert nt.ingest_map(_map("a1", 0, now + S), now + S)  # still heard from
+    later = now + S + S // 2  # a1 heard 0.5 s ago (alive), its plan ended 1.5 s ago
+    assert nt.live_plans(later) == [] and nt.counters["plan_stale"] == 1
+    assert nt.live_plans(later, count=False) == [] and nt.counters["plan_stale"] == 1
+    assert nt.live_plans(later) == [] and nt.counters["plan_stale"] == 2
+
+
 def test_map_age_is_judged_on_the_receivers_sensor_clock_when_that_lags():
     """A simulator that cannot keep real time stamps every agent's frames late alike."""
     nt = NeighbourTable("a0", timeout_s=1.0)
