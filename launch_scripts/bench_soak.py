@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import tempfile
 import time
@@ -141,15 +142,20 @@ def proc_sample(pid: int) -> tuple[float, float] | None:
 
 
 def memory_figures(samples: list[tuple[float, float]]) -> dict:
-    """Start, end, growth and least-squares slope of ``[(t_s, rss_mb), ...]``."""
+    """Start, end, growth and least-squares slope of ``[(t_s, rss_mb), ...]``, and the growth
+    over the later half of the time (``late_growth_mb``, from the first sample at or after the
+    middle): bounded caches filling up grow early and stop, a leak grows in both halves."""
     if not samples:
         return {"start_mb": float("nan"), "end_mb": float("nan"), "growth_mb": float("nan"),
-                "slope_mb_per_h": float("nan"), "max_mb": float("nan"), "samples": 0, "flat": False}
+                "late_growth_mb": float("nan"), "slope_mb_per_h": float("nan"), "max_mb": float("nan"),
+                "samples": 0, "flat": False}
     t = np.array([s[0] for s in samples])
     m = np.array([s[1] for s in samples])
     slope = float(np.polyfit(t, m, 1)[0] * 3600.0) if len(t) >= 2 and np.ptp(t) > 0 else float("nan")
     growth = float(m[-1] - m[0])
-    return {"start_mb": float(m[0]), "end_mb": float(m[-1]), "growth_mb": growth, "slope_mb_per_h": slope,
+    mid = int(np.searchsorted(t, 0.5 * (t[0] + t[-1])))
+    return {"start_mb": float(m[0]), "end_mb": float(m[-1]), "growth_mb": growth,
+            "late_growth_mb": float(m[-1] - m[min(mid, len(m) - 1)]), "slope_mb_per_h": slope,
             "max_mb": float(m.max()), "samples": len(m), "flat": bool(growth <= max(FLAT_MB, FLAT_SHARE * m[0]))}
 
 
@@ -301,7 +307,8 @@ def run(args: argparse.Namespace) -> BenchReport:
 
 def _report(args, plan, run_dir: Path, samples: dict, marks: dict, n: int, duration: float) -> BenchReport:
     memory = Table("soak: resident memory per process (start = all agents flying)",
-                   ["process", "start MB", "end MB", "growth MB", "slope MB/h", "max MB", "samples", "flat"])
+                   ["process", "start MB", "end MB", "growth MB", "later half MB", "slope MB/h", "max MB",
+                    "samples", "flat"])
     # Complete: every agent flew and the patrol lasted ``duration``; otherwise the figures cover
     # what was measured (until the last sample), and the report says so.
     complete = "t1" in marks
@@ -321,8 +328,11 @@ def _report(args, plan, run_dir: Path, samples: dict, marks: dict, n: int, durat
         timed = len(s) >= 2 and s[-1][0] > s[0][0]
         mem["cpu_pct"] = 100.0 * (s[-1][2] - s[0][2]) / (s[-1][0] - s[0][0]) if timed else float("nan")
         figures["processes"][name] = mem
-        memory.add(name, mem["start_mb"], mem["end_mb"], mem["growth_mb"], mem["slope_mb_per_h"], mem["max_mb"],
-                   mem["samples"], "yes" if mem["flat"] else "NO")
+        memory.add(name, mem["start_mb"], mem["end_mb"], mem["growth_mb"], mem["late_growth_mb"],
+                   mem["slope_mb_per_h"], mem["max_mb"], mem["samples"], "yes" if mem["flat"] else "NO")
+    # The series itself, for a growth that the figures cannot explain.
+    (run_dir / "memory.json").write_text(json.dumps({name: [[t, rss] for t, rss, _ in s]
+                                                     for name, s in samples.items()}))
     messages = Table("soak: messages per agent", ["agent", "received", "sent", "dropped", "decode errors",
                                                   "neighbour msgs stale or out of order", "alignments"])
     deadlines = Table("soak: planning and CPU per agent (target 10 Hz)",

@@ -23,6 +23,10 @@ def test_memory_figures_fit_the_slope_and_judge_flatness():
     noisy = bench_soak.memory_figures([(x, 300.0 + (2.0 if k % 2 else -2.0)) for k, x in enumerate(t)])
     assert noisy["flat"] and abs(noisy["slope_mb_per_h"]) < 2.0
     assert not bench_soak.memory_figures([])["flat"]
+    # The later half: a leak's half of its growth (t = 300..600 s); nothing once a cache is full.
+    assert growing["late_growth_mb"] == pytest.approx(15.0)
+    filling = bench_soak.memory_figures(list(zip(t, 300.0 + 12.0 * (1.0 - np.exp(-t / 60.0)), strict=True)))
+    assert filling["growth_mb"] > 11.9 and filling["late_growth_mb"] < 0.1
 
 
 def test_proc_sample_reads_this_process():
@@ -53,7 +57,9 @@ def test_quick_soak_reports_memory_messages_deadlines_and_flight(tmp_path, capsy
     assert set(f["processes"]) == {"sim", "a0", "a1"}
     for name, p in f["processes"].items():
         assert p["samples"] >= 4 and 50.0 < p["start_mb"] < 2000.0 and p["cpu_pct"] > 0.0, name
-        assert {"end_mb", "growth_mb", "slope_mb_per_h", "flat"} <= set(p)
+        assert {"end_mb", "growth_mb", "late_growth_mb", "slope_mb_per_h", "flat"} <= set(p)
+    series = json.loads((tmp_path / "soak-2" / "memory.json").read_text())
+    assert set(series) == {"sim", "a0", "a1"} and len(series["a0"]) == f["processes"]["a0"]["samples"]
     assert f["total_decode_errors"] == 0
     assert f["safety"]["frames"] > 100 and f["safety"]["min_separation_m"] >= f["safety"]["d_safe_m"]
     for name, a in f["per_agent"].items():
