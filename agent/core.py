@@ -60,6 +60,7 @@ from agent.alignment import align
 from agent.alignment_types import AgentMapInput, AlignmentResult, AlignmentStatus
 from agent.brake import brake_trajectory, stop_trajectories
 from agent.collision import DepthView, peak_speed
+from agent.evasive_brake import evasive_brake
 from agent.feasibility import position_feasible
 from agent.geometry import invert_transform, transform_points, wrap_angle, yaw_of
 from agent.hover_view import best_hover_yaw
@@ -631,7 +632,7 @@ class AgentCore:
         if current is not None:
             record.update(decision=Decision.KEEP.value, current_total=current)
             return PlanProposal(now_ns, Decision.KEEP, None, record, result)
-        return self._brake_or_hold(now_ns, record, reason=result.status.value, result=result)
+        return self._brake_or_hold(now_ns, record, reason=result.status.value, result=result, inputs=inputs)
 
     def _planner_config(self, n_candidates: int | None) -> PlannerConfig:
         """The planner's configuration with ``n_candidates`` samples (built once per count)."""
@@ -668,9 +669,11 @@ class AgentCore:
             return None
         return Incumbent(tail, self.active.yaw_policy, self.active.yaw_rad)
 
-    def _brake_or_hold(self, now_ns: int, record: dict, *, reason: str, result: PlanResult | None = None):
-        """No valid trajectory. Moving: brake to rest along the current motion. At rest: turn in
-        place (``recovery_turn_rad`` towards the goal's side) so the camera and the depth image
+    def _brake_or_hold(self, now_ns: int, record: dict, *, reason: str, result: PlanResult | None = None,
+                       inputs: PlannerInputs | None = None):
+        """No valid trajectory. Moving: brake to rest along the current motion (out of a
+        neighbour's way, with the step's ``inputs``: :mod:`agent.evasive_brake`). At rest: turn
+        in place (``recovery_turn_rad`` towards the goal's side) so the camera and the depth image
         see somewhere else: candidates are sampled in, and checked against, the current view."""
         b = self.config.behaviour
         self._set_health(HealthFlags.NO_FEASIBLE_PLAN, True)
@@ -678,7 +681,7 @@ class AgentCore:
         record.update(reason=reason)
         est = self.estimate(now_ns)
         stopping, (p, yaw) = self._come_to_rest(now_ns, est, record, result, "brakes",
-                                                measured_ok=reason != "vio_stale")
+                                                measured_ok=reason != "vio_stale", inputs=inputs)
         if stopping is not None:
             return stopping
         if reason == "vio_stale" or self._suspended is not None or b.recovery_turn_rad == 0.0:
@@ -717,20 +720,21 @@ class AgentCore:
         return abs(float(wrap_angle(to_goal - yaw_of(T_W_B[:3, :3])))) > b.facing_tolerance_rad
 
     def _come_to_rest(self, now_ns: int, est, record: dict, result: PlanResult | None, counter: str,
-                      measured_ok: bool = True):
+                      measured_ok: bool = True, inputs: PlannerInputs | None = None):
         """The first part of every recovery: keep braking, or start a brake if moving (or still on a
         planned trajectory). Returns ``(proposal or None once at rest, (p_W, yaw_rad))`` of where the
-        recovery starts (:meth:`_recovery_state`); ``counter`` counts new brakes."""
+        recovery starts (:meth:`_recovery_state`); ``counter`` counts new brakes; ``inputs``: as
+        for :meth:`_brake_plan`."""
         active = self.active
         p, v, a, yaw = self._recovery_state(now_ns, est, measured_ok)
         if active is not None and active.kind is PlanKind.BRAKE and now_ns < active.end_ns:
             record["decision"] = Decision.KEEP.value  # still braking
             return PlanProposal(now_ns, Decision.KEEP, None, record, result), (p, yaw)
         if active is None or active.kind is PlanKind.PLANNED or float(np.linalg.norm(v)) > 0.05:
-            new = self._brake_plan(now_ns, p, v, a, yaw)
+            new = self._brake_plan(now_ns, p, v, a, yaw, inputs, record)
             record["decision"] = Decision.BRAKE.value
             self.counters[counter] += 1
-            return PlanProposal(now_ns, Decision.BRAKE, new, record, result), (p, yaw)
+            return PlanProposal(now_ns, Decision.BRAKE, new, record, result, inputs), (p, yaw)
         return None, (p, yaw)
 
     def _recovery_state(self, now_ns: int, est, measured_ok: bool = True):
@@ -764,9 +768,20 @@ class AgentCore:
         still = stop_trajectories(p_W, np.zeros(3), np.zeros(3), [1.0])
         return bool(position_feasible(still, s.half_spaces, s.vehicle_radius_m)[0])
 
-    def _brake_plan(self, now_ns: int, p, v, a, yaw: float) -> ActivePlan:
-        return ActivePlan(brake_trajectory(p, v, a, self.config.planner.limits), now_ns, YawPolicy.HOLD, yaw,
-                          self._next_seq("plan"), PlanKind.BRAKE)
+    def _brake_plan(self, now_ns: int, p, v, a, yaw: float, inputs: PlannerInputs | None = None,
+                    record: dict | None = None) -> ActivePlan:
+        """The brake from ``(p, v, a)`` (W) at ``now_ns``. With the step's ``inputs`` (neighbours
+        timed from ``now_ns``, depth): the evasive brake (:mod:`agent.evasive_brake`), whose
+        vertical offset (``brake_climb_m``) and clearance (``brake_shortfall_m``, the plain
+        brake's) go into ``record``."""
+        if inputs is None or not inputs.neighbours:
+            traj = brake_trajectory(p, v, a, self.config.planner.limits)
+        else:
+            choice = evasive_brake(p, v, a, inputs, self.config.planner)
+            traj = choice.trajectory
+            if record is not None:
+                record.update(brake_climb_m=choice.climb_m, brake_shortfall_m=choice.brake_shortfall_m)
+        return ActivePlan(traj, now_ns, YawPolicy.HOLD, yaw, self._next_seq("plan"), PlanKind.BRAKE)
 
     def _face_goal(self, now_ns: int, est, record: dict, result: PlanResult) -> PlanProposal:
         """Brake to rest, then turn in place towards the goal (see :meth:`_should_face_goal`)."""
@@ -841,7 +856,7 @@ class AgentCore:
         proposal.record["recheck"] = "fail"
         if proposal.record.get("current_total") is None:  # the current trajectory is no longer valid
             return self._brake_or_hold(proposal.now_ns, proposal.record, reason="recheck_failed",
-                                       result=proposal.result)
+                                       result=proposal.result, inputs=inputs)
         proposal.record["decision"] = Decision.KEEP.value
         return PlanProposal(proposal.now_ns, Decision.KEEP, None, proposal.record, proposal.result)
 
@@ -853,6 +868,8 @@ class AgentCore:
                 self._set_health(HealthFlags.NO_FEASIBLE_PLAN, False)
                 self._turn_sign = 0.0
         self.counters[f"plan_{proposal.decision.value}"] += 1
+        if proposal.decision is Decision.BRAKE and proposal.record.get("brake_climb_m"):
+            self.counters["evasive_brakes"] += 1  # (agent.evasive_brake)
         self._set_health(HealthFlags.PLAN_OVERRUN, False)
         return self._plan_message(proposal.now_ns)
 
@@ -891,7 +908,8 @@ class AgentCore:
 
         * a **brake**: rebuilt from the current trajectory's reference at ``now_ns``, so the
           stop starts from where the setpoints are now, not from where they were at the step's
-          start;
+          start (and its evasive choice made again against the neighbours' plans as they are
+          then);
         * a **new plan** that replaces a planned trajectory whose remaining part failed the
           checks, or that was chosen instead of a brake (``PlanStatus.LEAST_SHORTFALL``):
           adopted as planned (every check holds along it from its start; the vehicle's
@@ -923,8 +941,11 @@ class AgentCore:
             est = self.estimate(now_ns)
             p, v, a, yaw = (self._recovery_state(now_ns, est, proposal.record.get("reason") != "vio_stale")
                             if active is not None and est is not None else proposal.plan.reference(now_ns))
-            late = PlanProposal(now_ns, Decision.BRAKE, self._brake_plan(now_ns, p, v, a, yaw), proposal.record,
-                                proposal.result)
+            # Out of the neighbours' way as they are now (their plans timed from the commit).
+            inputs = (None if proposal.inputs is None
+                      else replace(proposal.inputs, neighbours=self._neighbour_inputs(now_ns, count=False)))
+            late = PlanProposal(now_ns, Decision.BRAKE, self._brake_plan(now_ns, p, v, a, yaw, inputs, proposal.record),
+                                proposal.record, proposal.result)
         elif proposal.decision is Decision.NEW and (current_invalid or at_rest or least_short):
             late = proposal
         elif proposal.decision in (Decision.TURN, Decision.HOLD) and proposal.plan is not None:

@@ -584,6 +584,16 @@ def neighbours_clear(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: Pl
     return checks.inter_agent_on(idx)
 
 
+def neighbour_shortfall(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: PlannerConfig) -> np.ndarray:
+    """By how much each trajectory, held at rest after its end, keeps the separation that the
+    inter-agent check requires from ``inputs.neighbours`` (:func:`agent.collision.separation_shortfall`
+    with :func:`required_separation`); ``(n,)`` m, negative where it comes too close, ``+inf``
+    with no neighbours. For stops (the brake, :mod:`agent.evasive_brake`), whose own end is
+    their terminal stop."""
+    s = config.safety
+    return separation_shortfall(trajs, _Checks(trajs, inputs, config).neighbours(), s.d_safe_m, s.collision_spacing_m)
+
+
 def _first_passing(checks: _Checks, order: np.ndarray, first_chunk: int,
                    extra: np.ndarray | None = None) -> tuple[int, int, int, np.ndarray]:
     """Algorithm 1, lazily: ``(index or -1, candidates evaluated, rounds, extra passed)``.
@@ -638,7 +648,7 @@ def _least_shortfall(checks: _Checks, order: np.ndarray, inputs: PlannerInputs, 
         return -1
     s = config.safety
     brake = brake_trajectory(inputs.p0_W, inputs.v0_W, inputs.a0_W, config.limits)
-    brake_short = float(separation_shortfall(brake, checks.neighbours(), s.d_safe_m, s.collision_spacing_m)[0])
+    brake_short = float(neighbour_shortfall(brake, inputs, config)[0])
     short = checks.shortfall_on(only_agents)
     rank = np.empty(n, dtype=np.intp)
     rank[order] = np.arange(n)

@@ -110,6 +110,10 @@ class SafetyConfig:
     (:class:`PlanStatus` ``LEAST_SHORTFALL``). A brake is flown unchecked, straight on along the
     current motion: two vehicles whose plans have just come into conflict both brake towards
     each other (every close approach traced in the 8-agent soaks, docs/planner.md).
+    ``evasive_climb_m``: such a brake, when it would come closer to a neighbour than the
+    inter-agent check requires, may instead stop this much above or below its end point, if that
+    stop passes the other checks and keeps ``least_shortfall_gain_m`` more clearance
+    (:mod:`agent.evasive_brake`); 0 turns it off.
     """
 
     vehicle_radius_m: float = 0.25
@@ -130,6 +134,7 @@ class SafetyConfig:
     memory_scope: MemoryScope = MemoryScope.GOAL_STOPS
     least_shortfall: bool = True
     least_shortfall_gain_m: float = 0.05
+    evasive_climb_m: float = 0.5
 
     def __post_init__(self) -> None:
         require(self.vehicle_radius_m >= 0.0, "vehicle_radius_m", "must be >= 0")
@@ -148,6 +153,7 @@ class SafetyConfig:
         require(self.stop_decel_mps2 > 0.0, "stop_decel_mps2", "must be positive")
         require(self.stop_overshoot_s >= 0.0, "stop_overshoot_s", "must be >= 0")
         require(self.least_shortfall_gain_m >= 0.0, "least_shortfall_gain_m", "must be >= 0")
+        require(self.evasive_climb_m >= 0.0, "evasive_climb_m", "must be >= 0")
 
 
 class CheckStrategy(enum.Enum):

@@ -10,6 +10,7 @@ import pytest
 
 from agent.active_plan import PlanKind
 from agent.agent_config import AgentConfig, BehaviourConfig, VehicleFrame
+from agent.brake import brake_trajectory
 from agent.camera import CameraConfig
 from agent.core import AgentCore, Decision
 from agent.descriptors import random_descriptors
@@ -683,6 +684,47 @@ def test_a_head_on_neighbour_mid_brake_gets_the_least_short_plan_even_late():
         else:
             assert prop.record["status"] == "no_feasible_candidate" and prop.decision is Decision.KEEP
             assert core.active is brake
+
+
+def test_a_brake_towards_a_lower_head_on_neighbour_climbs_out_of_its_way_even_late():
+    """Flying along x when a neighbour 0.1 m lower comes straight at us, with nothing clear of
+    it (d_safe 2 m, least shortfall off): the brake stops 0.5 m above where the plain brake
+    would (agent.evasive_brake), also when rebuilt for a late commit; without neighbours in
+    the way, brakes are as before (the tests of the brake itself)."""
+    scene = WallScene()
+    base = AgentConfig()
+    cfg = replace(base, planner=replace(base.planner, safety=replace(base.planner.safety, d_safe_m=2.0,
+                                                                     least_shortfall=False)))
+    for late in (False, True):
+        core = flying_core(scene, goal=(30.0, 0.0, 1.5), config=cfg, at=(-3.0, 0.0, 1.5))
+        # Fly on for 2 s, so that earlier depth views from behind show the space above and
+        # below where a brake stops (the current view's vertical field misses it).
+        for k in range(5):
+            step(core, scene, 2 * S + k * S // 2, 1 + k)
+        t = 4 * S + S // 2
+        p, v, _, yaw = core.active.reference(t)
+        assert v[0] > 0.5 and p[0] > -1.5
+        z = np.zeros(3)
+        head_on = TrajectoryPlan(agent="a1", seq=0, t_start_ns=t - S // 10, duration_s=3.0,
+                                 p0=p + np.array([3.0, 0.0, -0.1]), v0=np.array([-2.0, 0.0, 0.0]), a0=z,
+                                 alpha=z, beta=z, gamma=z, yaw_policy="hold", yaw_rad=np.pi)
+        assert core.on_trajectory(head_on, t)
+        core.on_vio(scene.vio("a0", pose(*p, yaw), t, 6, v_W=v), t)
+        core.on_depth(scene.free_depth("a0", t, 6), t)
+        prop = core.propose_plan(t)
+        assert prop.decision is Decision.BRAKE and prop.record["status"] == "no_feasible_candidate"
+        assert prop.record["brake_climb_m"] == pytest.approx(0.5) and prop.record["brake_shortfall_m"] < 0.0
+        at = t + 130_000_000 if late else t
+        if late:
+            core.commit_late(prop, at)
+            assert prop.record["late_commit"] and prop.record["brake_climb_m"] == pytest.approx(0.5)
+        else:
+            core.commit(prop)
+        start = core.active.reference(at)
+        plain = brake_trajectory(start[0], start[1], start[2], cfg.planner.limits).final_state()[0][0]
+        flown = core.active.trajectory.final_state()[0][0]
+        np.testing.assert_allclose(flown, plain + np.array([0.0, 0.0, 0.5]), atol=1e-9)
+        assert core.active.kind is PlanKind.BRAKE and core.counters["evasive_brakes"] == 1
 
 
 def test_a_new_plan_is_rechecked_against_neighbour_plans_that_arrived_during_the_step():
