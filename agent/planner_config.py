@@ -111,9 +111,12 @@ class SafetyConfig:
     current motion: two vehicles whose plans have just come into conflict both brake towards
     each other (every close approach traced in the 8-agent soaks, docs/planner.md).
     ``evasive_climb_m``: such a brake, when it would come closer to a neighbour than the
-    inter-agent check requires, may instead stop this much above or below its end point, if that
-    stop passes the other checks and keeps ``least_shortfall_gain_m`` more clearance
-    (:mod:`agent.evasive_brake`); 0 turns it off.
+    inter-agent check requires, may instead stop up to this much above or below its end point,
+    if that stop passes the other checks and keeps ``least_shortfall_gain_m`` more clearance
+    (:mod:`agent.evasive_brake`). Off (0) by default: in an 8-agent soak it changed 3 of the 12
+    brakes that would have come too close and did not prevent that soak's close approach; in 30 lockstep
+    flights it changed 2, both safe without it, which took 4.8 and 9.6 s longer
+    (docs/planner.md); 0.5 m is the value it was tested with.
     """
 
     vehicle_radius_m: float = 0.25
@@ -134,7 +137,7 @@ class SafetyConfig:
     memory_scope: MemoryScope = MemoryScope.GOAL_STOPS
     least_shortfall: bool = True
     least_shortfall_gain_m: float = 0.05
-    evasive_climb_m: float = 0.5
+    evasive_climb_m: float = 0.0
 
     def __post_init__(self) -> None:
         require(self.vehicle_radius_m >= 0.0, "vehicle_radius_m", "must be >= 0")

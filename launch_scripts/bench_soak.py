@@ -238,6 +238,8 @@ def agent_figures(path: Path, t_from_ns: int | None, t_to_ns: int | None) -> dic
         # arrived while the step ran; "failed" ones were dropped for the current trajectory.
         "rechecks": sum(p.get("recheck") in ("pass", "fail") for p in plans),
         "rechecks_failed": sum(p.get("recheck") == "fail" for p in plans),
+        # Brakes that left vertically out of a neighbour's way (agent.evasive_brake).
+        "evasive_brakes": sum(p.get("decision") == "brake" and bool(p.get("brake_climb_m")) for p in plans),
     }
 
 
@@ -339,7 +341,7 @@ def _report(args, plan, run_dir: Path, samples: dict, marks: dict, n: int, durat
                       ["agent", "plan steps", "rate Hz", "rate ratio", "plan p50 ms", "plan p99 ms", "missed %",
                        "overruns", "CPU %"])
     flight = Table("soak: flight per agent", ["agent", "flight s", "waypoints reached", "relaunches", "rechecks",
-                                             "rechecks failed", "exit code"])
+                                             "rechecks failed", "evasive brakes", "exit code"])
     for a in plan.agent_argv:
         f = agent_figures(run_dir / f"{a}.jsonl", marks.get("t0_ns"), marks.get("t1_ns"))
         figures["per_agent"][a] = f
@@ -349,7 +351,7 @@ def _report(args, plan, run_dir: Path, samples: dict, marks: dict, n: int, durat
         deadlines.add(a, f["plan_steps"], f["rate_hz"], f["rate_hz"] / TARGET_RATE_HZ, f["plan_p50_ms"],
                       f["plan_p99_ms"], f["missed_deadlines_pct"], f["overruns"], f["cpu_pct"])
         flight.add(a, f["flight_s"], f["waypoints_reached"], f["relaunches"], f["rechecks"], f["rechecks_failed"],
-                   f["exit_code"])
+                   f["evasive_brakes"], f["exit_code"])
     from agent.planner_config import PlannerConfig
 
     safety = safety_figures(run_dir, marks.get("t0_ns"), marks.get("t1_ns"), PlannerConfig().safety.d_safe_m)

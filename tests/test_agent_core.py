@@ -689,13 +689,13 @@ def test_a_head_on_neighbour_mid_brake_gets_the_least_short_plan_even_late():
 def test_a_brake_towards_a_lower_head_on_neighbour_climbs_out_of_its_way_even_late():
     """Flying along x when a neighbour 0.1 m lower comes straight at us, with nothing clear of
     it (d_safe 2 m, least shortfall off): the brake stops 0.5 m above where the plain brake
-    would (agent.evasive_brake), also when rebuilt for a late commit; without neighbours in
-    the way, brakes are as before (the tests of the brake itself)."""
+    would (agent.evasive_brake), also when rebuilt for a late commit; switched off (the
+    default), the plain brake."""
     scene = WallScene()
     base = AgentConfig()
-    cfg = replace(base, planner=replace(base.planner, safety=replace(base.planner.safety, d_safe_m=2.0,
-                                                                     least_shortfall=False)))
-    for late in (False, True):
+    for late, climb in ((False, 0.5), (True, 0.5), (False, 0.0)):
+        cfg = replace(base, planner=replace(base.planner, safety=replace(
+            base.planner.safety, d_safe_m=2.0, least_shortfall=False, evasive_climb_m=climb)))
         core = flying_core(scene, goal=(30.0, 0.0, 1.5), config=cfg, at=(-3.0, 0.0, 1.5))
         # Fly on for 2 s, so that earlier depth views from behind show the space above and
         # below where a brake stops (the current view's vertical field misses it).
@@ -713,18 +713,18 @@ def test_a_brake_towards_a_lower_head_on_neighbour_climbs_out_of_its_way_even_la
         core.on_depth(scene.free_depth("a0", t, 6), t)
         prop = core.propose_plan(t)
         assert prop.decision is Decision.BRAKE and prop.record["status"] == "no_feasible_candidate"
-        assert prop.record["brake_climb_m"] == pytest.approx(0.5) and prop.record["brake_shortfall_m"] < 0.0
+        assert prop.record["brake_climb_m"] == pytest.approx(climb) and prop.record["brake_shortfall_m"] < 0.0
         at = t + 130_000_000 if late else t
         if late:
             core.commit_late(prop, at)
-            assert prop.record["late_commit"] and prop.record["brake_climb_m"] == pytest.approx(0.5)
+            assert prop.record["late_commit"] and prop.record["brake_climb_m"] == pytest.approx(climb)
         else:
             core.commit(prop)
         start = core.active.reference(at)
         plain = brake_trajectory(start[0], start[1], start[2], cfg.planner.limits).final_state()[0][0]
         flown = core.active.trajectory.final_state()[0][0]
-        np.testing.assert_allclose(flown, plain + np.array([0.0, 0.0, 0.5]), atol=1e-9)
-        assert core.active.kind is PlanKind.BRAKE and core.counters["evasive_brakes"] == 1
+        np.testing.assert_allclose(flown, plain + np.array([0.0, 0.0, climb]), atol=1e-9)
+        assert core.active.kind is PlanKind.BRAKE and core.counters["evasive_brakes"] == int(climb > 0)
 
 
 def test_a_new_plan_is_rechecked_against_neighbour_plans_that_arrived_during_the_step():

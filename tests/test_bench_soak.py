@@ -29,6 +29,23 @@ def test_memory_figures_fit_the_slope_and_judge_flatness():
     assert filling["growth_mb"] > 11.9 and filling["late_growth_mb"] < 0.1
 
 
+def test_agent_figures_count_rechecks_and_evasive_brakes_in_the_window(tmp_path):
+    """From the plan records between the marks: rechecks passed and failed, and the brakes that
+    climbed or dived (a plain brake records a climb of 0)."""
+    S = 1_000_000_000
+    plans = [{"recheck": "pass"}, {"recheck": "fail"}, {}, {"decision": "brake", "brake_climb_m": 0.5},
+             {"decision": "brake", "brake_climb_m": 0.0}, {"decision": "brake"}, {"recheck": "pass"},
+             {"decision": "brake", "brake_climb_m": -0.25}]
+    lines = [{"kind": "plan", "t_ns": (k + 1) * S, "duration_ms": 10.0, **p} for k, p in enumerate(plans)]
+    lines.append({"kind": "end", "t_ns": 20 * S, "code": 0, "counters": {}})
+    path = tmp_path / "a0.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in lines))
+    f = bench_soak.agent_figures(path, None, None)
+    assert (f["plan_steps"], f["rechecks"], f["rechecks_failed"], f["evasive_brakes"]) == (8, 3, 1, 2)
+    early = bench_soak.agent_figures(path, S, 6 * S)  # the last recheck and dive are after the window
+    assert (early["rechecks"], early["rechecks_failed"], early["evasive_brakes"]) == (2, 1, 1)
+
+
 def test_proc_sample_reads_this_process():
     rss_mb, cpu_s = bench_soak.proc_sample(os.getpid())
     assert 10.0 < rss_mb < 10_000.0 and cpu_s > 0.0

@@ -19,7 +19,8 @@ from agent.planner_config import PlannerConfig
 from agent.primitives import MinJerkTrajectory
 from launch_scripts.planner_scenes import render_depth, wall_scene
 
-CFG = PlannerConfig()
+BASE = PlannerConfig()
+CFG = replace(BASE, safety=replace(BASE.safety, evasive_climb_m=0.5))  # (off by default)
 P0, V0 = np.array([0.0, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
 
 
@@ -64,13 +65,13 @@ def test_dodges_stop_at_rest_above_and_below_the_brakes_end():
     np.testing.assert_allclose(brake.final_state()[0][0], end, atol=1e-12)
     dodges, climbs = dodge_stops(brake, 0.5)
     k = len(DURATION_FACTORS)
-    np.testing.assert_array_equal(climbs, [0.5] * k + [-0.5] * k)
-    np.testing.assert_allclose(dodges.duration_s, np.tile(max(T, MIN_DURATION_S) * np.array(DURATION_FACTORS), 2))
+    np.testing.assert_array_equal(climbs, np.repeat([0.25, -0.25, 0.5, -0.5], k))
+    np.testing.assert_allclose(dodges.duration_s, np.tile(max(T, MIN_DURATION_S) * np.array(DURATION_FACTORS), 4))
     p, v, a = dodges.final_state()
     np.testing.assert_allclose(p, end + np.outer(climbs, [0, 0, 1]), atol=1e-9)
     np.testing.assert_allclose(np.c_[v, a], 0.0, atol=1e-9)
     for x, want in ((dodges.p0, P0), (dodges.v0, V0), (dodges.a0, a0)):
-        np.testing.assert_allclose(x, np.broadcast_to(want, (2 * k, 3)), atol=1e-12)
+        np.testing.assert_allclose(x, np.broadcast_to(want, (4 * k, 3)), atol=1e-12)
 
 
 @pytest.mark.parametrize(("z_nb", "way"), [(1.4, 1.0), (1.6, -1.0)])
@@ -97,16 +98,36 @@ def test_head_on_the_brake_climbs_over_or_dives_under_the_neighbour(wall, z_nb, 
     np.testing.assert_allclose(end, brake.final_state()[0][0] + [0, 0, choice.climb_m], atol=1e-9)
 
 
+def test_the_least_climb_that_clears_the_neighbour_is_flown(wall):
+    """d_safe 0.3 m (0.4 m required with the estimation floor), a neighbour 0.25 m lower: half the
+    climb (0.25 m) clears it, by a dense sampling too, and is flown although the full climb
+    would keep more; the full climb is flown where only it comes near enough (0.1 m lower)."""
+    config = replace(CFG, safety=replace(CFG.safety, d_safe_m=0.3))
+    d_req = required_separation(config.safety, 0.0, 0.0)
+    for z_nb, want in ((1.25, 0.25), (1.4, 0.5)):
+        nb = _oncoming(z_nb)
+        inputs = _inputs(wall, [nb])
+        choice = evasive_brake(P0, V0, np.zeros(3), inputs, config)
+        assert choice.climb_m == pytest.approx(want) and choice.brake_shortfall_m < 0.0
+        dodges, climbs = dodge_stops(brake_trajectory(P0, V0, np.zeros(3), config.limits), 0.5)
+        shorts = neighbour_shortfall(dodges, inputs, config)
+        if want == 0.25:
+            assert choice.shortfall_m >= 0.0 and _min_distance(choice.trajectory, nb) >= d_req
+            assert shorts[climbs == 0.5].max() > choice.shortfall_m  # more clearance, not flown
+        else:
+            assert shorts[np.abs(climbs) == 0.25].max() < 0.0  # half the climb does not clear it
+
+
 def test_the_plain_brake_stays_where_it_keeps_clear_or_nothing_is_gained(wall):
-    """Far from the neighbour, alone, switched off, or with no view of the space above and
-    below the stop: the plain brake, coefficient for coefficient."""
+    """Far from the neighbour, alone, or switched off: the plain brake, coefficient for
+    coefficient."""
     brake = brake_trajectory(P0, V0, np.zeros(3), CFG.limits)
     far = _inputs(wall, [_oncoming(1.5, x0_m=15.0)])
     alone = _inputs(wall, [])
-    off = replace(CFG, safety=replace(CFG.safety, evasive_climb_m=0.0))
+    off = BASE  # the default: off
+    assert BASE.safety.evasive_climb_m == 0.0
     head_on = _inputs(wall, [_oncoming(1.4)])
-    unseen = _inputs(wall, [_oncoming(1.4)], past=False)  # above and below the stop: not in view, not free
-    for inputs, config in ((far, CFG), (alone, CFG), (head_on, off), (unseen, CFG)):
+    for inputs, config in ((far, CFG), (alone, CFG), (head_on, off)):
         choice = evasive_brake(P0, V0, np.zeros(3), inputs, config)
         assert not choice.evades and choice.climb_m == 0.0
         for name in ("p0", "v0", "a0", "alpha", "beta", "gamma", "duration_s"):
@@ -129,3 +150,16 @@ def test_a_ceiling_rules_the_climb_out(wall):
     assert low.climb_m <= 0.0
     high = evasive_brake(P0, V0, np.zeros(3), _inputs(wall, [_oncoming(1.6)]), config)
     assert high.climb_m == pytest.approx(-config.safety.evasive_climb_m)
+
+
+def test_a_stop_into_space_no_view_has_seen_is_not_flown(wall):
+    """Without the earlier view, 0.5 m above or below the short brake's end is outside the
+    current view's vertical field, and unknown is not free; 0.25 m stays within the ball around
+    the start that the depth check takes as free (``start_free_radius_m``)."""
+    inputs = _inputs(wall, [_oncoming(1.4)], past=False)
+    brake = brake_trajectory(P0, V0, np.zeros(3), CFG.limits)
+    dodges, climbs = dodge_stops(brake, CFG.safety.evasive_climb_m)
+    static = check_trajectories(dodges, inputs, CFG)["static"]
+    assert not static[np.abs(climbs) == 0.5].any() and static[np.abs(climbs) == 0.25].any()
+    assert static[np.abs(climbs) == 0.5].size and check_trajectories(dodges, _inputs(wall, []), CFG)["static"].all()
+    assert abs(evasive_brake(P0, V0, np.zeros(3), inputs, CFG).climb_m) <= 0.25
