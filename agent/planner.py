@@ -466,11 +466,18 @@ class _Checks:
     def _mark(self, target: np.ndarray, idx: np.ndarray, passed: np.ndarray) -> None:
         target[idx] = np.where(passed, int(CheckOutcome.PASS), int(CheckOutcome.FAIL))
 
+    def bound_speeds(self, idx: np.ndarray, sub: MinJerkTrajectory | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Peak speeds (total, vertical) of candidates ``idx`` (``sub``: their trajectories, if
+        taken already); the total, just above, becomes their ``speed_bound``, which sets the
+        sample spacing of the depth and inter-agent checks."""
+        sub = self.cands.take(idx) if sub is None else sub
+        speed, vertical = peak_speeds(sub, -GRAVITY_W / np.linalg.norm(GRAVITY_W))
+        self.speed_bound[idx] = speed * (1.0 + 1e-9) + 1e-3
+        return speed, vertical
+
     def dynamic_on(self, idx: np.ndarray) -> np.ndarray:
         sub = self.cands.take(idx)
-        up = -GRAVITY_W / np.linalg.norm(GRAVITY_W)
-        speed, vertical = peak_speeds(sub, up)
-        self.speed_bound[idx] = speed * (1.0 + 1e-9) + 1e-3
+        speed, vertical = self.bound_speeds(idx, sub)
         self.dynamic[idx] = dynamic_feasibility(sub, self.config.limits, peaks=(speed, vertical))
         return self.dynamic[idx] == int(InputFeasibility.FEASIBLE)
 
@@ -579,8 +586,7 @@ def neighbours_clear(trajs: MinJerkTrajectory, inputs: PlannerInputs, config: Pl
     """
     checks = _Checks(trajs, inputs, config)
     idx = np.arange(trajs.n)
-    up = -GRAVITY_W / np.linalg.norm(GRAVITY_W)
-    checks.speed_bound[idx] = peak_speeds(trajs, up)[0] * (1.0 + 1e-9) + 1e-3  # the sample spacing
+    checks.bound_speeds(idx)  # as the dynamic check would, for the sample spacing
     return checks.inter_agent_on(idx)
 
 
@@ -648,7 +654,7 @@ def _least_shortfall(checks: _Checks, order: np.ndarray, inputs: PlannerInputs, 
         return -1
     s = config.safety
     brake = brake_trajectory(inputs.p0_W, inputs.v0_W, inputs.a0_W, config.limits)
-    brake_short = float(neighbour_shortfall(brake, inputs, config)[0])
+    brake_short = float(separation_shortfall(brake, checks.neighbours(), s.d_safe_m, s.collision_spacing_m)[0])
     short = checks.shortfall_on(only_agents)
     rank = np.empty(n, dtype=np.intp)
     rank[order] = np.arange(n)
