@@ -58,7 +58,7 @@ from agent.active_plan import ActivePlan, PlanKind, hold_plan, to_vehicle_frame
 from agent.agent_config import AgentConfig, VehicleFrame
 from agent.alignment import align
 from agent.alignment_types import AgentMapInput, AlignmentResult, AlignmentStatus
-from agent.brake import brake_trajectory, stop_trajectories
+from agent.brake import brake_trajectory
 from agent.collision import DepthView, peak_speed
 from agent.evasive_brake import evasive_brake
 from agent.feasibility import position_feasible
@@ -748,25 +748,31 @@ class AgentCore:
         and once the alignment had corrected the estimate the vehicle flew that metre straight
         at its landing neighbour, to 0.50 m. Not while the vehicle is suspended: then the hold
         must stay where the reference was, to climb back to after :meth:`resume`; nor when the
-        VIO is stale (``measured_ok`` False): then the estimate is no measurement; nor where a
-        hold may not be (:meth:`_may_hold_at`).
+        VIO is stale (``measured_ok`` False): then the estimate is no measurement; nor where planning
+        could not go on from the brake's end (:meth:`_may_rest_from`).
         """
         active = self.active
         if active is None:
             return est[0], est[1], np.zeros(3), float(yaw_of(est[2][:3, :3]))
         p, v, a, yaw = active.reference(now_ns)
         far = est is not None and float(np.linalg.norm(est[0] - p)) > self.config.behaviour.tracking_error_threshold_m
-        if far and measured_ok and self._suspended is None and self._may_hold_at(est[0]):
+        if far and measured_ok and self._suspended is None and self._may_rest_from(est[0], est[1]):
             return est[0], est[1], np.zeros(3), yaw
         return p, v, a, yaw
 
-    def _may_hold_at(self, p_W: np.ndarray) -> bool:
-        """Whether a hold at ``p_W`` keeps the half-spaces (floor, ceiling, fence) with the vehicle
-        radius. A vehicle that a link loss's fail-safe let sink to the floor before the loss was
-        noticed (tests/test_faults_e2e.py) must climb back to its reference, not hold down there."""
+    def _may_rest_from(self, p_W: np.ndarray, v_W: np.ndarray) -> bool:
+        """Whether a brake from the measured ``(p_W, v_W)`` comes to rest where planning can go
+        on: keeping the half-spaces (floor, ceiling, fence) with the vehicle radius plus the depth
+        margin, the clearance the depth check keeps from every seen surface (a floor is one).
+
+        A vehicle that a link loss's fail-safe let sink before the loss was noticed
+        (tests/test_faults_e2e.py) must climb back to its reference, not rest down there: one
+        caught at 0.46 m, sinking, braked to rest at 0.39 m; there the floor lay inside that
+        0.4 m clearance, every candidate failed the static check, and it turned in place for 75 s. Within the vehicle
+        radius of the floor, the earlier test here, it had held on the floor for 80 s."""
         s = self.config.planner.safety
-        still = stop_trajectories(p_W, np.zeros(3), np.zeros(3), [1.0])
-        return bool(position_feasible(still, s.half_spaces, s.vehicle_radius_m)[0])
+        rest = brake_trajectory(p_W, v_W, np.zeros(3), self.config.planner.limits)
+        return bool(position_feasible(rest, s.half_spaces, s.vehicle_radius_m + s.depth_margin_m)[0])
 
     def _brake_plan(self, now_ns: int, p, v, a, yaw: float, inputs: PlannerInputs | None = None,
                     record: dict | None = None) -> ActivePlan:

@@ -333,9 +333,10 @@ def test_a_neighbour_blocking_every_candidate_at_the_end_of_the_plan_makes_it_tu
     assert Decision.TURN in decisions, decisions
 
 
-def _at_rest_before_a_wall(offset_m, z_m=1.5):
+def _at_rest_before_a_wall(offset_m, z_m=1.5, v_W=None):
     """An agent at rest on a hold at (0, 0, 1.5) with a wall 0.3 m ahead (nothing feasible), whose
-    estimate now says it is at (0, ``offset_m``, ``z_m``); the proposal of the next step."""
+    estimate now says it is at (0, ``offset_m``, ``z_m``), moving at ``v_W``; the proposal of
+    the next step."""
     from agent.active_plan import hold_plan
 
     scene = WallScene()
@@ -343,7 +344,7 @@ def _at_rest_before_a_wall(offset_m, z_m=1.5):
     t = 2 * S
     core.active = hold_plan(np.array([0.0, 0.0, 1.5]), 0.0, t - S, 7, 1.0)  # ended: at rest, nothing to defend
     at = pose(0.0, offset_m, z_m)
-    core.on_vio(scene.vio("a0", at, t, 1), t)
+    core.on_vio(scene.vio("a0", at, t, 1, v_W=v_W), t)
     core.on_depth(scene.free_depth("a0", t, 1, depth_m=0.3), t)
     return core, core.propose_plan(t), at[:3, 3]
 
@@ -361,13 +362,29 @@ def test_a_recovery_turn_holds_where_the_vehicle_is_when_it_is_far_from_its_refe
     np.testing.assert_allclose(prop.plan.trajectory.p0[0], expected, atol=1e-9)
 
 
-def test_a_recovery_never_holds_where_the_vehicle_may_not_be():
-    """Sunk to 0.1 m (a fail-safe's descent before the link loss was noticed, the fault e2e test):
-    below the floor's margin (the vehicle radius) the hold stays at the reference, to climb back."""
-    core, prop, _ = _at_rest_before_a_wall(0.0, z_m=0.1)
-    assert core.config.planner.safety.vehicle_radius_m > 0.1
+@pytest.mark.parametrize("z_m, vz_mps, anchored_at", [
+    (0.1, 0.0, "reference"),  # within the vehicle radius of the floor
+    (0.38, 0.0, "reference"),  # clear of it, but not by the depth check's clearance
+    (0.46, -1.0, "reference"),  # clear now, but sinking: the brake comes to rest too low
+    (0.8, 0.0, "measured"),  # far from the reference and clear: hold there
+])
+def test_a_recovery_never_rests_where_planning_could_not_go_on(z_m, vz_mps, anchored_at):
+    """Sunk (a fail-safe's descent before the link loss was noticed, the fault e2e test): a
+    brake from the measured state that comes to rest within the vehicle radius plus the depth
+    margin of the floor starts from the reference instead, so the vehicle climbs back. (Down
+    there every candidate fails the depth check on the floor: the agent turned in place.)"""
+    from agent.brake import brake_trajectory
+
+    v_W = np.array([0.0, 0.0, vz_mps])
+    core, prop, measured = _at_rest_before_a_wall(0.0, z_m=z_m, v_W=v_W)
+    s = core.config.planner.safety
+    clearance = s.vehicle_radius_m + s.depth_margin_m
+    rest_z = brake_trajectory(measured, v_W, np.zeros(3), core.config.planner.limits).final_state()[0][0, 2]
+    assert (rest_z > clearance) == (anchored_at == "measured"), rest_z  # the cases are on the intended sides
+    assert z_m > clearance or vz_mps == 0.0
     assert prop.decision in (Decision.TURN, Decision.BRAKE)
-    np.testing.assert_allclose(prop.plan.trajectory.p0[0], [0.0, 0.0, 1.5], atol=1e-9)
+    expected = np.array([0.0, 0.0, 1.5]) if anchored_at == "reference" else measured
+    np.testing.assert_allclose(prop.plan.trajectory.p0[0], expected, atol=1e-9)
 
 
 def _fly_to_goal_behind(config, steps=60):

@@ -16,6 +16,7 @@ short, and every check reads the run records and the world's ground truth.
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import signal
 import sys
@@ -80,11 +81,33 @@ def _end_counters(run_dir: Path, agent: str) -> dict:
     return ends[-1]["counters"] if ends else {}
 
 
+def _timeline(run_dir: Path, agent: str) -> str:
+    """What an agent that did not finish went through, for the failure message (CI keeps only the
+    output): its phases, control changes and vehicle events, then its plan decisions per 5 s."""
+    recs = _records(run_dir, agent)
+    t0 = next((r["t_ns"] for r in recs if "t_ns" in r), 0)
+    lines = [f"timeline of {agent} (s from its first record):"]
+    for r in recs:
+        if r["kind"] in ("phase", "control", "vehicle_event", "end"):
+            what = {k: v for k, v in r.items() if k not in ("kind", "t_ns", "counters", "events")}
+            lines.append(f"  {(r.get('t_ns', t0) - t0) * 1e-9:7.2f} {r['kind']} {what}")
+    bins: dict[int, collections.Counter] = collections.defaultdict(collections.Counter)
+    for r in recs:
+        if r["kind"] == "plan" and "t_ns" in r:
+            bins[int((r["t_ns"] - t0) * 1e-9 // 5)][f"{r.get('decision')}/{r.get('reason')}"] += 1
+    lines += [f"  plans {5 * k:3d}-{5 * k + 5:3d} s: {dict(c)}" for k, c in sorted(bins.items())]
+    last = next((r for r in reversed(recs) if r["kind"] == "plan" and "p_W" in r), None)
+    if last is not None:
+        lines.append(f"  last estimate p_W {np.round(last['p_W'], 2).tolist()}")
+    return "\n".join(lines)
+
+
 def _finished(summary: dict, agents) -> None:
     by_name = {a["agent"]: a for a in summary["agents"]}
+    run_dir = Path(summary["run_dir"])
     for name in agents:
         a = by_name[name]
-        assert a["reached_goal"] and a["landed"] and a["exit_code"] == 0, (name, a)
+        assert a["reached_goal"] and a["landed"] and a["exit_code"] == 0, f"{name}: {a}\n{_timeline(run_dir, name)}"
         assert a["final_error_m"] < 0.6, (name, a["final_error_m"])
     assert summary["min_separation_m"] >= D_SAFE_M, summary["min_separation_m"]
     assert all(code is not None for code in summary["exit_codes"].values())  # nothing left running
