@@ -20,9 +20,10 @@ checked, retried on TEMPORARILY_REJECTED) -> TAKEOFF (offboard climb to ``takeof
 -> TRACKING (the provider's or slot's setpoints) -> LANDING (MAV_CMD_NAV_LAND, until PX4
 disarms) -> LANDED. If the vehicle leaves OFFBOARD on its own it is OVERRIDDEN: the client
 keeps streaming but does not fight a pilot or a fail-safe, except right after a link loss it
-noticed itself (:class:`ReclaimPolicy`). A link without heartbeat for ``link_timeout_s`` is
-reported and the client keeps streaming and listening; FAILED means a command was refused
-for good (the reason is in the events).
+noticed itself (:class:`ReclaimPolicy`). A link without heartbeat for ``link_timeout_s``, or
+silent for ``stream_timeout_s`` after telemetry had been streaming, is reported lost (restored
+by the next heartbeat, which tells the vehicle's mode) and the client keeps streaming and
+listening; FAILED means a command was refused for good (the reason is in the events).
 
 Bad input. Datagrams that do not parse, frames from other systems, telemetry with non-finite
 or absurd values (beyond ``_MAX_POSITION_M`` / ``_MAX_SPEED_MPS`` / ``_MAX_RATE_RADPS``, or a
@@ -92,6 +93,7 @@ _MAX_RATE_RADPS = 100.0  # body rates beyond this (16 turns a second) are corrup
 _OFFBOARD_PHASES = (ClientPhase.TAKEOFF, ClientPhase.TRACKING, ClientPhase.SET_OFFBOARD, ClientPhase.ARMING,
                     ClientPhase.OVERRIDDEN)
 _PEER_SILENCE_S = 0.5  # PX4 streams telemetry at >= 30 Hz: half a second of silence means it is gone
+_STREAM_FRAMES = 8  # telemetry frames within stream_timeout_s that make silence mean a lost link
 
 
 class OffboardClient:
@@ -128,6 +130,11 @@ class OffboardClient:
         self._phase = ClientPhase.DISCONNECTED
         self._phase_t = self._t0
         self._hb_t: float | None = None
+        self._rx_t: float | None = None  # last frame of any kind from the target autopilot
+        # arrival times of its latest telemetry frames (not heartbeats) since the link was last lost
+        self._telemetry_t: collections.deque[float] = collections.deque(maxlen=_STREAM_FRAMES)
+        window, rates = cfg.stream_timeout_s, cfg.telemetry_rates_hz
+        self._asked_fast = window > 0 and (not rates or any(r * window >= _STREAM_FRAMES for _, r in rates))
         self._peer_heard_t = -math.inf  # last datagram with a valid frame from the vehicle's address
         self._link_ok = False
         self._link_lost_since_offboard = False
@@ -277,6 +284,9 @@ class OffboardClient:
                     self.counters.late_ticks += 1
                     next_tick = now
                 try:
+                    # What arrived while this thread did not run (a busy computer) counts
+                    # before the link check, so a stall is not taken for a silent link.
+                    self._receive(0.0)
                     self._tick(now)
                 except Exception:  # a bug must not stop the stream: log it, count it, keep ticking
                     self.counters.internal_errors += 1
@@ -347,9 +357,10 @@ class OffboardClient:
         with self._changed:
             transport.peer = addr
             self._peer_heard_t = now
-            self.counters.link_losses += 1
-            if self._phase in _OFFBOARD_PHASES:
-                self._link_lost_since_offboard = True
+            if self._link_ok:  # (a silence may have reported the loss already)
+                self.counters.link_losses += 1
+                if self._phase in _OFFBOARD_PHASES:
+                    self._link_lost_since_offboard = True
             self._event(EventKind.LINK_RESTORED, now, f"vehicle now at {addr[0]}:{addr[1]} (was {peer[0]}:{peer[1]})")
         return True
 
@@ -382,6 +393,10 @@ class OffboardClient:
         if _unusable(kind, msg):
             self.counters.bad_values += 1
             return False
+        if msg.get_srcComponent() == cfg.target_component:
+            self._rx_t = now
+            if kind != "HEARTBEAT":
+                self._telemetry_t.append(now)
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() != cfg.target_component or msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
                 return False  # another component of the vehicle (camera, gimbal, ...)
@@ -454,12 +469,32 @@ class OffboardClient:
             self._send_setpoint(sp, now)
 
     def _check_link(self, now: float) -> None:
-        if self._link_ok and self._hb_t is not None and now - self._hb_t > self.config.link_timeout_s:
-            self._link_ok = False
-            self.counters.link_losses += 1
-            if self._phase in _OFFBOARD_PHASES:
-                self._link_lost_since_offboard = True
-            self._event(EventKind.LINK_LOST, now, f"no heartbeat for {now - self._hb_t:.1f} s; still streaming")
+        if not self._link_ok or self._hb_t is None:
+            return
+        cfg = self.config
+        if now - self._hb_t > cfg.link_timeout_s:
+            why = f"no heartbeat for {now - self._hb_t:.1f} s"
+        elif self._streaming() and now - self._rx_t > cfg.stream_timeout_s:
+            why = f"nothing heard for {now - self._rx_t:.1f} s"
+        else:
+            return
+        self._link_ok = False
+        self._telemetry_t.clear()  # the restored link's own telemetry arms the silence rule again
+        self.counters.link_losses += 1
+        if self._phase in _OFFBOARD_PHASES:
+            self._link_lost_since_offboard = True
+        self._event(EventKind.LINK_LOST, now, f"{why}; still streaming")
+
+    def _streaming(self) -> bool:
+        """Whether the vehicle streams telemetry fast enough for silence to mean a lost link: the
+        client asks for a stream of at least ``_STREAM_FRAMES`` frames per ``stream_timeout_s``
+        (or asks for no rates: PX4's onboard link streams fast by itself), and the last
+        ``_STREAM_FRAMES`` frames did arrive within it. A link whose telemetry is set to a few
+        messages a second (a thin radio) keeps the heartbeat rule alone; so does one whose
+        streams have not come since it was restored, and PX4's default rates before our slower
+        requests take effect cannot arm it."""
+        t = self._telemetry_t
+        return self._asked_fast and len(t) == t.maxlen and t[-1] - t[0] < self.config.stream_timeout_s
 
     def _queue_command(self, command: int, params: tuple[float, ...], on_done: Callable[[int | None], None]) -> None:
         self._commands.queue(command, params, on_done)

@@ -79,18 +79,29 @@ class OffboardClientConfig:
     ``local_origin_W`` (m, ENU) and ``local_yaw_rad``: where PX4's local NED origin is in the
     world W and how its north is turned (see :class:`~agent.mavlink_frames.LocalFrame`).
     Timing: ``setpoint_rate_hz`` (PX4 needs > 2 Hz), ``heartbeat_rate_hz``, ``link_timeout_s``
-    (no vehicle heartbeat -> link lost), ``prestream_s`` (stream before asking for OFFBOARD),
-    ``command_timeout_s`` per attempt and ``command_retries`` resends, ``rejected_retry_s``
-    between retries of a TEMPORARILY_REJECTED command, ``arm_timeout_s`` to keep trying to arm
-    (pre-arm checks may take seconds after boot), ``mode_grace_s`` after an accepted mode
-    change before heartbeats are trusted (they are 1 Hz), ``setpoint_stale_s`` after which a
-    slot setpoint that was not refreshed is replaced by a hold at its position.
+    (no vehicle heartbeat -> link lost), ``stream_timeout_s`` (nothing at all from a vehicle that
+    was streaming telemetry -> link lost; 0: heartbeats only; see below), ``prestream_s``
+    (stream before asking for OFFBOARD), ``command_timeout_s`` per attempt and
+    ``command_retries`` resends, ``rejected_retry_s`` between retries of a TEMPORARILY_REJECTED
+    command, ``arm_timeout_s`` to keep trying to arm (pre-arm checks may take seconds after
+    boot), ``mode_grace_s`` after an accepted mode change before heartbeats are trusted (they
+    are 1 Hz), ``setpoint_stale_s`` after which a slot setpoint that was not refreshed is
+    replaced by a hold at its position.
     Flight: ``takeoff_altitude_m`` above the start point, climbing at ``takeoff_speed_mps``,
     done within ``takeoff_tolerance_m``. ``telemetry_rates_hz``: SET_MESSAGE_INTERVAL requests
     sent on connection (empty: keep the vehicle's rates); a rate of 0 turns a stream off. By
     default the streams the client reads are set and the ones PX4's onboard link sends but the
     client never reads (ATTITUDE at 100 Hz, GLOBAL_POSITION_INT, GPS_RAW_INT) are turned off:
     less to decode on the companion computer, less to carry on a radio or serial link.
+
+    Why ``stream_timeout_s`` (0.5 s) besides the heartbeat's 3 s: a link that drops both ways
+    starves PX4 of setpoints, and after COM_OF_LOSS_T (1 s) its fail-safe takes the vehicle
+    down. Told only by the 1 Hz heartbeat, the agent learnt of it 2 s into the descent and had
+    spent them replanning from the sinking estimate, down to where nothing was feasible
+    (tests/test_faults_e2e.py). PX4 streams LOCAL_POSITION_NED at 30 Hz on the offboard link, so
+    half a second without any frame is 15 missed position messages: a lost link, noticed before
+    the fail-safe begins. The rule is armed by telemetry other than heartbeats, so a vehicle
+    that sends heartbeats alone keeps the heartbeat rule only.
     """
 
     url: str = "udpin:0.0.0.0:14540"
@@ -104,6 +115,7 @@ class OffboardClientConfig:
     setpoint_rate_hz: float = 50.0
     heartbeat_rate_hz: float = 1.0
     link_timeout_s: float = 3.0
+    stream_timeout_s: float = 0.5
     prestream_s: float = 1.0
     command_timeout_s: float = 0.5
     command_retries: int = 5
@@ -129,7 +141,7 @@ class OffboardClientConfig:
         for name in ("heartbeat_rate_hz", "link_timeout_s", "command_timeout_s", "rejected_retry_s", "arm_timeout_s",
                      "setpoint_stale_s", "takeoff_altitude_m", "takeoff_speed_mps", "takeoff_tolerance_m"):
             require(getattr(self, name) > 0, name, "must be positive")
-        for name in ("prestream_s", "mode_grace_s"):
+        for name in ("prestream_s", "mode_grace_s", "stream_timeout_s"):
             require(getattr(self, name) >= 0, name, "must be non-negative")
         require(self.command_retries >= 0, "command_retries", "must be non-negative")
         require(len(self.local_origin_W) == 3, "local_origin_W", "must have 3 values")

@@ -208,6 +208,61 @@ def test_client_survives_a_dropped_link_and_reclaims_offboard():
     assert proxy.dropped > 0 and client.counters.link_losses == 1
 
 
+def test_a_silent_link_is_reported_lost_before_the_vehicles_fail_safe_begins():
+    """Both ways cut: PX4's telemetry (30 Hz position, 50 Hz attitude) stops at once, so the
+    client reports the loss after ``stream_timeout_s`` (0.5 s), before the vehicle misses our
+    setpoints for COM_OF_LOSS_T (1 s) and its fail-safe starts down; not 3 s later by the heartbeat."""
+    start = (0.0, 0.0)
+    client = _client(start, takeoff_altitude_m=1.0)
+    assert client.config.stream_timeout_s == 0.5 and client.config.link_timeout_s == 3.0
+    proxy = UdpProxy(client.local_port).start()
+    runner = make_runner([proxy.port], starts=[start])
+    try:
+        with runner:
+            client.fly()
+            assert client.wait_for_phase(ClientPhase.TRACKING, timeout_s=20.0), client.phase
+            time.sleep(2.0)
+            assert client.counters.link_losses == 0  # no false alarm while the link is up
+            proxy.dropping = True
+            cut = time.monotonic()
+            assert client.wait_for(lambda c: not c.telemetry().link_ok, timeout_s=3.0)
+            noticed_s = time.monotonic() - cut
+            loss_timeout_s = runner.endpoints[0].vehicle.config.offboard_loss_timeout_s
+            assert 0.45 < noticed_s < loss_timeout_s, noticed_s
+            lost = [e for e in client.events if e.kind is EventKind.LINK_LOST]
+            assert len(lost) == 1 and lost[0].text.startswith("nothing heard for"), lost
+            proxy.dropping = False
+            assert client.wait_for(lambda c: c.telemetry().link_ok, timeout_s=3.0)  # the next heartbeat
+            time.sleep(1.0)
+    finally:
+        client.close()
+        proxy.stop()
+    assert client.counters.link_losses == 1
+
+
+def test_a_link_with_slow_telemetry_is_judged_by_its_heartbeat_alone():
+    """Telemetry cut to a few messages a second (a thin radio link): gaps of half a second are
+    normal there, so silence says nothing and only the heartbeat rule can report a loss."""
+    slow = (("SYS_STATUS", 1.0), ("EXTENDED_SYS_STATE", 1.0), ("LOCAL_POSITION_NED", 1.0),
+            ("ATTITUDE_QUATERNION", 0.0), ("ATTITUDE", 0.0), ("GLOBAL_POSITION_INT", 0.0), ("GPS_RAW_INT", 0.0))
+    client = _client((0.0, 0.0), telemetry_rates_hz=slow, link_timeout_s=1.5)
+    proxy = UdpProxy(client.local_port).start()
+    runner = make_runner([proxy.port])
+    try:
+        with runner:
+            assert client.wait_for(lambda c: c.telemetry().link_ok, timeout_s=5.0)
+            time.sleep(4.0)
+            assert client.counters.link_losses == 0
+            proxy.dropping = True
+            cut = time.monotonic()
+            assert client.wait_for(lambda c: not c.telemetry().link_ok, timeout_s=4.0)
+            assert time.monotonic() - cut > 0.5  # not the silence rule: up to 1.5 s after the last heartbeat
+            assert next(e.text for e in client.events if e.kind is EventKind.LINK_LOST).startswith("no heartbeat")
+    finally:
+        client.close()
+        proxy.stop()
+
+
 def test_client_does_not_fight_a_mode_change_it_did_not_cause():
     client = _client((0.0, 0.0), takeoff_altitude_m=1.0, reclaim=ReclaimPolicy.AFTER_LINK_LOSS, mode_grace_s=1.0)
     runner = make_runner([client.local_port])
