@@ -174,18 +174,29 @@ def test_two_vehicles_side_by_side_and_the_ground_station_reader():
 
 @pytest.mark.slow
 def test_client_survives_a_dropped_link_and_reclaims_offboard():
+    """Both ways cut: PX4's telemetry (30 Hz position, 50 Hz attitude) stops at once, so the
+    client reports the loss after ``stream_timeout_s`` (0.5 s), before the vehicle has missed our
+    setpoints for COM_OF_LOSS_T (1 s) and its fail-safe starts down (the heartbeat rule would
+    take 3 s). It keeps streaming, and takes the vehicle back when the link returns."""
     start = (0.0, 0.0)
-    client = _client(start, takeoff_altitude_m=2.0, link_timeout_s=1.5)
+    client = _client(start, takeoff_altitude_m=2.0)
+    assert client.config.stream_timeout_s == 0.5 and client.config.link_timeout_s == 3.0
     proxy = UdpProxy(client.local_port).start()
     runner = make_runner([proxy.port], starts=[start])
     try:
         with runner:
             client.fly()
             assert client.wait_for_phase(ClientPhase.TRACKING, timeout_s=20.0), client.phase
+            time.sleep(1.0)
+            assert client.counters.link_losses == 0  # no false alarm while the link is up
             sent_before = client.counters.setpoints_sent
             proxy.dropping = True
+            cut = time.monotonic()
             assert client.wait_for(lambda c: not c.telemetry().link_ok, timeout_s=3.0)
             lost_at = time.monotonic()
+            assert 0.45 < lost_at - cut < runner.endpoints[0].vehicle.config.offboard_loss_timeout_s, lost_at - cut
+            lost = [e.text for e in client.events if e.kind is EventKind.LINK_LOST]
+            assert len(lost) == 1 and lost[0].startswith("nothing heard for"), lost
             time.sleep(1.0)
             assert client.phase is ClientPhase.TRACKING  # it keeps its phase and keeps streaming
             assert client.counters.setpoints_sent - sent_before > 50
@@ -206,38 +217,6 @@ def test_client_survives_a_dropped_link_and_reclaims_offboard():
         client.close()
         proxy.stop()
     assert proxy.dropped > 0 and client.counters.link_losses == 1
-
-
-def test_a_silent_link_is_reported_lost_before_the_vehicles_fail_safe_begins():
-    """Both ways cut: PX4's telemetry (30 Hz position, 50 Hz attitude) stops at once, so the
-    client reports the loss after ``stream_timeout_s`` (0.5 s), before the vehicle misses our
-    setpoints for COM_OF_LOSS_T (1 s) and its fail-safe starts down; not 3 s later by the heartbeat."""
-    start = (0.0, 0.0)
-    client = _client(start, takeoff_altitude_m=1.0)
-    assert client.config.stream_timeout_s == 0.5 and client.config.link_timeout_s == 3.0
-    proxy = UdpProxy(client.local_port).start()
-    runner = make_runner([proxy.port], starts=[start])
-    try:
-        with runner:
-            client.fly()
-            assert client.wait_for_phase(ClientPhase.TRACKING, timeout_s=20.0), client.phase
-            time.sleep(2.0)
-            assert client.counters.link_losses == 0  # no false alarm while the link is up
-            proxy.dropping = True
-            cut = time.monotonic()
-            assert client.wait_for(lambda c: not c.telemetry().link_ok, timeout_s=3.0)
-            noticed_s = time.monotonic() - cut
-            loss_timeout_s = runner.endpoints[0].vehicle.config.offboard_loss_timeout_s
-            assert 0.45 < noticed_s < loss_timeout_s, noticed_s
-            lost = [e for e in client.events if e.kind is EventKind.LINK_LOST]
-            assert len(lost) == 1 and lost[0].text.startswith("nothing heard for"), lost
-            proxy.dropping = False
-            assert client.wait_for(lambda c: c.telemetry().link_ok, timeout_s=3.0)  # the next heartbeat
-            time.sleep(1.0)
-    finally:
-        client.close()
-        proxy.stop()
-    assert client.counters.link_losses == 1
 
 
 def test_a_link_with_slow_telemetry_is_judged_by_its_heartbeat_alone():
