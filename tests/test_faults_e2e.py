@@ -298,9 +298,14 @@ def test_router_restart_and_world_server_restart_in_one_flight(tmp_path):
     for name in plan.agent_argv:
         recs = _records(tmp_path, name)
         # Both outages starved the agent of VIO: it held (braked) instead of flying blind, then went on.
-        for lo, hi in ((t["router_kill"], t["router_start"] + 10e9), (t["sim_kill"], t["sim_kill"] + 10e9)):
+        # The world server's restart also silenced its vehicle's MAVLink link, and the client may
+        # notice that first (0.5 s each): then the agent holds for the lost link.
+        for outage, lo, hi, why in (
+                ("router", t["router_kill"], t["router_start"] + 10e9, {"vio_stale"}),
+                ("world", t["sim_kill"], t["sim_kill"] + 10e9, {"vio_stale", "vehicle_link_lost"})):
             plans = [r for r in recs if r["kind"] == "plan" and lo <= r["t_ns"] <= hi]
-            assert any(p.get("reason") == "vio_stale" for p in plans), (name, lo)
+            seen = collections.Counter(f"{p.get('decision')}/{p.get('reason')}" for p in plans)
+            assert any(p.get("reason") in why for p in plans), (name, outage, dict(seen))
             assert any(p.get("decision") == "new" for p in plans), (name, "never planned again")
         # Presence went and came back with the router: the neighbour was forgotten, then rejoined.
         other = next(a for a in plan.agent_argv if a != name)
