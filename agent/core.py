@@ -748,8 +748,8 @@ class AgentCore:
         and once the alignment had corrected the estimate the vehicle flew that metre straight
         at its landing neighbour, to 0.50 m. Not while the vehicle is suspended: then the hold
         must stay where the reference was, to climb back to after :meth:`resume`; nor when the
-        VIO is stale (``measured_ok`` False): then the estimate is no measurement; nor where planning
-        could not go on from the brake's end (:meth:`_may_rest_from`).
+        VIO is stale (``measured_ok`` False): then the estimate is no measurement; nor where
+        planning could not go on from the brake's end (:meth:`_may_rest_from`).
         """
         active = self.active
         if active is None:
@@ -768,8 +768,8 @@ class AgentCore:
         A vehicle that a link loss's fail-safe let sink before the loss was noticed
         (tests/test_faults_e2e.py) must climb back to its reference, not rest down there: one
         caught at 0.46 m, sinking, braked to rest at 0.39 m; there the floor lay inside that
-        0.4 m clearance, every candidate failed the static check, and it turned in place for 75 s. Within the vehicle
-        radius of the floor, the earlier test here, it had held on the floor for 80 s."""
+        0.4 m clearance, every candidate failed the static check, and it turned in place for
+        75 s. With the vehicle radius alone (the test here before) it had held on the floor."""
         s = self.config.planner.safety
         rest = brake_trajectory(p_W, v_W, np.zeros(3), self.config.planner.limits)
         return bool(position_feasible(rest, s.half_spaces, s.vehicle_radius_m + s.depth_margin_m)[0])

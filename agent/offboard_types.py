@@ -100,8 +100,9 @@ class OffboardClientConfig:
     spent them replanning from the sinking estimate, down to where nothing was feasible
     (tests/test_faults_e2e.py). PX4 streams LOCAL_POSITION_NED at 30 Hz on the offboard link, so
     half a second without any frame is 15 missed position messages: a lost link, noticed before
-    the fail-safe begins. The rule is armed by telemetry other than heartbeats, so a vehicle
-    that sends heartbeats alone keeps the heartbeat rule only.
+    the fail-safe begins. Only fast telemetry arms the rule (8 frames within the timeout, with
+    such a stream asked for), so a vehicle that sends heartbeats or slow telemetry alone keeps
+    the heartbeat rule only.
     """
 
     url: str = "udpin:0.0.0.0:14540"
