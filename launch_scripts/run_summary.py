@@ -1,6 +1,8 @@
 """Summarise a run folder: the agents' records (``a*.jsonl``) and the world's truth (``sim.jsonl``).
 
-Per agent: whether it reached its goal (by its own estimate, as it decides), its final true
+Per agent: whether it reached its goal (by its own estimate, as it decides), how its flight
+ended (``goal``, ``max_duration``, ``stop``, ``failed: ...``) and how long it found nothing
+feasible (the first thing to read when it did not arrive), its final true
 distance to the goal (when it ended its flight by asking to land, else at the end), mean visible
 and covisible landmark counts while flying (ground truth), planning time p50/p99, its final
 alignment correction, messages received and dropped, and the closest approach to any other
@@ -62,7 +64,9 @@ def summarize(run_dir: str | Path) -> dict[str, Any]:
         min_sep = float(np.min(np.linalg.norm(p_true[:, i, None] - p_true[:, others], axis=2))) \
             if others and len(p_true) else float("inf")
         out_agents.append({
-            "agent": a, "reached_goal": reached, "landed": any(p.get("mode") == "landed" for p in phases),
+            "agent": a, "reached_goal": reached, "ended": _ending(phases),
+            "no_plan_s": _no_plan_s([r for r in recs if r["kind"] == "plan" and "t_ns" in r]),
+            "landed": any(p.get("mode") == "landed" for p in phases),
             "exit_code": end.get("code"), "final_error_m": final_err,
             "mean_visible": float(vis[flying].mean()) if flying.any() else float("nan"),
             "mean_covisible": float(covis[flying].mean()) if flying.any() else float("nan"),
@@ -78,6 +82,29 @@ def summarize(run_dir: str | Path) -> dict[str, Any]:
     return {"run_dir": str(run_dir), "world": world["name"] if world else None, "agents": out_agents,
             "min_separation_m": min((a["min_separation_m"] for a in out_agents), default=float("inf")),
             "landmarks": len(landmarks["seen_by"]) if landmarks else 0}
+
+
+def _ending(phases: list[dict]) -> str:
+    """How the flight ended: the reason of the last landing request, ``failed: <reason>``, or
+    ``none`` (the agent was still flying, or it was killed)."""
+    last = next((p for p in reversed(phases) if p.get("mode") in ("landing", "failed")), None)
+    if last is None:
+        return "none"
+    if last["mode"] == "failed":
+        return f"failed: {last.get('reason', 'vehicle')}"
+    return str(last.get("reason", "?"))
+
+
+def _no_plan_s(plans: list[dict], max_gap_s: float = 1.0) -> float:
+    """Seconds spent with nothing feasible: from each planning step that found no feasible
+    candidate to the next step (gaps capped at ``max_gap_s``: a killed or stalled process)."""
+    t = np.array([p["t_ns"] for p in plans], dtype=np.int64)
+    stuck = np.array([p.get("reason") == "no_feasible_candidate" for p in plans], dtype=bool)
+    if t.size < 2:
+        return 0.0
+    order = np.argsort(t, kind="stable")
+    gaps = np.minimum(np.diff(t[order]) * 1e-9, max_gap_s)
+    return float(gaps[stuck[order][:-1]].sum())
 
 
 def _flying_mask(phases: list[dict], frames: list[dict]) -> np.ndarray:
@@ -97,11 +124,12 @@ def _pair_sum(upper: list[int], i: int, n: int) -> int:
 
 
 def summary_table(summary: dict[str, Any]) -> Table:
-    t = Table("swarm run", ["agent", "reached goal", "final error m", "visible", "covisible", "plan p50 ms",
-                            "plan p99 ms", "overruns", "alignments", "correction m", "received", "dropped",
-                            "min separation m"])
+    t = Table("swarm run", ["agent", "reached goal", "ended", "no plan s", "final error m", "visible", "covisible",
+                            "plan p50 ms", "plan p99 ms", "overruns", "alignments", "correction m", "received",
+                            "dropped", "min separation m"])
     for a in summary["agents"]:
-        t.add(a["agent"], "yes" if a["reached_goal"] else "no", a["final_error_m"], a["mean_visible"],
+        t.add(a["agent"], "yes" if a["reached_goal"] else "no", a["ended"], a["no_plan_s"], a["final_error_m"],
+              a["mean_visible"],
               a["mean_covisible"], a["plan_p50_ms"], a["plan_p99_ms"], a["plan_overruns"], a["alignments"],
               a["correction_m"], a["messages_received"], a["messages_dropped"], a["min_separation_m"])
     return t

@@ -61,3 +61,36 @@ def test_sigkill_loses_nothing_that_was_written(tmp_path):
     records = list(read_records(path))
     assert len(records) >= 200
     assert [r["i"] for r in records] == list(range(len(records)))
+
+
+def test_the_launch_summary_says_how_each_flight_ended_and_how_long_nothing_was_feasible(tmp_path):
+    """What a user reads first when an agent did not arrive (the fault test's a1 once turned in
+    place for 75 s and landed at the time limit): the reason of its last landing request, and
+    the seconds from each step that found nothing feasible to the next step."""
+    from launch_scripts.run_summary import summarize, summary_table
+
+    s = 1_000_000_000
+    with RunRecord(tmp_path / "a0.jsonl") as rec:
+        rec.write("start", agent="a0", goal_W=[1.0, 0.0, 1.5])
+        rec.write("phase", mode="flying", t_ns=10 * s)
+        for k in range(10):  # steps 0.1 s apart; steps 3-6 found nothing, step 7 came 2 s late
+            t = 10 * s + k * s // 10 + (2 * s if k >= 7 else 0)
+            rec.write("plan", t_ns=t, duration_ms=5.0, decision="keep" if 3 <= k <= 6 else "new",
+                      reason="no_feasible_candidate" if 3 <= k <= 6 else None)
+        rec.write("phase", mode="landing", reason="max_duration", t_ns=15 * s)
+        rec.write("phase", mode="landed", t_ns=16 * s)
+    with RunRecord(tmp_path / "a1.jsonl") as rec:
+        rec.write("start", agent="a1", goal_W=[1.0, 0.0, 1.5])
+        rec.write("phase", mode="flying", t_ns=10 * s)
+        rec.write("phase", mode="failed", reason="vehicle landed on its own", t_ns=12 * s)
+    with RunRecord(tmp_path / "a2.jsonl") as rec:
+        rec.write("start", agent="a2", goal_W=[1.0, 0.0, 1.5])
+        rec.write("phase", mode="flying", t_ns=10 * s)
+    by = {a["agent"]: a for a in summarize(tmp_path)["agents"]}
+    assert by["a0"]["ended"] == "max_duration" and not by["a0"]["reached_goal"]
+    assert abs(by["a0"]["no_plan_s"] - (0.3 + 1.0)) < 1e-9  # three 0.1 s gaps, and the 2.1 s one capped at 1 s
+    assert by["a1"]["ended"] == "failed: vehicle landed on its own" and by["a1"]["no_plan_s"] == 0.0
+    assert by["a2"]["ended"] == "none"
+    table = summary_table(summarize(tmp_path))
+    assert table.columns[2:4] == ["ended", "no plan s"]
+    assert table.rows[0][2:4] == ["max_duration", by["a0"]["no_plan_s"]]
