@@ -723,13 +723,14 @@ class AgentCore:
                       measured_ok: bool = True, inputs: PlannerInputs | None = None):
         """The first part of every recovery: keep braking, or start a brake if moving (or still on a
         planned trajectory). Returns ``(proposal or None once at rest, (p_W, yaw_rad))`` of where the
-        recovery starts (:meth:`_recovery_state`); ``counter`` counts new brakes; ``inputs``: as
-        for :meth:`_brake_plan`."""
+        recovery starts (:meth:`_recovery_state`; while a brake runs on, its reference, since no
+        recovery starts then); ``counter`` counts new brakes; ``inputs``: as for :meth:`_brake_plan`."""
         active = self.active
-        p, v, a, yaw = self._recovery_state(now_ns, est, measured_ok)
         if active is not None and active.kind is PlanKind.BRAKE and now_ns < active.end_ns:
             record["decision"] = Decision.KEEP.value  # still braking
+            p, _, _, yaw = active.reference(now_ns)
             return PlanProposal(now_ns, Decision.KEEP, None, record, result), (p, yaw)
+        p, v, a, yaw = self._recovery_state(now_ns, est, measured_ok)
         if active is None or active.kind is PlanKind.PLANNED or float(np.linalg.norm(v)) > 0.05:
             new = self._brake_plan(now_ns, p, v, a, yaw, inputs, record)
             record["decision"] = Decision.BRAKE.value
