@@ -102,8 +102,10 @@ class BehaviourConfig:
     :meth:`agent.core.AgentCore.propose_plan`). ``max_retreat_s``: farther out, a retreat (best
     candidates that recede from the goal, e.g. after a recovery turn left the goal behind) is
     flown for at most this long; then the agent brakes and turns to face the goal likewise (0:
-    retreat without limit). ``facing_tolerance_rad``: facing the goal to within this, the agent
-    plans normally whatever the candidates' progress.
+    retreat without limit). Neither applies while the goal lies outside the camera's vertical
+    field of view (steeply below or above): no yaw shows it, and backing off does (see
+    :meth:`agent.core.AgentCore._should_face_goal`). ``facing_tolerance_rad``: facing the goal
+    to within this, the agent plans normally whatever the candidates' progress.
     ``max_clock_skew_s``: neighbours' messages stamped further ahead of this agent's clock are
     dropped (clocks are synchronised; a future stamp would shadow the sender's genuine messages).
     ``departed_hold_s``: a neighbour that leaves (or falls silent) mid-plan is avoided where its

@@ -88,6 +88,9 @@ from protocol.messages import (
 
 _LAND_SPEED_MPS = 0.7  # PX4's MPC_LAND_SPEED default: the descent announced while landing
 _VIO_HISTORY = 64  # VIO poses kept to pair depth images with the pose they were taken at
+# A goal this far inside the image's upper or lower edge counts as in view: the stops at it must
+# project into the image with some room (6 degrees: 0.1 m at 1 m).
+VERTICAL_VIEW_MARGIN_RAD = 0.1
 
 
 def position_sigma_m(pose_cov) -> float:
@@ -716,8 +719,25 @@ class AgentCore:
             return False
         if float(np.hypot(offset[0], offset[1])) <= b.goal_tolerance_m:
             return False  # straight above or below: facing it means nothing
+        if not self._goal_in_vertical_view(offset):
+            # Too steep below or above: no yaw brings it into view, so facing it cannot help,
+            # while a receding plan that backs off can (then the goal comes into view, and the
+            # stops at it can be checked). Table III, hallway, agnostic, seed 74: an agent 0.6 m
+            # above and 0.4 m beside its goal turned to face it, found nothing feasible, turned
+            # away, and had its receding plans replaced by the turn back, for 40 s.
+            return False
         to_goal = float(np.arctan2(offset[1], offset[0]))
         return abs(float(wrap_angle(to_goal - yaw_of(T_W_B[:3, :3])))) > b.facing_tolerance_rad
+
+    def _goal_in_vertical_view(self, offset_W: np.ndarray) -> bool:
+        """Whether a goal at ``offset_W`` (goal minus position, W, m) lies within the camera's
+        vertical field of view, less ``VERTICAL_VIEW_MARGIN_RAD``, at some yaw: its elevation
+        against the camera's pitch and the image's upper and lower half-angles."""
+        cam = self.config.planner.camera
+        elevation = float(np.arctan2(offset_W[2], np.hypot(offset_W[0], offset_W[1])))
+        up = float(np.arctan2(cam.cy_px, cam.fy_px)) - cam.pitch_down_rad
+        down = float(np.arctan2(cam.height_px - cam.cy_px, cam.fy_px)) + cam.pitch_down_rad
+        return -down + VERTICAL_VIEW_MARGIN_RAD <= elevation <= up - VERTICAL_VIEW_MARGIN_RAD
 
     def _come_to_rest(self, now_ns: int, est, record: dict, result: PlanResult | None, counter: str,
                       measured_ok: bool = True, inputs: PlannerInputs | None = None):

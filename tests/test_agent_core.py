@@ -53,6 +53,22 @@ class WallScene:
                           depth_m=np.full((48, 64), depth_m, np.float32))
 
 
+def box_depth(agent, T_W_B, stamp_ns, seq, lo, hi, max_range_m=10.0):
+    """A 64x48 depth image from inside the box ``lo..hi`` (W, m): each pixel's ray to the first wall."""
+    small = CAM.scaled(64, 48)
+    u, v = np.meshgrid(np.arange(64) + 0.5, np.arange(48) + 0.5)
+    rays_C = np.stack([(u - small.cx_px) / small.fx_px, (v - small.cy_px) / small.fy_px, np.ones_like(u)], axis=-1)
+    T_W_C = T_W_B @ CAM.T_B_C
+    d_W = rays_C @ T_W_C[:3, :3].T
+    o = T_W_C[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d_W > 0, (hi - o) / d_W, (lo - o) / d_W)  # per axis: the wall ahead along the ray
+    t = np.where(np.isfinite(t) & (t > 0), t, np.inf).min(axis=-1)  # z_C = 1 on the ray: t is the depth
+    depth = np.minimum(t, max_range_m).astype(np.float32)  # beyond the range: the range (as sim_world.depth)
+    return DepthImage(agent=agent, seq=seq, stamp_ns=stamp_ns, fx_px=small.fx_px, fy_px=small.fy_px,
+                      cx_px=small.cx_px, cy_px=small.cy_px, max_range_m=max_range_m, T_B_C=CAM.T_B_C, depth_m=depth)
+
+
 def pose(x, y, z, yaw=0.0):
     return make_transform(rot_z(yaw), [x, y, z])
 
@@ -443,6 +459,63 @@ def test_a_goal_below_the_view_is_reached_through_the_view_seen_on_the_way_in():
     # A failed VIO drifts too fast to place earlier views: the memory is cleared, not consulted.
     failed = first_plan(AgentConfig(), health=VioHealth.FAILED)
     assert not ends_at_goal(failed), failed.record
+
+
+def test_the_vertical_field_of_view_test_matches_the_image_edges():
+    """Closed form: the default camera (fy 320 px, cy 240 px of 480, no pitch) sees 36.87 degrees
+    up and down; the test keeps VERTICAL_VIEW_MARGIN_RAD inside that, and a pitched camera shifts it."""
+    from agent.core import VERTICAL_VIEW_MARGIN_RAD
+
+    core = AgentCore("a0", (1.0, 0.0, 1.0), AgentConfig(), rng=np.random.default_rng(0))
+    half = np.arctan2(240.0, 320.0)
+    for el, expected in ((0.0, True), (half - VERTICAL_VIEW_MARGIN_RAD - 1e-6, True),
+                         (half - VERTICAL_VIEW_MARGIN_RAD + 1e-6, False), (np.pi / 2 - 1e-3, False)):
+        for sign in (1.0, -1.0):
+            offset = np.array([np.cos(el), 0.0, sign * np.sin(el)]) * 0.7
+            assert core._goal_in_vertical_view(offset) is expected, (el, sign)
+    cam = replace(AgentConfig().planner.camera, pitch_down_rad=0.3)
+    pitched = AgentCore("a0", (1.0, 0.0, 1.0), AgentConfig(planner=replace(AgentConfig().planner, camera=cam)),
+                        rng=np.random.default_rng(0))
+    below = np.array([np.cos(half + 0.1), 0.0, -np.sin(half + 0.1)])
+    assert not core._goal_in_vertical_view(below) and pitched._goal_in_vertical_view(below)
+    above = np.array([np.cos(half - 0.2), 0.0, np.sin(half - 0.2)])
+    assert core._goal_in_vertical_view(above) and not pitched._goal_in_vertical_view(above)
+
+
+def test_an_agent_above_a_goal_out_of_view_backs_off_until_it_sees_the_goal(monkeypatch):
+    """0.63 m above and 0.42 m beside its goal (56 degrees below the horizontal: out of view at
+    every yaw), with no earlier view of it (Table III, hallway, agnostic, seed 74: a VIO failure
+    had cleared them): facing the goal cannot help, so the receding plans that back off are
+    flown until the goal is in view; then the agent turns to it and stops there. With the turn
+    to the goal forced as before, it turned in place until the time limit."""
+    from agent.view_memory import ViewMemoryConfig
+
+    cfg = AgentConfig(views=ViewMemoryConfig(horizon_s=0.0))
+    # A corridor 3 m wide, its end 2 m ahead; the goal 0.42 m towards the near side wall (0.88 m
+    # beyond it) and 0.63 m down: facing it, the wall is 1.3 m away and nothing fits.
+    lo, hi = np.array([-12.0, -1.7, 0.0]), np.array([2.0, 1.3, 3.0])
+
+    def fly(steps=200):
+        scene = WallScene()
+        core = flying_core(scene, goal=(0.0, 0.42, 0.87), config=cfg)
+        decisions = []
+        for k in range(steps):
+            t = 2 * S + k * S // 10
+            p, v, _, yaw = core.active.reference(t)
+            core.on_vio(scene.vio("a0", pose(*p, yaw), t, 1 + k, v_W=v), t)
+            core.on_depth(box_depth("a0", pose(*p, yaw), t, 1 + k, lo, hi), t)
+            prop = core.propose_plan(t)
+            core.commit(prop)
+            decisions.append(prop.decision)
+            if core.mode is AgentMode.HOVER:
+                break
+        return core, decisions
+
+    core, decisions = fly()
+    assert core.mode is AgentMode.HOVER, decisions
+    monkeypatch.setattr(AgentCore, "_goal_in_vertical_view", lambda self, offset: True)
+    core_old, decisions_old = fly()
+    assert core_old.mode is not AgentMode.HOVER, decisions_old
 
 
 def test_a_retreat_from_a_far_goal_is_bounded_then_the_agent_faces_the_goal():
