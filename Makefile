@@ -16,7 +16,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check agent protocol sim_world launch_scripts tests
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q --durations=25
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check agent protocol sim_world launch_scripts tests
