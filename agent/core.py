@@ -93,6 +93,11 @@ _VIO_HISTORY = 64  # VIO poses kept to pair depth images with the pose they were
 VERTICAL_VIEW_MARGIN_RAD = 0.1
 
 
+def _steepness(offset_W: np.ndarray) -> float:
+    """``|elevation|`` (rad) of a point at ``offset_W`` (W, m) from the horizontal plane."""
+    return abs(float(np.arctan2(offset_W[2], np.hypot(offset_W[0], offset_W[1]))))
+
+
 def position_sigma_m(pose_cov) -> float:
     """The RMS standard deviation (m) of the position part of a 6x6 pose covariance ``[rho, phi]``.
 
@@ -623,7 +628,7 @@ class AgentCore:
                 self._retreat_since_ns = None
             elif self._retreat_since_ns is None:
                 self._retreat_since_ns = now_ns
-            if retreating and self._should_face_goal(p_est, T_W_B, now_ns):
+            if retreating and self._should_face_goal(p_est, T_W_B, now_ns, result.trajectory.final_state()[0][0]):
                 return self._face_goal(now_ns, est, record, result)
             if current is not None and best <= current + b.switch_margin:
                 record.update(decision=Decision.KEEP.value, current_total=current)
@@ -703,7 +708,8 @@ class AgentCore:
         self.counters["recovery_turns"] += 1
         return PlanProposal(now_ns, Decision.TURN, new, record, result)
 
-    def _should_face_goal(self, p_est: np.ndarray, T_W_B: np.ndarray, now_ns: int) -> bool:
+    def _should_face_goal(self, p_est: np.ndarray, T_W_B: np.ndarray, now_ns: int,
+                          plan_end_W: np.ndarray | None = None) -> bool:
         """Not facing the goal, while the best candidate recedes from it: near the goal, or after
         retreating for ``max_retreat_s``. Candidates end in the camera's view, and a stop at a
         goal out of view fails the depth check, so an agent that passes its goal (or arrives
@@ -719,12 +725,15 @@ class AgentCore:
             return False
         if float(np.hypot(offset[0], offset[1])) <= b.goal_tolerance_m:
             return False  # straight above or below: facing it means nothing
-        if not self._goal_in_vertical_view(offset):
+        if not self._goal_in_vertical_view(offset) and (
+                plan_end_W is None or _steepness(self.goal_W - plan_end_W) < _steepness(offset)):
             # Too steep below or above: no yaw brings it into view, so facing it cannot help,
             # while a receding plan that backs off can (then the goal comes into view, and the
             # stops at it can be checked). Table III, hallway, agnostic, seed 74: an agent 0.6 m
             # above and 0.4 m beside its goal turned to face it, found nothing feasible, turned
-            # away, and had its receding plans replaced by the turn back, for 40 s.
+            # away, and had its receding plans replaced by the turn back, for 40 s. Only a plan
+            # whose end sees the goal less steeply, though: one that climbs away from a goal
+            # below brings it no nearer to the view.
             return False
         to_goal = float(np.arctan2(offset[1], offset[0]))
         return abs(float(wrap_angle(to_goal - yaw_of(T_W_B[:3, :3])))) > b.facing_tolerance_rad

@@ -482,6 +482,19 @@ def test_the_vertical_field_of_view_test_matches_the_image_edges():
     assert core._goal_in_vertical_view(above) and not pitched._goal_in_vertical_view(above)
 
 
+def test_near_a_steep_goal_only_plans_that_see_it_less_steeply_replace_the_turn_to_it():
+    """Facing away from a goal 0.6 m below and 0.3 m ahead (63 degrees down, out of view): a
+    receding plan that ends 1.1 m out at the same height (29 degrees) is flown; one that ends
+    higher (68 degrees) is not, and the agent turns to the goal as it would for a goal in view."""
+    core = AgentCore("a0", (0.3, 0.0, 0.9), AgentConfig(), rng=np.random.default_rng(0))
+    p, T_W_B = np.array([0.0, 0.0, 1.5]), pose(0.0, 0.0, 1.5, np.pi)
+    assert not core._should_face_goal(p, T_W_B, S, np.array([-0.8, 0.0, 1.5]))
+    assert core._should_face_goal(p, T_W_B, S, np.array([-0.3, 0.0, 2.4]))
+    assert not core._should_face_goal(p, T_W_B, S)  # no plan to judge: steep is enough
+    level = AgentCore("a0", (1.5, 0.0, 1.2), AgentConfig(), rng=np.random.default_rng(0))
+    assert level._should_face_goal(p, T_W_B, S, np.array([-0.8, 0.0, 1.5]))  # in view: turn to it
+
+
 def test_an_agent_above_a_goal_out_of_view_backs_off_until_it_sees_the_goal(monkeypatch):
     """0.63 m above and 0.42 m beside its goal (56 degrees below the horizontal: out of view at
     every yaw), with no earlier view of it (Table III, hallway, agnostic, seed 74: a VIO failure
