@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -52,6 +53,8 @@ from protocol.errors import ConfigError
 
 WORLDS = ("room", "hallway", "outdoor")
 METHODS = ("agnostic", "aware")
+FULL_RUNS = 100  # per world and method: the paper's protocol
+TARGET_MIN = 30.0  # the full table's time target on a 2-core machine (the evaluation issue)
 # The paper's Table III (mean over 100 runs): visible, covisible, error A, error B.
 PAPER = {
     ("room", "agnostic"): (149, 18, 0.52, 0.56), ("room", "aware"): (169, 30, 0.80, 0.56),
@@ -131,6 +134,9 @@ def run(args: argparse.Namespace) -> BenchReport:
             failures.append({"world": task.world, "seed": task.seed, "label": task.label, "error": o.error})
     folder.save_raw(runs)
     report = summarize(runs, info["worlds"], info)
+    note = time_note(len(tasks), (time.perf_counter() - folder.t0) / 60.0, info)
+    if note:
+        report.notes.append(note)
     if failures:
         report.notes.append(f"{len(failures)} runs failed to execute and are excluded (see results.json 'failures')")
     figures(folder, runs, info["worlds"])
@@ -139,6 +145,17 @@ def run(args: argparse.Namespace) -> BenchReport:
                  extra={"failures": failures})
     report.notes.append(f"run folder: {folder.path}")
     return report
+
+
+def time_note(n_flights: int, minutes: float, info: dict[str, Any]) -> str | None:
+    """The table's line on its time target, for the full protocol only (every world,
+    ``FULL_RUNS`` runs, 100 candidates): met or MISSED, as measured; None otherwise."""
+    full = (sorted(info["worlds"]) == sorted(WORLDS) and info["runs_per_setting"] == FULL_RUNS
+            and info["candidates"] == 100)
+    if not full:
+        return None
+    verdict = "met" if minutes <= TARGET_MIN else "MISSED"
+    return f"time: {n_flights} flights in {minutes:.1f} min, target {TARGET_MIN:.0f} min: {verdict}"
 
 
 def _group(runs: list[dict], world: str, method: str) -> list[dict]:

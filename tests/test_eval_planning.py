@@ -7,7 +7,7 @@ import json
 import pytest
 
 from launch_scripts.cli import main as cli_main
-from launch_scripts.eval_planning import PAPER, agent_config, summarize, time_limit_s
+from launch_scripts.eval_planning import PAPER, agent_config, summarize, time_limit_s, time_note
 
 
 @pytest.fixture(scope="module")
@@ -87,3 +87,13 @@ def test_protocol_settings_are_the_papers():
         assert c.loops.plan_period_s == 0.1
     assert time_limit_s("room") == round(20 + 2 * (9.0**2 + 3.0**2) ** 0.5)
     assert set(PAPER) == {(w, m) for w in ("room", "hallway", "outdoor") for m in ("agnostic", "aware")}
+
+
+def test_the_full_table_states_its_time_target_and_a_partial_run_does_not():
+    full = {"worlds": ["room", "hallway", "outdoor"], "runs_per_setting": 100, "candidates": 100}
+    assert time_note(600, 38.4, full) == "time: 600 flights in 38.4 min, target 30 min: MISSED"
+    assert time_note(600, 29.96, full).endswith("target 30 min: met")
+    assert time_note(600, 30.04, full).endswith("MISSED")  # as measured: 30.0 when rounded, over the target
+    assert time_note(30, 2.0, dict(full, runs_per_setting=5)) is None
+    assert time_note(200, 10.0, dict(full, worlds=["room"])) is None
+    assert time_note(600, 20.0, dict(full, candidates=50)) is None
