@@ -93,9 +93,9 @@ _VIO_HISTORY = 64  # VIO poses kept to pair depth images with the pose they were
 VERTICAL_VIEW_MARGIN_RAD = 0.1
 
 
-def _steepness(offset_W: np.ndarray) -> float:
-    """``|elevation|`` (rad) of a point at ``offset_W`` (W, m) from the horizontal plane."""
-    return abs(float(np.arctan2(offset_W[2], np.hypot(offset_W[0], offset_W[1]))))
+def _elevation(offset_W: np.ndarray) -> float:
+    """Elevation (rad, up positive) of a point at ``offset_W`` (W, m) above the horizontal plane."""
+    return float(np.arctan2(offset_W[2], np.hypot(offset_W[0], offset_W[1])))
 
 
 def position_sigma_m(pose_cov) -> float:
@@ -628,7 +628,7 @@ class AgentCore:
                 self._retreat_since_ns = None
             elif self._retreat_since_ns is None:
                 self._retreat_since_ns = now_ns
-            if retreating and self._should_face_goal(p_est, T_W_B, now_ns, result.trajectory.final_state()[0][0]):
+            if retreating and self._should_face_goal(p_est, T_W_B, now_ns, result.trajectory):
                 return self._face_goal(now_ns, est, record, result)
             if current is not None and best <= current + b.switch_margin:
                 record.update(decision=Decision.KEEP.value, current_total=current)
@@ -709,13 +709,14 @@ class AgentCore:
         return PlanProposal(now_ns, Decision.TURN, new, record, result)
 
     def _should_face_goal(self, p_est: np.ndarray, T_W_B: np.ndarray, now_ns: int,
-                          plan_end_W: np.ndarray | None = None) -> bool:
+                          plan: MinJerkTrajectory | None = None) -> bool:
         """Not facing the goal, while the best candidate recedes from it: near the goal, or after
         retreating for ``max_retreat_s``. Candidates end in the camera's view, and a stop at a
         goal out of view fails the depth check, so an agent that passes its goal (or arrives
         beside it) would otherwise circle it with candidates that recede from it; farther out, an
         agent whose recovery turn left the goal behind (a blocked corner) would otherwise fly the
-        least receding candidates all the way back."""
+        least receding candidates all the way back. ``plan``: the receding best candidate (one
+        trajectory), whose end decides near a goal outside the vertical field of view."""
         b = self.config.behaviour
         offset = self.goal_W - p_est
         near = bool(b.goal_approach_radius_m) and float(np.linalg.norm(offset)) <= b.goal_approach_radius_m
@@ -726,7 +727,7 @@ class AgentCore:
         if float(np.hypot(offset[0], offset[1])) <= b.goal_tolerance_m:
             return False  # straight above or below: facing it means nothing
         if not self._goal_in_vertical_view(offset) and (
-                plan_end_W is None or _steepness(self.goal_W - plan_end_W) < _steepness(offset)):
+                plan is None or abs(_elevation(self.goal_W - plan.final_state()[0][0])) < abs(_elevation(offset))):
             # Too steep below or above: no yaw brings it into view, so facing it cannot help,
             # while a receding plan that backs off can (then the goal comes into view, and the
             # stops at it can be checked). Table III, hallway, agnostic, seed 74: an agent 0.6 m
@@ -743,7 +744,7 @@ class AgentCore:
         vertical field of view, less ``VERTICAL_VIEW_MARGIN_RAD``, at some yaw: its elevation
         against the camera's pitch and the image's upper and lower half-angles."""
         cam = self.config.planner.camera
-        elevation = float(np.arctan2(offset_W[2], np.hypot(offset_W[0], offset_W[1])))
+        elevation = _elevation(offset_W)
         up = float(np.arctan2(cam.cy_px, cam.fy_px)) - cam.pitch_down_rad
         down = float(np.arctan2(cam.height_px - cam.cy_px, cam.fy_px)) + cam.pitch_down_rad
         return -down + VERTICAL_VIEW_MARGIN_RAD <= elevation <= up - VERTICAL_VIEW_MARGIN_RAD

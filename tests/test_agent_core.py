@@ -488,11 +488,16 @@ def test_near_a_steep_goal_only_plans_that_see_it_less_steeply_replace_the_turn_
     higher (68 degrees) is not, and the agent turns to the goal as it would for a goal in view."""
     core = AgentCore("a0", (0.3, 0.0, 0.9), AgentConfig(), rng=np.random.default_rng(0))
     p, T_W_B = np.array([0.0, 0.0, 1.5]), pose(0.0, 0.0, 1.5, np.pi)
-    assert not core._should_face_goal(p, T_W_B, S, np.array([-0.8, 0.0, 1.5]))
-    assert core._should_face_goal(p, T_W_B, S, np.array([-0.3, 0.0, 2.4]))
+
+    def plan_to(end):
+        z = np.zeros(3)
+        return MinJerkTrajectory.from_boundary(p, z, z, np.array(end), 1.5, vf=z, af=z)
+
+    assert not core._should_face_goal(p, T_W_B, S, plan_to([-0.8, 0.0, 1.5]))
+    assert core._should_face_goal(p, T_W_B, S, plan_to([-0.3, 0.0, 2.4]))
     assert not core._should_face_goal(p, T_W_B, S)  # no plan to judge: steep is enough
     level = AgentCore("a0", (1.5, 0.0, 1.2), AgentConfig(), rng=np.random.default_rng(0))
-    assert level._should_face_goal(p, T_W_B, S, np.array([-0.8, 0.0, 1.5]))  # in view: turn to it
+    assert level._should_face_goal(p, T_W_B, S, plan_to([-0.8, 0.0, 1.5]))  # in view: turn to it
 
 
 def test_an_agent_above_a_goal_out_of_view_backs_off_until_it_sees_the_goal(monkeypatch):
