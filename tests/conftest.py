@@ -12,14 +12,18 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_REFERENCE = REPO.parent / "shared" / "reference"
 
 
-@pytest.fixture(scope="session", autouse=True)
-def compiled_kernels():
-    """Compile (or load) every numba kernel once, before any test, so that the processes the
-    tests start find them in the on-disk cache instead of compiling them at the same time."""
-    from agent.agent_config import AgentConfig
-    from agent.warmup import warm_up
+def pytest_configure(config: pytest.Config) -> None:
+    """Compile (or load) every numba kernel once, before any test, so that the processes the tests
+    start find them in the on-disk cache instead of compiling them at the same time. The agent's
+    two halves and the simulator's kernels compile in separate processes side by side (about 30 s
+    on a fresh clone instead of 55 s). Only in the main pytest process: pytest-xdist's workers
+    start after it and load from the cache."""
+    if hasattr(config, "workerinput") or config.option.collectonly:
+        return
+    from agent.warmup import agent_parts, warm_up_in_parallel
+    from sim_world.dynamics_kernel import warm_up as warm_up_sim
 
-    warm_up(AgentConfig())
+    warm_up_in_parallel([*agent_parts(), warm_up_sim], jobs=2)
 
 
 @pytest.fixture
