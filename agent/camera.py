@@ -10,7 +10,8 @@ looks along the body x axis, optionally pitched down by ``pitch_down_rad``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -46,7 +47,13 @@ class CameraConfig:
 
     @property
     def T_B_C(self) -> np.ndarray:
-        """Camera pose in the body, ``(4, 4)``. Pitching down rotates about the body y axis."""
+        """Camera pose in the body, ``(4, 4)``, a fresh array. Pitching down rotates about the body y axis."""
+        return self._T_B_C.copy()
+
+    @functools.cached_property
+    def _T_B_C(self) -> np.ndarray:
+        # Built once per configuration (a frozen one): the planner and the simulator ask for it
+        # several times per frame.
         return make_transform(rot_y(self.pitch_down_rad) @ R_B_C_FORWARD, self.mount_position_B_m)
 
     @property
@@ -57,17 +64,8 @@ class CameraConfig:
     def scaled(self, width_px: int, height_px: int) -> CameraConfig:
         """The same camera resampled to another image size (for example the depth image)."""
         sx, sy = width_px / self.width_px, height_px / self.height_px
-        return CameraConfig(
-            **{
-                **self.__dict__,
-                "fx_px": self.fx_px * sx,
-                "fy_px": self.fy_px * sy,
-                "cx_px": self.cx_px * sx,
-                "cy_px": self.cy_px * sy,
-                "width_px": width_px,
-                "height_px": height_px,
-            }
-        )
+        return replace(self, fx_px=self.fx_px * sx, fy_px=self.fy_px * sy, cx_px=self.cx_px * sx,
+                       cy_px=self.cy_px * sy, width_px=width_px, height_px=height_px)
 
     def project(self, p_C: np.ndarray) -> np.ndarray:
         """Pixel coordinates ``(..., 2)`` of points ``p_C`` ``(..., 3)``; z must be positive."""

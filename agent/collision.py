@@ -44,6 +44,7 @@ import numpy as np
 
 from agent import collision_kernel as _kernel
 from agent.feasibility import max_speed
+from agent.geometry import row_norm
 from agent.information import camera_point
 from agent.jit import HAVE_NUMBA
 from agent.point_grid import PointGrid
@@ -253,7 +254,7 @@ def start_ball(view: DepthView, pts_W: np.ndarray, p_start_W, radius_m: float, s
     seen from ``p_start_W`` (the image's columns, at any height: above and below, the floor and
     ceiling half-spaces and the depth check bound the path, as for the body's footprint)."""
     d = pts_W - np.asarray(p_start_W, dtype=float)
-    dist = np.linalg.norm(d, axis=-1)
+    dist = row_norm(d, axis=-1)
     _, fx, _, cx, _, (_, w) = view._lookup
     d_C = d @ view.T_W_C[:3, :3]  # directions in C (x right, z forward)
     x, z = d_C[..., 0], d_C[..., 2]
@@ -347,7 +348,7 @@ def neighbour_separation(traj: MinJerkTrajectory, nb_traj: MinJerkTrajectory, st
     t = (np.arange(owner.size) - first[owner]) / (counts[owner] - 1) * horizon[owner]  # time from now
     p = _clamped_positions(traj, owner, t)
     q = _clamped_positions(nb_traj, np.zeros_like(owner), t - start[owner])
-    d = np.linalg.norm(p - q, axis=1)
+    d = row_norm(p - q, axis=1)
     step = v_rel * horizon / (counts - 1)
     pair = 0.5 * (d[:-1] + d[1:] - step[owner[:-1]])
     pair[owner[:-1] != owner[1:]] = np.inf  # no interval between two candidates' samples

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.geometry import row_norm
 from agent.poly_roots import roots_in_interval
 from agent.primitives import MinJerkTrajectory
 from protocol.config import require
@@ -125,16 +126,16 @@ class DynamicLimits:
 
 def thrust(traj: MinJerkTrajectory, t, gravity_W=GRAVITY_W) -> np.ndarray:
     """Mass-normalised thrust ``|a(t) - g|`` (m/s^2); shape of ``traj.position(t)`` without the last axis."""
-    return np.linalg.norm(traj.acceleration(t) - gravity_W, axis=-1)
+    return row_norm(traj.acceleration(t) - gravity_W, axis=-1)
 
 
 def thrust_direction_rate_norm(traj: MinJerkTrajectory, t, gravity_W=GRAVITY_W) -> np.ndarray:
     """``|d/dt (a - g)/|a - g||`` = ``|j - n (n . j)| / |a - g|`` (rad/s): the body rate without yaw."""
     f = traj.acceleration(t) - gravity_W
     j = traj.jerk(t)
-    fn = np.linalg.norm(f, axis=-1, keepdims=True)
+    fn = row_norm(f, axis=-1, keepdims=True)
     n = f / fn
-    return np.linalg.norm(j - n * np.sum(n * j, axis=-1, keepdims=True), axis=-1) / fn[..., 0]
+    return row_norm(j - n * np.sum(n * j, axis=-1, keepdims=True), axis=-1) / fn[..., 0]
 
 
 def _poly_acc(c, t):
@@ -153,8 +154,8 @@ def _section_verdicts(coef, t1, t2, limits: DynamicLimits, gravity_W) -> np.ndar
     tt1, tt2 = t1[:, None], t2[:, None]
     acc1 = _poly_acc(coef, tt1)
     acc2 = _poly_acc(coef, tt2)
-    f1 = np.linalg.norm(acc1 - gravity_W, axis=1)
-    f2 = np.linalg.norm(acc2 - gravity_W, axis=1)
+    f1 = row_norm(acc1 - gravity_W, axis=1)
+    f2 = row_norm(acc2 - gravity_W, axis=1)
 
     # Interior extrema of the acceleration: roots of jerk = alpha/2 t^2 + beta t + gamma.
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -392,7 +393,7 @@ def _plane_distances(traj: MinJerkTrajectory, points_W, normals) -> tuple[np.nda
     """``(minimum over [0, T], value at t = 0)`` of the signed plane distances, each ``(n, m)``."""
     P = np.atleast_2d(np.asarray(points_W, dtype=float))
     N = np.atleast_2d(np.asarray(normals, dtype=float))
-    N = N / np.linalg.norm(N, axis=1, keepdims=True)
+    N = N / row_norm(N, axis=1, keepdims=True)
     n, m = traj.n, P.shape[0]
     proj = lambda x: x @ N.T  # noqa: E731  (n, 3) -> (n, m)
     # d'(t) = v(t).n = c0 + c1 t + c2 t^2 + c3 t^3 + c4 t^4

@@ -22,6 +22,13 @@ import numpy as np
 _SMALL_ANGLE = 1e-5
 
 
+def row_norm(x: np.ndarray, axis: int = -1, keepdims: bool = False) -> np.ndarray:
+    """Euclidean norms along ``axis`` of a float array: ``np.linalg.norm(x, axis=axis)``'s
+    arithmetic exactly (the same products and the same reduction), without its argument
+    handling, which costs more than the work on the few-element rows of the hot paths."""
+    return np.sqrt(np.add.reduce(x * x, axis=axis, keepdims=keepdims))
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """Skew-symmetric matrix ``S(v)`` with ``S(v) @ w == cross(v, w)``. ``(..., 3) -> (..., 3, 3)``."""
     v = np.asarray(v, dtype=float)
@@ -58,7 +65,7 @@ def angle_coefficients(theta: np.ndarray):
 def so3_exp(phi: np.ndarray) -> np.ndarray:
     """Rodrigues' formula: rotation vector (rad) to rotation matrix. ``(..., 3) -> (..., 3, 3)``."""
     phi = np.asarray(phi, dtype=float)
-    theta = np.linalg.norm(phi, axis=-1)[..., None, None]
+    theta = row_norm(phi)[..., None, None]
     A, B, _ = angle_coefficients(theta)
     S = skew(phi)
     return np.eye(3) + A * S + B * (S @ S)
@@ -74,7 +81,7 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     cos_theta = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
     w = unskew(R)  # = sin(theta) * axis
     # atan2 stays well conditioned near 0 and pi, where arccos loses half the digits.
-    theta = np.arctan2(np.linalg.norm(w, axis=-1), cos_theta)
+    theta = np.arctan2(row_norm(w), cos_theta)
     small = theta < _SMALL_ANGLE
     sin_theta = np.sin(theta)
     # Generic branch: phi = theta / sin(theta) * w.
@@ -99,7 +106,7 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
     """Left Jacobian ``J_l(phi) = I + B S + C S^2`` of SO(3). ``(..., 3) -> (..., 3, 3)``."""
     phi = np.asarray(phi, dtype=float)
-    theta = np.linalg.norm(phi, axis=-1)[..., None, None]
+    theta = row_norm(phi)[..., None, None]
     _, B, C = angle_coefficients(theta)
     S = skew(phi)
     return np.eye(3) + B * S + C * (S @ S)
@@ -108,7 +115,7 @@ def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
 def so3_left_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     """Inverse left Jacobian ``I - S/2 + D S^2`` with ``D = (1 - A/(2B)) / t^2``."""
     phi = np.asarray(phi, dtype=float)
-    theta = np.linalg.norm(phi, axis=-1)[..., None, None]
+    theta = row_norm(phi)[..., None, None]
     A, B, _ = angle_coefficients(theta)
     small = theta < _SMALL_ANGLE
     t2 = np.where(small, 1.0, theta * theta)

@@ -77,6 +77,11 @@ class _State:
     n_updates: int
 
 
+def _frozen(a: object) -> bool:
+    """A read-only array (as messages hold them): its identity stands for its content."""
+    return isinstance(a, np.ndarray) and not a.flags.writeable
+
+
 def psd_part(C: np.ndarray) -> np.ndarray:
     """The positive semi-definite part of a symmetric matrix (negative eigenvalues set to zero)."""
     w, V = np.linalg.eigh(0.5 * (C + C.T))
@@ -105,6 +110,7 @@ class PersistentCorrection:
         P0 = np.diag([c.initial_sigma_m**2] * 3 + [c.initial_sigma_rad**2] * 3)
         T = np.eye(4) if T_W_V is None else np.array(T_W_V, dtype=float)
         self._state = _State(T, P0, np.zeros((6, 6)), None, 0)
+        self._memo: tuple | None = None  # the last pose_in_world: (state, T_V_B, vio_cov, stamp_ns, T_W_B, cov)
 
     @property
     def T_W_V(self) -> np.ndarray:
@@ -132,6 +138,13 @@ class PersistentCorrection:
         ``stamp_ns`` (the VIO pose's time) is needed only for process noise.
         """
         st = self._state
+        memo = self._memo
+        # The agent asks for the same VIO pose several times per VIO frame (the estimate, its
+        # map, its published pose): a frame's read-only message arrays, the same state and stamp
+        # give the same answer, which is kept (an eigendecomposition per call is most of the work).
+        if (memo is not None and memo[0] is st and memo[1] is T_V_B and memo[2] is vio_cov
+                and memo[3] == stamp_ns):
+            return memo[4].copy(), memo[5].copy()
         T_W_B = st.T_W_V @ np.asarray(T_V_B, dtype=float)
         Ad = se3_adjoint(st.T_W_V)
         dvio = psd_part(np.asarray(vio_cov, dtype=float) - st.vio_cov_ref)
@@ -140,7 +153,10 @@ class PersistentCorrection:
             c = self.config
             dt = (stamp_ns - st.stamp_ns) * 1e-9
             cov = cov + dt * np.diag([c.process_noise_m_per_sqrt_s**2] * 3 + [c.process_noise_rad_per_sqrt_s**2] * 3)
-        return T_W_B, 0.5 * (cov + cov.T)
+        cov = 0.5 * (cov + cov.T)
+        if _frozen(T_V_B) and _frozen(vio_cov):
+            self._memo = (st, T_V_B, vio_cov, stamp_ns, T_W_B, cov)
+        return T_W_B.copy(), cov.copy()
 
     def update(self, xi: np.ndarray, posterior_cov: np.ndarray, *, vio_cov: np.ndarray, stamp_ns: int) -> None:
         """Apply a solved correction.

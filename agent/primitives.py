@@ -220,8 +220,9 @@ class MinJerkTrajectory:
     def concatenate(cls, batches) -> MinJerkTrajectory:
         """One batch holding the trajectories of ``batches`` in order."""
         batches = list(batches)
-        return cls(*(np.concatenate([getattr(b, f) for b in batches]) for f in
-                     ("p0", "v0", "a0", "alpha", "beta", "gamma", "duration_s")))
+        # Rows of valid batches are valid: no checks (the planner joins batches every step).
+        return cls._validated(*(np.concatenate([getattr(b, f) for b in batches]) for f in
+                                ("p0", "v0", "a0", "alpha", "beta", "gamma", "duration_s")))
 
     def tail(self, t0_s) -> MinJerkTrajectory:
         """The remaining part after ``t0_s`` (scalar or ``(n,)``, ``0 <= t0 < T``), re-timed to start at 0.
@@ -235,7 +236,8 @@ class MinJerkTrajectory:
         p, v, a = self.position(c)[:, 0], self.velocity(c)[:, 0], self.acceleration(c)[:, 0]
         gamma = self.gamma + self.beta * c + 0.5 * self.alpha * c * c
         beta = self.beta + self.alpha * c
-        return MinJerkTrajectory(p, v, a, self.alpha.copy(), beta, gamma, self.duration_s - t0)
+        # The same (valid) polynomials, shifted, with positive remaining durations: no checks.
+        return MinJerkTrajectory._validated(p, v, a, self.alpha.copy(), beta, gamma, self.duration_s - t0)
 
     def moved(self, T_new_old) -> MinJerkTrajectory:
         """The same trajectories seen through the rigid change of frame ``T_new_old`` (4x4):
@@ -264,7 +266,9 @@ class MinJerkTrajectory:
     @functools.cached_property
     def _taylor(self) -> np.ndarray:
         """``(n, 6, 3)``: the derivatives 0..5 at t = 0 (p0, v0, a0, gamma, beta, alpha)."""
-        taylor = np.stack([self.p0, self.v0, self.a0, self.gamma, self.beta, self.alpha], axis=1)
+        taylor = np.empty((self.n, 6, 3))  # filled row by row: np.stack's generality costs more here
+        for k, row in enumerate((self.p0, self.v0, self.a0, self.gamma, self.beta, self.alpha)):
+            taylor[:, k] = row
         taylor.flags.writeable = False
         return taylor
 

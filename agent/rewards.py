@@ -39,6 +39,7 @@ import numpy as np
 from agent.attitude import PoseSamples
 from agent.camera import CameraConfig
 from agent.feature_grid import build_grid, single_cell
+from agent.geometry import row_norm
 from agent.information import (
     camera_point,
     image_velocity,
@@ -100,8 +101,8 @@ class PerceptionConfig:
 def goal_reward(traj: MinJerkTrajectory, goal_W) -> np.ndarray:
     """``R_goal`` (m/s) of every trajectory, ``(n,)``."""
     g = np.asarray(goal_W, dtype=float)
-    start = np.linalg.norm(g - traj.p0, axis=1)
-    end = np.linalg.norm(g - traj.final_state()[0], axis=1)
+    start = row_norm(g - traj.p0, axis=1)
+    end = row_norm(g - traj.final_state()[0], axis=1)
     return (start - end) / traj.duration_s
 
 

@@ -31,6 +31,7 @@ import numpy as np
 
 from agent.agent_config import AgentConfig, with_geofence
 from agent.core import AgentCore
+from agent.geometry import row_norm
 from protocol.config import require
 from protocol.messages import AgentMode, FeatureMap, TrajectoryPlan
 from sim_world.dynamics import Setpoint
@@ -225,7 +226,7 @@ def _min_separation(world: World) -> float:
     if world.n < 2:
         return float("inf")
     p = world.fleet.p
-    d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
+    d = row_norm(p[:, None, :] - p[None, :, :], axis=2)
     return float(d[np.triu_indices(world.n, 1)].min())
 
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.camera import CameraConfig
-from agent.geometry import invert_transform, make_transform
+from agent.geometry import invert_transform, make_transform, row_norm
 from protocol.config import require
 from protocol.keys import validate_ident
 from protocol.messages import DepthImage, GroundTruth, VioEstimate, VioHealth
@@ -117,7 +117,7 @@ class FrameTruth:
     @property
     def position_error_m(self) -> np.ndarray:
         """``|p_true - p_est|`` per vehicle, ``(n,)``."""
-        return np.linalg.norm(self.T_W_B[:, :3, 3] - self.T_W_B_est[:, :3, 3], axis=1)
+        return row_norm(self.T_W_B[:, :3, 3] - self.T_W_B_est[:, :3, 3], axis=1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -357,7 +357,7 @@ class World:
         # 1-Lipschitz, so a vehicle that moved less than its certified clearance since the last
         # evaluation is not closer than the radius now (see _certify_clearance). When any may
         # be, all are evaluated together, the same call as without the skip (the same values).
-        if not (np.linalg.norm(p - self._clear_p, axis=1) < self._clear_m)[~self.collided].all():
+        if not (row_norm(p - self._clear_p, axis=1) < self._clear_m)[~self.collided].all():
             d = self.env.scene.signed_distance(p, cutoff_m=radius + _COLLISION_CUTOFF_M)
             self._certify_clearance(p, d)
             hit = (d < radius) & ~self.collided
@@ -425,7 +425,7 @@ class World:
                 depth_msgs.append(self.depth.message(agent, seq, stamp, self._T_B_C, depth[i]))
         p = T_W_B[:, :3, 3]
         if self.n > 1:
-            dd = np.linalg.norm(p[:, None] - p[None], axis=2)
+            dd = row_norm(p[:, None] - p[None], axis=2)
             min_sep = float(dd[self._pairs].min())
         else:
             min_sep = float("inf")

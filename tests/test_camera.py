@@ -58,3 +58,13 @@ def test_body_covariance_is_rotated_camera_covariance():
     R = cam.T_B_C[:3, :3]
     p_C = (p_B - cam.T_B_C[:3, 3]) @ R
     np.testing.assert_allclose(cam.stereo_covariance_B(p_B)[0], R @ cam.stereo_covariance_C(p_C)[0] @ R.T)
+
+
+def test_the_camera_pose_is_a_fresh_array_each_time():
+    from agent.camera import CameraConfig
+
+    cam = CameraConfig(pitch_down_rad=0.2)
+    T = cam.T_B_C
+    T[:3, 3] = 7.0  # a caller that writes into it changes nothing the configuration keeps
+    assert np.array_equal(cam.T_B_C[:3, 3], [0.1, 0.0, 0.0])
+    assert cam.scaled(64, 48).T_B_C.tolist() == cam.T_B_C.tolist()

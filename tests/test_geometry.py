@@ -134,3 +134,12 @@ def test_enu_ned_conversions():
     R = g.so3_exp(np.array([0.3, -0.2, 1.1]))
     np.testing.assert_allclose(g.R_enu_flu_from_ned_frd(g.R_ned_frd_from_enu_flu(R)), R, atol=1e-15)
     assert np.isclose(g.yaw_of(g.R_ned_frd_from_enu_flu(g.rot_z(0.4))), g.yaw_ned_from_enu(0.4))
+
+
+@pytest.mark.parametrize("shape, axis", [((7, 3), 1), ((7, 3), -1), ((4, 5, 3), 2), ((4, 5, 3), 0), ((3,), -1)])
+@pytest.mark.parametrize("keepdims", [False, True])
+def test_row_norm_is_numpy_norm_bit_for_bit(rng, shape, axis, keepdims):
+    x = rng.normal(size=shape) * 10.0 ** rng.integers(-8, 8, size=shape)
+    want = np.linalg.norm(x, axis=axis, keepdims=keepdims)
+    got = g.row_norm(x, axis=axis, keepdims=keepdims)
+    assert np.shape(got) == np.shape(want) and np.array_equal(got, want)

@@ -180,3 +180,38 @@ def test_apply_ignores_results_that_did_not_align_the_agent():
     assert not corr.apply(lone, "uav0", vio_cov=np.eye(6), stamp_ns=1)
     assert not corr.apply(lone, "nobody", vio_cov=np.eye(6), stamp_ns=1)
     assert corr.n_updates == 0 and np.array_equal(corr.T_W_V, np.eye(4))
+
+
+def _frozen(a):
+    a = np.array(a, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
+def test_pose_in_world_keeps_a_frames_answer_and_never_a_stale_one(rng):
+    """The agent asks for one VIO frame's pose several times: the answer is kept only while the
+    correction, the frame's (read-only) arrays and the stamp are the same ones."""
+    config = CorrectionConfig(process_noise_m_per_sqrt_s=0.01)
+    corr, fresh = PersistentCorrection(config), PersistentCorrection(config)
+    T_V_B, S = _frozen(make_transform(rot_z(0.3), [1.0, 2.0, 1.5])), _frozen(_spd(rng))
+    first = corr.pose_in_world(T_V_B, S, 10)
+    again = corr.pose_in_world(T_V_B, S, 10)
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    again[0][0, 3] = 99.0  # a caller's copy: writing to it changes nothing kept
+    assert corr.pose_in_world(T_V_B, S, 10)[0][0, 3] == first[0][0, 3]
+    post = _spd(rng)
+    corr.update(np.array([0.1, 0, 0, 0, 0, 0]), post, vio_cov=S, stamp_ns=5)
+    fresh.update(np.array([0.1, 0, 0, 0, 0, 0]), post, vio_cov=S, stamp_ns=5)
+    moved = corr.pose_in_world(T_V_B, S, 10)
+    assert moved[0][0, 3] == pytest.approx(first[0][0, 3] + 0.1)  # the new correction, not the kept answer
+    later = corr.pose_in_world(T_V_B, S, 2_000_000_000)  # another stamp: more process noise
+    assert later[1][0, 0] > moved[1][0, 0]
+    # Writable arrays are not kept by identity: changed in place, they give the new answer.
+    T_w = make_transform(rot_z(0.3), [1.0, 2.0, 1.5])
+    corr.pose_in_world(T_w, S, 10)
+    T_w[0, 3] += 1.0
+    assert corr.pose_in_world(T_w, S, 10)[0][0, 3] == pytest.approx(moved[0][0, 3] + 1.0)
+    # Kept answers equal computed ones bit for bit.
+    corr.pose_in_world(T_V_B, S, 10)
+    for T, C in zip(corr.pose_in_world(T_V_B, S, 10), fresh.pose_in_world(T_V_B.copy(), S.copy(), 10), strict=True):
+        assert np.array_equal(T, C)
