@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,14 @@ def pytest_configure(config: pytest.Config) -> None:
     from agent.warmup import agent_parts, warm_up_in_parallel
     from sim_world.dynamics_kernel import warm_up as warm_up_sim
 
-    warm_up_in_parallel([*agent_parts(), warm_up_sim], jobs=2)
+    parts = [*agent_parts(), warm_up_sim]
+    try:
+        warm_up_in_parallel(parts, jobs=2)
+    except Exception as err:  # e.g. no process pool here: the same parts in this process instead
+        warnings.warn(f"parallel kernel warm-up failed ({type(err).__name__}: {err}); warming up in-process",
+                      stacklevel=1)
+        for part in parts:
+            part()
 
 
 @pytest.fixture
