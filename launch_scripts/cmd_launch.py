@@ -124,7 +124,9 @@ def make_plan(args: argparse.Namespace) -> Plan:
     _validate_configs(args.config, sets)  # refuse a bad file or --set before starting any process
     made_up = f"run-{int(time.time()) % 100000:05d}-{np.random.default_rng().integers(1000)}"
     swarm = validate_ident(args.swarm or made_up, "--swarm")
-    run_dir = Path(args.run_dir or f"runs/{args.world}-{time.strftime('%Y%m%d-%H%M%S')}")
+    # A world given as a file (``--world path/to/mine.toml``) names the run folder by its stem.
+    label = Path(args.world).stem if str(args.world).endswith(".toml") else args.world
+    run_dir = Path(args.run_dir or f"runs/{label}-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir.mkdir(parents=True, exist_ok=True)
     # The placements the world server will use (same world file, same seed).
     world = World(args.world, args.agents, seed=args.seed, config=SimConfig(render_depth=False))
