@@ -54,6 +54,7 @@ from protocol.errors import ConfigError
 WORLDS = ("room", "hallway", "outdoor")
 METHODS = ("agnostic", "aware")
 FULL_RUNS = 100  # per world and method: the paper's protocol
+FULL_CANDIDATES = 100  # per planning step: the paper's protocol
 TARGET_MIN = 30.0  # the full table's time target on a 2-core machine (the evaluation issue)
 # The paper's Table III (mean over 100 runs): visible, covisible, error A, error B.
 PAPER = {
@@ -68,7 +69,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--worlds", nargs="+", default=None, choices=WORLDS, help="worlds (default all three)")
     parser.add_argument("--k-perc", type=float, default=None,
                         help="perception weight of the perception-aware method (default: the planner's)")
-    parser.add_argument("--candidates", type=int, default=100, help="candidates per planning step (default 100)")
+    parser.add_argument("--candidates", type=int, default=FULL_CANDIDATES,
+                        help=f"candidates per planning step (default {FULL_CANDIDATES})")
     parser.add_argument("--progress-floor", type=float, default=None,
                         help="progress floor of the perception-aware method (default: the planner's)")
 
@@ -149,9 +151,9 @@ def run(args: argparse.Namespace) -> BenchReport:
 
 def time_note(n_flights: int, minutes: float, info: dict[str, Any]) -> str | None:
     """The table's line on its time target, for the full protocol only (every world,
-    ``FULL_RUNS`` runs, 100 candidates): met or MISSED, as measured; None otherwise."""
+    ``FULL_RUNS`` runs, ``FULL_CANDIDATES`` candidates): met or MISSED, as measured; None otherwise."""
     full = (sorted(info["worlds"]) == sorted(WORLDS) and info["runs_per_setting"] == FULL_RUNS
-            and info["candidates"] == 100)
+            and info["candidates"] == FULL_CANDIDATES)
     if not full:
         return None
     verdict = "met" if minutes <= TARGET_MIN else "MISSED"
