@@ -464,7 +464,7 @@ def test_a_goal_below_the_view_is_reached_through_the_view_seen_on_the_way_in():
 def test_the_vertical_field_of_view_test_matches_the_image_edges():
     """Closed form: the default camera (fy 320 px, cy 240 px of 480, no pitch) sees 36.87 degrees
     up and down; the test keeps VERTICAL_VIEW_MARGIN_RAD inside that, and a pitched camera shifts it."""
-    from agent.core import VERTICAL_VIEW_MARGIN_RAD
+    from agent.core_recovery import VERTICAL_VIEW_MARGIN_RAD
 
     core = AgentCore("a0", (1.0, 0.0, 1.0), AgentConfig(), rng=np.random.default_rng(0))
     half = np.arctan2(240.0, 320.0)
