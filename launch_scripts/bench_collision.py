@@ -31,11 +31,11 @@ import time
 import numpy as np
 
 import agent.collision as col
-import agent.planner as planner_mod
+import agent.planner_checks as planner_mod
 from launch_scripts.bench_report import BenchReport, Table
 from protocol.errors import ConfigError
 
-PUBLIC = ("static_free", "inter_agent_clear")  # called from agent.planner
+PUBLIC = ("static_free", "inter_agent_clear")  # called from agent.planner_checks
 INNER = ("neighbour_separation", "_view_verdict", "path_samples", "start_ball")  # called inside agent.collision
 FUNCTIONS = PUBLIC + INNER
 NO_KERNEL = ("start_ball",)

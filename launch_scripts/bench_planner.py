@@ -64,7 +64,9 @@ def stage_times(inputs, config: PlannerConfig, repeats: int) -> dict[str, float]
     from agent.attitude import sample_poses
     from agent.candidates import sample_candidates
     from agent.feasibility import GRAVITY_W
-    from agent.planner import _Checks, _first_passing, _neighbour_views, score_trajectories
+    from agent.planner import _first_passing, score_trajectories
+    from agent.planner_checks import _Checks
+    from agent.planner_scoring import _neighbour_views
     from agent.rewards import CameraViews, information_matrices, log_det_information, pose_times
 
     up = -GRAVITY_W / np.linalg.norm(GRAVITY_W)
@@ -99,7 +101,7 @@ def stage_times(inputs, config: PlannerConfig, repeats: int) -> dict[str, float]
 
 def run(args) -> BenchReport:
     from agent.attitude import sample_poses
-    from agent.planner import _neighbour_views
+    from agent.planner_scoring import _neighbour_views
     from agent.rewards import CameraViews, information_matrices, pose_times, reference_information
 
     if args.quick:

@@ -569,7 +569,7 @@ def test_the_default_clearance_covers_every_error_a_plan_starts_from_the_referen
 def test_neighbour_views_in_batches_equal_one_call_per_neighbour(rng):
     from agent.attitude import camera_poses
     from agent.camera import CameraConfig
-    from agent.planner import _neighbour_views
+    from agent.planner_scoring import _neighbour_views
 
     cfg = PlannerConfig()
     tilted = replace(cfg.camera, pitch_down_rad=0.3, mount_position_B_m=(0.1, 0.0, 0.05))
