@@ -30,39 +30,20 @@ from __future__ import annotations
 
 import logging
 import math
-import socket
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from agent.geometry import R_ned_frd_from_enu_flu
 from agent.mavlink_frames import (
-    FORCE_SET,
-    IGNORE_ACCELERATION,
-    IGNORE_AX,
-    IGNORE_AY,
-    IGNORE_AZ,
-    IGNORE_VELOCITY,
-    IGNORE_VX,
-    IGNORE_VY,
-    IGNORE_VZ,
-    IGNORE_X,
-    IGNORE_Y,
-    IGNORE_YAW,
-    IGNORE_YAW_RATE,
-    IGNORE_Z,
-    MAV_FRAME_BODY_NED,
-    MAV_FRAME_LOCAL_NED,
     LocalFrame,
-    position_from_ned,
-    vector_from_ned,
-    yaw_from_ned,
 )
-from agent.mavlink_wire import MavlinkCodec, WireCounters
+from agent.mavlink_wire import WireCounters
 from protocol.config import require
-from sim_world.dynamics import QuadrotorState, Setpoint
+from sim_world.dynamics import QuadrotorState
+from sim_world.endpoint_link import COMPONENT_ID, UdpLink
+from sim_world.position_target import MAX_POSITION_M, SetpointRejection, parse_position_target
 from sim_world.px4_modes import float_param_to_u8, unpack_custom_mode
 from sim_world.px4_telemetry import GeodeticOrigin, Px4Parameters, TelemetryFrame
 from sim_world.px4_vehicle import (
@@ -75,14 +56,7 @@ from sim_world.px4_vehicle import (
 
 log = logging.getLogger("covis.sim.mavlink")
 
-COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
-_MAX_DATAGRAM = 1400  # bytes per outgoing datagram (frames are packed like PX4 does, under the MTU)
 _PEER_SILENCE_S = 3.0  # a peer not heard for this long may be replaced by a heartbeat from elsewhere
-# Setpoint and command values beyond these are corrupt or hostile, not a flight: refused.
-MAX_POSITION_M = 1e5
-MAX_SPEED_MPS = 1e3
-MAX_ACCELERATION_MPS2 = 1e3
-MAX_YAW_RAD = 100.0
 
 # PX4's "onboard" (offboard API link) and "normal" (ground station link) stream rates, Hz.
 ONBOARD_RATES_HZ: tuple[tuple[str, float], ...] = (
@@ -177,159 +151,6 @@ class EndpointCounters:
         return asdict(self)
 
 
-class _Link:
-    """One UDP link: socket, codec, peer address, protocol version and stream schedule."""
-
-    def __init__(self, name: str, system_id: int, local: tuple[str, int], remote: tuple[str, int] | None,
-                 rates: tuple[tuple[str, float], ...]):
-        self.name = name
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setblocking(False)
-        self.sock.bind(local)
-        self.codec = MavlinkCodec(system_id, COMPONENT_ID)
-        self.remote = remote
-        self.heard_s: float | None = None  # when a valid frame last came from ``remote``
-        self.v2 = False  # MAV_PROTO_VER 0: MAVLink 1 until the peer speaks MAVLink 2
-        self._default_rates = {getattr(mavlink2, f"MAVLINK_MSG_ID_{n}"): r for n, r in rates}
-        self.intervals: dict[int, float] = {}
-        self.next_due: dict[int, float] = {}
-        for msg_id, rate in self._default_rates.items():
-            self.set_rate(msg_id, rate, 0.0)
-        self._out: list[bytes] = []
-        self._out_len = 0
-
-    @property
-    def port(self) -> int:
-        return self.sock.getsockname()[1]
-
-    def set_rate(self, msg_id: int, rate_hz: float, now_s: float) -> None:
-        if rate_hz > 0:
-            self.intervals[msg_id] = 1.0 / rate_hz
-            self.next_due.setdefault(msg_id, now_s)
-        else:
-            self.intervals.pop(msg_id, None)
-            self.next_due.pop(msg_id, None)
-
-    def default_rate(self, msg_id: int) -> float:
-        return self._default_rates.get(msg_id, 0.0)
-
-    def due(self, now_s: float) -> list[int]:
-        out = []
-        for msg_id, interval in self.intervals.items():
-            t = self.next_due[msg_id]
-            if now_s >= t:
-                out.append(msg_id)
-                # Keep the phase but never queue a burst after a stall.
-                self.next_due[msg_id] = max(t + interval, now_s - interval)
-        return out
-
-    def queue(self, msg) -> None:
-        data = self.codec.pack(msg, mavlink1=not self.v2)
-        self._out.append(data)
-        self._out_len += len(data)
-
-    def flush(self, counters: EndpointCounters, to: tuple[str, int] | None = None) -> None:
-        """Send what is queued, packed into datagrams, to the peer (or to ``to``)."""
-        remote = to or self.remote
-        if not self._out or remote is None:
-            self._out.clear()
-            self._out_len = 0
-            return
-        chunk: list[bytes] = []
-        size = 0
-        for data in self._out:
-            if size + len(data) > _MAX_DATAGRAM and chunk:
-                self._send(b"".join(chunk), counters, remote)
-                chunk, size = [], 0
-            chunk.append(data)
-            size += len(data)
-        if chunk:
-            self._send(b"".join(chunk), counters, remote)
-        self._out.clear()
-        self._out_len = 0
-
-    def _send(self, datagram: bytes, counters: EndpointCounters, remote: tuple[str, int]) -> None:
-        try:
-            self.sock.sendto(datagram, remote)
-        except OSError:  # ICMP port unreachable from an earlier send, full buffers, ...
-            counters.send_errors += 1
-
-    def receive(self, max_datagrams: int) -> list[tuple[bytes, tuple[str, int]]]:
-        out = []
-        for _ in range(max_datagrams):
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:  # e.g. ECONNREFUSED reported for an earlier send: nothing to read
-                continue
-            out.append((data, addr))
-        return out
-
-    def close(self) -> None:
-        self.sock.close()
-
-
-class SetpointRejection(Exception):
-    """Why a SET_POSITION_TARGET_LOCAL_NED was refused (``reason``: frame, force, empty, pair, value)."""
-
-    def __init__(self, reason: str):
-        super().__init__(reason)
-        self.reason = reason
-
-
-def parse_position_target(msg, frame: LocalFrame, R_W_B: np.ndarray) -> Setpoint:
-    """Turn a SET_POSITION_TARGET_LOCAL_NED into a world setpoint as PX4's receiver does.
-
-    MAV_FRAME_LOCAL_NED: every axis whose ignore bit is clear is commanded (NaN = not
-    commanded, per axis). MAV_FRAME_BODY_NED: position is ignored, velocity and acceleration
-    are body FRD vectors (ignored components zero) rotated by the attitude. Refused (raises
-    :class:`SetpointRejection`): other frames; FORCE together with an acceleration; nothing
-    commanded; x/y (or vx/vy, ax/ay) not given as a pair, as PX4's multicopter controller needs;
-    infinite values, and absurd ones (beyond ``MAX_POSITION_M``, ``MAX_SPEED_MPS``,
-    ``MAX_ACCELERATION_MPS2``, ``MAX_YAW_RAD``: no flight asks for those, a corrupt or hostile
-    sender does).
-    """
-    mask = int(msg.type_mask)
-    values = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz], dtype=float)
-    limits = np.repeat([MAX_POSITION_M, MAX_SPEED_MPS, MAX_ACCELERATION_MPS2], 3)
-    with np.errstate(invalid="ignore"):
-        absurd = bool((np.abs(values) > limits).any())  # NaN compares False: NaN means "not commanded"
-    if np.isinf(values).any() or absurd or math.isinf(msg.yaw) or math.isinf(msg.yaw_rate) or \
-            abs(msg.yaw) > MAX_YAW_RAD or abs(msg.yaw_rate) > MAX_YAW_RAD:
-        raise SetpointRejection("value")
-    bits = (IGNORE_X, IGNORE_Y, IGNORE_Z, IGNORE_VX, IGNORE_VY, IGNORE_VZ, IGNORE_AX, IGNORE_AY, IGNORE_AZ)
-    if msg.coordinate_frame == MAV_FRAME_LOCAL_NED:
-        axes = np.where([bool(mask & b) for b in bits], np.nan, values)
-        p_ned, v_ned, a_ned = axes[0:3], axes[3:6], axes[6:9]
-    elif msg.coordinate_frame == MAV_FRAME_BODY_NED:
-        zeroed = np.where([bool(mask & b) for b in bits], 0.0, values)
-        R_ned_frd = _R_ned_frd(frame, R_W_B)
-        p_ned = np.full(3, np.nan)
-        v_ned = R_ned_frd @ zeroed[3:6] if (mask & IGNORE_VELOCITY) != IGNORE_VELOCITY else np.full(3, np.nan)
-        a_ned = R_ned_frd @ zeroed[6:9] if (mask & IGNORE_ACCELERATION) != IGNORE_ACCELERATION else np.full(3, np.nan)
-    else:
-        raise SetpointRejection("frame")
-    has_p, has_v, has_a = (bool(np.isfinite(x).any()) for x in (p_ned, v_ned, a_ned))
-    if has_a and mask & FORCE_SET:
-        raise SetpointRejection("force")
-    if not (has_p or has_v or has_a):
-        raise SetpointRejection("empty")
-    for vec in (p_ned, v_ned, a_ned):
-        if np.isfinite(vec[0]) != np.isfinite(vec[1]):
-            raise SetpointRejection("pair")
-    p_W = position_from_ned(frame, p_ned) if has_p else None
-    v_W = vector_from_ned(frame, v_ned) if has_v else None
-    a_W = vector_from_ned(frame, a_ned) if has_a else None
-    yaw = None if mask & IGNORE_YAW or math.isnan(msg.yaw) else float(yaw_from_ned(frame, msg.yaw))
-    rate = None if mask & IGNORE_YAW_RATE or math.isnan(msg.yaw_rate) else -float(msg.yaw_rate)
-    return Setpoint(p_W=p_W, v_W=v_W, a_W=a_W, yaw_rad=yaw, yaw_rate_radps=rate)
-
-
-def _R_ned_frd(frame: LocalFrame, R_W_B: np.ndarray) -> np.ndarray:
-    return R_ned_frd_from_enu_flu(frame.R_W_L.T @ R_W_B)
-
-
 class SimVehicleEndpoint:
     """The PX4-like MAVLink endpoint of simulated vehicle ``index`` (system id ``index + 1``).
 
@@ -349,10 +170,10 @@ class SimVehicleEndpoint:
         self.params = Px4Parameters(self.system_id, self.vehicle)
         self.counters = EndpointCounters()
         addr = addresses or LinkAddresses.for_instance(self.index, self.config)
-        self.links: list[_Link] = [_Link("offboard", self.system_id, addr.offboard_local, addr.offboard_remote,
+        self.links: list[UdpLink] = [UdpLink("offboard", self.system_id, addr.offboard_local, addr.offboard_remote,
                                          self.config.offboard_rates_hz)]
         if addr.gcs_local is not None:
-            self.links.append(_Link("gcs", self.system_id, addr.gcs_local, addr.gcs_remote, self.config.gcs_rates_hz))
+            self.links.append(UdpLink("gcs", self.system_id, addr.gcs_local, addr.gcs_remote, self.config.gcs_rates_hz))
         self._state: QuadrotorState | None = None
         self._text_id = 0
         self._on_ground = True
@@ -404,7 +225,7 @@ class SimVehicleEndpoint:
             link.flush(self.counters)
         return n
 
-    def handle_datagram(self, link: _Link, data: bytes, addr: tuple[str, int], now_s: float) -> bool:
+    def handle_datagram(self, link: UdpLink, data: bytes, addr: tuple[str, int], now_s: float) -> bool:
         """Handle one datagram that arrived on ``link`` from ``addr`` (poll's work for each one; also
         for fuzzers that feed datagrams without sockets). True if a request in it was accepted."""
         if not self.vehicle.booted(now_s):
@@ -464,7 +285,7 @@ class SimVehicleEndpoint:
         for link in self.links:
             link.close()
 
-    def _queue_statustext(self, link: _Link, severity: int, text: str) -> None:
+    def _queue_statustext(self, link: UdpLink, severity: int, text: str) -> None:
         """STATUSTEXT carries 50 characters; longer texts go in chunks sharing an id, as PX4 sends
         them (the last chunk is shorter than 50, so receivers know the text is complete)."""
         data = text.encode()[:50 * 255]
@@ -494,25 +315,25 @@ class SimVehicleEndpoint:
                               origin=self.config.geodetic_origin, p_W=s.p_W, v_W=s.v_W, R_W_B=s.R_W_B,
                               omega_B=s.omega_B, system_id=self.system_id)
 
-    def _ack(self, link: _Link, msg, command: int, result: CommandResult) -> None:
+    def _ack(self, link: UdpLink, msg, command: int, result: CommandResult) -> None:
         link.queue(link.codec.mav.command_ack_encode(command, int(result), 0, 0, msg.get_srcSystem(),
                                                      msg.get_srcComponent()))
 
     # Handlers return True when they accepted a request meant for this vehicle (see the module doc).
 
-    def _on_command_long(self, link: _Link, msg, now_s: float) -> bool:
+    def _on_command_long(self, link: UdpLink, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
             return False
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         return self._command(link, msg, msg.command, params, now_s)
 
-    def _on_command_int(self, link: _Link, msg, now_s: float) -> bool:
+    def _on_command_int(self, link: UdpLink, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
             return False
         params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
         return self._command(link, msg, msg.command, params, now_s)
 
-    def _command(self, link: _Link, msg, command: int, p: tuple[float, ...], now_s: float) -> bool:
+    def _command(self, link: UdpLink, msg, command: int, p: tuple[float, ...], now_s: float) -> bool:
         self.counters.commands += 1
         veh = self.vehicle
         follow_up = None
@@ -560,7 +381,7 @@ class SimVehicleEndpoint:
             link.queue(follow_up)
         return result is not CommandResult.UNSUPPORTED  # e.g. arm/disarm with a param1 of neither 0 nor 1
 
-    def _set_interval(self, link: _Link, msg_id: float, interval_us: float, now_s: float) -> CommandResult:
+    def _set_interval(self, link: UdpLink, msg_id: float, interval_us: float, now_s: float) -> CommandResult:
         if not (math.isfinite(msg_id) and math.isfinite(interval_us)) or int(msg_id) not in _STREAM_IDS:
             return CommandResult.DENIED
         mid = int(msg_id)
@@ -573,14 +394,14 @@ class SimVehicleEndpoint:
         link.set_rate(mid, rate, now_s)
         return CommandResult.ACCEPTED
 
-    def _get_interval(self, link: _Link, msg_id: float):
+    def _get_interval(self, link: UdpLink, msg_id: float):
         if not math.isfinite(msg_id) or int(msg_id) not in _STREAM_IDS:
             return CommandResult.DENIED, None
         interval = link.intervals.get(int(msg_id))
         interval_us = -1 if interval is None else round(interval * 1e6)
         return CommandResult.ACCEPTED, link.codec.mav.message_interval_encode(int(msg_id), interval_us)
 
-    def _requested_message(self, link: _Link, msg_id: float, now_s: float):
+    def _requested_message(self, link: UdpLink, msg_id: float, now_s: float):
         if not math.isfinite(msg_id):
             return CommandResult.DENIED, None
         mid = int(msg_id)
@@ -593,7 +414,7 @@ class SimVehicleEndpoint:
             return CommandResult.ACCEPTED, msg
         return CommandResult.DENIED, None
 
-    def _on_position_target(self, link: _Link, msg, now_s: float) -> bool:
+    def _on_position_target(self, link: UdpLink, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
             return False
         R = self._state.R_W_B if self._state is not None else np.eye(3)
@@ -609,7 +430,7 @@ class SimVehicleEndpoint:
         self.vehicle.offboard_setpoint(now_s, sp)
         return True
 
-    def _on_set_mode(self, link: _Link, msg, now_s: float) -> bool:
+    def _on_set_mode(self, link: UdpLink, msg, now_s: float) -> bool:
         if msg.target_system != self.system_id:
             self.counters.wrong_target += 1
             return False
@@ -618,18 +439,18 @@ class SimVehicleEndpoint:
         self._ack(link, msg, mavlink2.MAV_CMD_DO_SET_MODE, result)
         return True
 
-    def _param_value(self, link: _Link, i: int) -> None:
+    def _param_value(self, link: UdpLink, i: int) -> None:
         name, value, ptype = self.params.wire_value(i)
         link.queue(link.codec.mav.param_value_encode(name.encode(), value, ptype, len(self.params), i))
 
-    def _on_param_request_list(self, link: _Link, msg, now_s: float) -> bool:
+    def _on_param_request_list(self, link: UdpLink, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
             return False
         for i in range(len(self.params)):
             self._param_value(link, i)
         return True
 
-    def _on_param_request_read(self, link: _Link, msg, now_s: float) -> bool:
+    def _on_param_request_read(self, link: UdpLink, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
             return False
         i = msg.param_index if msg.param_index >= 0 else self.params.index_of(_param_name(msg.param_id))
@@ -639,7 +460,7 @@ class SimVehicleEndpoint:
         self._param_value(link, i)
         return True
 
-    def _on_param_set(self, link: _Link, msg, now_s: float) -> bool:
+    def _on_param_set(self, link: UdpLink, msg, now_s: float) -> bool:
         if not self._targets_us(msg.target_system, msg.target_component):
             return False
         name = _param_name(msg.param_id)
@@ -653,7 +474,7 @@ class SimVehicleEndpoint:
         self._param_value(link, i)  # the value now in force, accepted or not
         return accepted
 
-    def _on_timesync(self, link: _Link, msg, now_s: float) -> None:
+    def _on_timesync(self, link: UdpLink, msg, now_s: float) -> None:
         if msg.tc1 == 0:  # a request: answer with our boot-relative time in ns
             now_ns = int((now_s - self.vehicle.start_s) * 1e9)
             link.queue(link.codec.mav.timesync_encode(now_ns, msg.ts1))
