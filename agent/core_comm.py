@@ -19,7 +19,6 @@ from protocol.messages import FeatureMap, HealthFlags
 class CommunicationStep:
     """Mixin of :class:`agent.core.AgentCore` (its state; see there): the communication step."""
 
-
     def _own_map_input(self) -> AgentMapInput | None:
         vio = self._own.vio
         if vio is None:

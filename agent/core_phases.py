@@ -19,7 +19,6 @@ from protocol.messages import AgentMode, TrajectoryPlan, YawPolicy
 class VehiclePhases:
     """Mixin of :class:`agent.core.AgentCore` (its state; see there): the vehicle's phases."""
 
-
     @property
     def ready_to_fly(self) -> bool:
         """VIO and depth have arrived: the vehicle may take off."""
