@@ -101,7 +101,8 @@ def _outer(i, par, gains, cmd_f, cmd_b, p, v, R, a, integ, thrust_sp, yaw_sp, on
 
 def _substep(i, j, par, gains, cmd_f, cmd_b, noise, p, v, R, w, f, a, gust, thrust_sp, yaw_sp, on_ground, box_c,
              box_R, box_h, box_flags, cyl, cyl_ground, hf_coef, hf_par):
-    """The rest of QuadrotorFleet._substep for vehicle i (``j``: index into ``noise``)."""
+    """The rest of ``dynamics_numpy.NumpyCascade._substep`` for vehicle i (``j``: index into
+    ``noise``)."""
     g = par[G]
     # Inner loops: collective thrust and body-rate commands.
     t0, t1, t2 = thrust_sp[i, 0], thrust_sp[i, 1], thrust_sp[i, 2]
@@ -170,7 +171,7 @@ def _substep(i, j, par, gains, cmd_f, cmd_b, noise, p, v, R, w, f, a, gust, thru
 
 
 def _rotate(R, i, x, y, z):
-    """``R[i] <- R[i] @ exp([x, y, z]^)`` (Rodrigues, as dynamics._exp_so3)."""
+    """``R[i] <- R[i] @ exp([x, y, z]^)`` (Rodrigues, as dynamics_numpy._exp_so3)."""
     theta2 = x * x + y * y + z * z
     theta = math.sqrt(theta2)
     if theta < 1e-4:
