@@ -229,7 +229,7 @@ def test_a_restarted_agent_waits_for_a_vehicle_in_a_fail_safe_then_takes_off():
 
 def test_a_vehicle_left_armed_on_the_ground_is_taken_over_after_a_bounded_wait(monkeypatch):
     """Auto-disarm off (COM_DISARM_LAND < 0): the agent must not wait for ever."""
-    from agent import runtime as runtime_module
+    from agent import runtime_vehicle as runtime_module
 
     rt, client = _runtime(), FakeClient()
     client.tel.update(armed=True, mode="AUTO_LAND", landed_state=1)
