@@ -5,14 +5,11 @@ datagrams under the MTU, as PX4 packs them."""
 from __future__ import annotations
 
 import socket
-from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from agent.mavlink_wire import MavlinkCodec
-
-if TYPE_CHECKING:  # the endpoint's counters (it imports this module)
-    from sim_world.mavlink_endpoint import EndpointCounters
+from sim_world.endpoint_config import EndpointCounters
 
 COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
 _MAX_DATAGRAM = 1400  # bytes per outgoing datagram (frames are packed like PX4 does, under the MTU)
