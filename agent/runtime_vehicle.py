@@ -16,13 +16,14 @@ from __future__ import annotations
 import logging
 import time
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from agent.offboard_client import OffboardClient
 from agent.offboard_types import ClientPhase, ReclaimPolicy, VehicleTelemetry
 from protocol.messages import AgentMode
 
 log = logging.getLogger("covis.agent")
 
-_MAV_LANDED_STATE_ON_GROUND = 1
 _GROUND_ARMED_WAIT_S = 5.0  # > PX4's default COM_DISARM_LAND (2 s), with margin for its hysteresis
 
 
@@ -37,7 +38,7 @@ class VehicleSupervision:
             if self._held_by_another(tel):
                 if self._waiting_since is None:
                     self._waiting_since = time.monotonic()
-                    where = "on the ground" if tel.landed_state == _MAV_LANDED_STATE_ON_GROUND else "airborne"
+                    where = "on the ground" if tel.landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND else "airborne"
                     log.warning("%s: vehicle armed %s in %s: taking off once it has landed and disarmed",
                                 self.o.agent, where, tel.mode)
                     self.record.write("phase", mode="waiting", reason=f"vehicle armed {where} in {tel.mode}",
@@ -85,7 +86,7 @@ class VehicleSupervision:
         if self.o.mavlink.reclaim is ReclaimPolicy.ALWAYS or not tel.armed or tel.mode == "OFFBOARD":
             self._armed_on_ground_since = None
             return False
-        if tel.landed_state != _MAV_LANDED_STATE_ON_GROUND:
+        if tel.landed_state != mavlink2.MAV_LANDED_STATE_ON_GROUND:
             self._armed_on_ground_since = None
             return True
         now = time.monotonic()
